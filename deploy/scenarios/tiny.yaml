@@ -1,0 +1,13 @@
+# tiny: unit tests. A 12x12 ground, 4 levels (UAVs fly at 1..3).
+size_x: 12
+size_y: 12
+size_z: 4
+uavs: 3
+survivors: 10
+debris: 2
+max_steps: 40
+buildings: 6
+building_max_side: 2
+summary_cells: 3
+reward_window: 3
+reacquaintance_steps: 10

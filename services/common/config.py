@@ -1,0 +1,101 @@
+"""Validated configuration dataclasses, loaded from YAML files.
+
+Every config in DREUS is a frozen dataclass whose fields carry their allowed range in the field
+metadata. Validation happens in one place, ``check``, so that a bad value anywhere (a scenario
+file, a CLI override, a service's environment) produces the same one-line message that names the
+field and what it accepts. The CLI turns a :class:`ConfigError` into exit code 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or out of range. The message names the field."""
+
+
+def rng_field(default: Any, lo: float | None = None, hi: float | None = None, *,
+              choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+    """A dataclass field with an allowed closed range ``[lo, hi]`` or a set of ``choices``."""
+    return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi, "choices": choices, "doc": doc})
+
+
+def _type_ok(value: Any, typ: type) -> bool:
+    if typ is bool:
+        return isinstance(value, bool)
+    if typ is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if typ is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, typ)
+
+
+def check(obj: Any) -> None:
+    """Validate every field of a dataclass instance against its type and metadata range."""
+    hints = {f.name: f.type for f in dataclasses.fields(obj)}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        typ = {"int": int, "float": float, "str": str, "bool": bool}.get(str(hints[f.name]))
+        if typ is not None and not _type_ok(value, typ):
+            raise ConfigError(f"{f.name}: expected {typ.__name__}, got {value!r}")
+        if typ is float and not math.isfinite(float(value)):
+            raise ConfigError(f"{f.name}: must be a finite number, got {value!r}")
+        choices = f.metadata.get("choices")
+        if choices is not None and value not in choices:
+            raise ConfigError(f"{f.name}: {value!r} is not one of {', '.join(map(str, choices))}")
+        lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+        if lo is not None and value < lo or hi is not None and value > hi:
+            raise ConfigError(f"{f.name}: {value!r} is out of range [{lo}, {hi}]")
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], *, source: str = "config") -> T:
+    """Build ``cls`` from a mapping, refusing unknown keys (a typo must not be silently ignored)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown field in {source} (known: {', '.join(sorted(names))})")
+    kwargs = dict(data)
+    for f in dataclasses.fields(cls):  # YAML has no tuples: accept lists for tuple fields
+        if f.name in kwargs and isinstance(kwargs[f.name], list):
+            kwargs[f.name] = tuple(kwargs[f.name])
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:  # pragma: no cover - dataclass signature errors
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    """Read a YAML mapping, with a one-line error for a missing or malformed file."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where} is not valid YAML") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of field: value")
+    return data
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse a ``field=value`` CLI override; the value is read as YAML (so 3, 0.5, true, [1, 2])."""
+    if "=" not in text:
+        raise ConfigError(f"{text}: an override must look like field=value")
+    key, raw = text.split("=", 1)
+    try:
+        return key.strip(), yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(f"{key}: cannot parse value {raw!r}") from None

@@ -1,0 +1,110 @@
+"""The world's configuration and the scenario presets in ``deploy/scenarios/``.
+
+A scenario file is a flat YAML mapping of :class:`WorldConfig` field names to values; a preset is
+loaded by name (``tiny``, ``small``, ``paper``) or by path, then individual fields can be
+overridden (``uavs=50``). Sizes the paper leaves open are the project's choices, documented on
+each field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from services.common.config import ConfigError, check, from_mapping, read_yaml, rng_field
+
+DISASTERS = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
+SPAWNS = ("random", "base")
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SCENARIO_DIR = Path(os.environ.get("DREUS_SCENARIOS", REPO_ROOT / "deploy" / "scenarios"))
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a world; the seed passed to ``reset`` defines the rest."""
+
+    name: str = "custom"
+    # grid of cubes: x (width) x y (depth) x z (height); z = 0 is the ground, UAVs fly at 1..z-1
+    size_x: int = rng_field(24, 4, 4096)
+    size_y: int = rng_field(24, 4, 4096)
+    size_z: int = rng_field(6, 3, 64)
+    uavs: int = rng_field(10, 1, 100_000)
+    survivors: int = rng_field(50, 0, 1_000_000)
+    debris: int = rng_field(10, 0, 1_000_000)
+    max_steps: int = rng_field(100, 1, 10_000_000, doc="steps per episode (truncation)")
+    # buildings: towers of height 1..z-1 on rectangles of 1..building_max_side cells
+    buildings: int = rng_field(20, 0, 1_000_000)
+    building_max_side: int = rng_field(2, 1, 64)
+    severity_probs: tuple = (0.5, 0.3, 0.2)  # minor, moderate, severe
+    assessment_rewards: tuple = (2.0, 5.0, 10.0)  # first assessment of a building, by severity
+    # observation
+    layers: int = rng_field(1, 1, 3, doc="L: the (2L+1)^3 cube around the UAV")
+    reward_window: int = rng_field(5, 0, 64, doc="W: egocentric (2W+1)^2 window of the reward map")
+    summary_cells: int = rng_field(4, 1, 64, doc="C: coarse C x C summary of the whole reward map")
+    # rewards
+    survivor_reward: float = rng_field(10.0, 0.0, 1e6, doc="r_s; a first detection pays 2 r_s")
+    rpr: float = rng_field(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")
+    initial_cell_reward: float = rng_field(10.0, 0.0, 1e6, doc="ground reward map at reset")
+    ground_reward_scale: float = rng_field(0.1, 0.0, 1e6, doc="factor on collected map values")
+    reacquaintance_steps: int = rng_field(30, 1, 10_000_000)
+    # camera: half-width of the square footprint = floor(altitude * footprint_slope)
+    footprint_slope: float = rng_field(0.5, 0.0, 8.0)
+    detect_p_max: float = rng_field(0.95, 0.0, 1.0, doc="detection probability at distance 1")
+    detect_decay: float = rng_field(0.15, 0.0, 100.0, doc="p(d) = p_max * exp(-decay * (d - 1))")
+    # dynamics
+    debris_move_prob: float = rng_field(0.5, 0.0, 1.0)
+    disaster: str = rng_field("earthquake", choices=DISASTERS)
+    mobility_params: str = rng_field("", doc="YAML of fitted mobility parameters; '' = shipped defaults")
+    cell_m: float = rng_field(10.0, 0.01, 1e5, doc="edge of a cube in metres")
+    step_s: float = rng_field(10.0, 0.001, 1e6, doc="seconds of world time per step")
+    spawn: str = rng_field("random", choices=SPAWNS, doc="random free cells, or a base in one corner")
+
+    def __post_init__(self) -> None:
+        check(self)
+        for name, n in (("severity_probs", 3), ("assessment_rewards", 3)):
+            value = getattr(self, name)
+            if not isinstance(value, tuple) or len(value) != n or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in value
+            ):
+                raise ConfigError(f"{name}: expected {n} non-negative numbers, got {value!r}")
+        if abs(sum(self.severity_probs) - 1.0) > 1e-6:
+            raise ConfigError(f"severity_probs: must sum to 1, got {sum(self.severity_probs):.6g}")
+        ground = self.size_x * self.size_y
+        if self.survivors and self.buildings * self.building_max_side**2 >= ground:
+            raise ConfigError(f"buildings: {self.buildings} buildings may cover the whole ground")
+        if self.uavs > ground * (self.size_z - 1) // 2:
+            raise ConfigError(f"uavs: {self.uavs} do not fit in a {self.size_x}x{self.size_y}x"
+                              f"{self.size_z} grid (at most half the air cells)")
+
+    @property
+    def collision_penalty(self) -> float:
+        return self.survivor_reward / self.rpr
+
+    def replace(self, **changes: Any) -> WorldConfig:
+        """A copy with some fields changed, validated again."""
+        return dataclasses.replace(self, **changes)
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """Resolve a preset name (``small``) or a path to a scenario YAML file."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return path
+    candidate = SCENARIO_DIR / f"{name_or_path}.yaml"
+    if not candidate.exists():
+        known = sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+        raise ConfigError(f"scenario: unknown preset {name_or_path!r} (known: {', '.join(known)})")
+    return candidate
+
+
+def load_scenario(name_or_path: str, **overrides: Any) -> WorldConfig:
+    """Load a preset or scenario file and apply field overrides, validating the result."""
+    path = scenario_path(name_or_path)
+    data = read_yaml(path)
+    data.setdefault("name", path.stem)
+    data.update(overrides)
+    return from_mapping(WorldConfig, data, source=str(path))

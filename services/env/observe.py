@@ -1,0 +1,94 @@
+"""What a UAV observes, built for all UAVs at once from the world's flat grids.
+
+One observation is a flat float32 vector made of four named segments (``ObsLayout``):
+
+- ``cube``: the (2L+1)^3 cubes around the UAV, ordered by (dx, dy, dz) with dz fastest, each with
+  three channels (obstacle, survivor, other UAV). The boundary, the ground and buildings are
+  obstacles, and so is debris. Survivors walk on the ground (z = 0), so a UAV sees them in its
+  cube only when flying at most L levels high; higher up, its camera finds them instead.
+- ``window``: the (2W+1)^2 egocentric window of the shared ground reward map, each value divided
+  by ``initial_cell_reward + max_steps`` (so in [0, 1]); buildings and cells outside the grid = -1.
+- ``summary``: the reward map averaged over C x C blocks of the whole ground, same scale, -1 for a
+  block with no free ground. It is the same for every UAV and gives a sense of where work is left.
+- ``position``: the UAV's own position divided by (X-1, Y-1, Z-1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.env.config import WorldConfig
+
+# bits of the volume's cell code
+BOUNDARY, BUILDING, DEBRIS, SURVIVOR, UAV = 1, 2, 4, 8, 16
+OBSTACLE = BOUNDARY | BUILDING | DEBRIS
+
+#: CHANNELS[code] = (obstacle, survivor, uav) as float32, for any cell code.
+CHANNELS = np.stack(
+    [(np.arange(32) & OBSTACLE) > 0, (np.arange(32) & SURVIVOR) > 0, (np.arange(32) & UAV) > 0], axis=1
+).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    """Where each segment lies in the flat observation vector."""
+
+    layers: int
+    window: int
+    summary: int
+
+    @property
+    def cube_cells(self) -> int:
+        return (2 * self.layers + 1) ** 3
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        return {"cube": 3 * self.cube_cells, "window": (2 * self.window + 1) ** 2,
+                "summary": self.summary ** 2, "position": 3}
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self.sizes.items():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes.values())
+
+    @classmethod
+    def of(cls, cfg: WorldConfig) -> ObsLayout:
+        return cls(cfg.layers, cfg.reward_window, cfg.summary_cells)
+
+    def unflatten(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Split observations (..., size) into named segments; the cube as (..., (2L+1)^3, 3)."""
+        parts = {name: obs[..., s] for name, s in self.slices.items()}
+        parts["cube"] = parts["cube"].reshape(*obs.shape[:-1], self.cube_cells, 3)
+        return parts
+
+
+def build_observations(
+    code: np.ndarray, uav_v: np.ndarray, cube_offsets: np.ndarray,
+    stamp_windows: np.ndarray, xy: np.ndarray, t: int, value_scale: float,
+    summary: np.ndarray, pos_scaled: np.ndarray,
+) -> np.ndarray:
+    """Observations (A, size) of UAVs at volume indices ``uav_v`` and ground cells ``xy``.
+
+    ``stamp_windows`` is a sliding-window view of the padded ground map's step of last coverage,
+    indexed by interior cell (the map's value is ``t - stamp``; buildings and padding hold a huge
+    stamp so that their value clips to -1).
+    """
+    A = len(uav_v)
+    cells = code[uav_v[:, None] + cube_offsets]
+    cells[:, len(cube_offsets) // 2] &= ~np.uint8(UAV)  # the centre cell holds the UAV itself
+    cube = np.take(CHANNELS, cells, axis=0).reshape(A, -1)
+    window = stamp_windows[xy[:, 0], xy[:, 1]].reshape(A, -1)
+    np.subtract(t, window, out=window)
+    window *= np.float32(value_scale)
+    np.maximum(window, -1.0, out=window)
+    return np.concatenate([cube, window, np.broadcast_to(summary, (A, summary.size)), pos_scaled],
+                          axis=1, dtype=np.float32)

@@ -1,0 +1,300 @@
+"""The disaster world: a seeded, vectorised voxel simulation of a UAV swarm over a damaged area.
+
+``World`` is the batched array API that trainers use: ``reset(seed) -> (obs[A, D], info)`` and
+``step(actions[A]) -> (obs, rewards[A], terminated[A], truncated[A], info)``, with no per-agent
+dicts and no Python loop over UAVs, survivors or debris in ``step``. The PettingZoo wrapper and
+the env service sit on top of it.
+
+One step, in order:
+1. UAVs move. A move is refused (the UAV stays, and pays ``r_s / RPR``) when it would leave the
+   grid or touch the ground, enter a building or a debris cube, enter a cube another UAV occupied
+   at the start of the step, or enter the same cube as another UAV's move. The "occupied at the
+   start" rule also forbids swaps and tailgating; in exchange, conflicts resolve in one pass.
+2. Debris moves one cube in a random 3D direction (or stays), never into buildings or out of the
+   grid. Debris that lands on a UAV strikes it (another penalty). Debris and survivors move
+   independently of what the UAVs do, so one seed gives every policy the same world to search.
+3. Survivors walk (``mobility.SurvivorMobility``).
+4. Cameras look down. Each ground cell in some footprint is credited to one UAV (the lowest, then
+   the highest index): that UAV collects the cell's reward-map value and the map resets to 0 there;
+   the first look at a building's roof pays its damage-assessment reward; survivors in the cell
+   are detected with a probability that falls with their distance to that UAV's camera.
+
+The ground reward map is stored lazily as the step of last coverage (``value = t - stamp``), so the
+"+1 on every cell each step" costs nothing and no per-step work grows with the grid's area.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from services.env import layout as lay
+from services.env.actions import DELTAS, HOVER, check_actions
+from services.env.config import WorldConfig
+from services.env.geometry import Geometry
+from services.env.metrics import COLLISION_KINDS, EpisodeStats
+from services.env.mobility import SurvivorMobility, load_mobility_params
+from services.env.observe import BOUNDARY, BUILDING, DEBRIS, SURVIVOR, UAV, ObsLayout, build_observations
+
+NEVER = np.float32(1e12)  # stamp of cells that are not free ground: their value is hugely negative
+# collision kind (index into COLLISION_KINDS) of a refused move, from the bits of the cube it entered
+_KIND_OF_BITS = np.zeros(32, dtype=np.int8)
+for _bits in range(1, 32):
+    _KIND_OF_BITS[_bits] = next((k for k, b in ((1, BOUNDARY), (2, BUILDING), (3, DEBRIS), (4, UAV)) if _bits & b), 0)
+_DEBRIS_DELTAS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+
+class World:
+    """A batch of ``config.uavs`` UAVs in one disaster area. Call ``reset`` before ``step``."""
+
+    def __init__(self, config: WorldConfig, seed: int | None = None) -> None:
+        cfg = self.cfg = config
+        self.n_agents = cfg.uavs
+        self.layout = ObsLayout.of(cfg)
+        self.radius_by_z = np.floor(np.arange(cfg.size_z) * cfg.footprint_slope + 1e-9).astype(np.intp)
+        self.geo = Geometry(cfg.size_x, cfg.size_y, cfg.size_z,
+                            ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window))
+        self._cube_off = self.geo.cube_offsets(cfg.layers)
+        # footprint offsets of every altitude, concatenated: altitude z uses
+        # _foot_all[_foot_start[z]:_foot_start[z] + _foot_count[z]]
+        foot_off, cheb = self.geo.square_offsets(int(self.radius_by_z[-1]))
+        per_z = [foot_off[cheb <= r] for r in self.radius_by_z]
+        self._foot_all = np.concatenate(per_z)
+        self._foot_count = np.array([len(o) for o in per_z], dtype=np.intp)
+        self._foot_start = np.cumsum(self._foot_count) - self._foot_count
+        self._arange = np.arange(cfg.uavs * int(self._foot_count.max()), dtype=np.intp)
+        self._move_off = DELTAS @ self.geo.vol_strides
+        self._debris_off = _DEBRIS_DELTAS @ self.geo.vol_strides
+        self._value_scale = 1.0 / (cfg.initial_cell_reward + cfg.max_steps)
+        self._pos_scale = (1.0 / np.maximum(np.array([cfg.size_x, cfg.size_y, cfg.size_z]) - 1, 1)
+                           ).astype(np.float32)
+        self._mobility = load_mobility_params(cfg.mobility_params or None)[cfg.disaster]
+        self._seeds = np.random.SeedSequence(seed)
+        self.t = -1  # no episode yet
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode. The same seed gives the same episode, step for step.
+
+        Without a seed, the next episode of the sequence started by the last seed is used.
+        """
+        if seed is not None:
+            self._seeds = np.random.SeedSequence(seed)
+        layout_rng, debris_rng, survivor_rng, detect_rng = (
+            np.random.Generator(np.random.PCG64(s)) for s in self._seeds.spawn(1)[0].spawn(4))
+        self._debris_rng, self._detect_rng = debris_rng, detect_rng
+        cfg, geo = self.cfg, self.geo
+        self.buildings = lay.place_buildings(cfg, layout_rng)
+        uav_pos, debris_pos = lay.spawn_positions(cfg, self.buildings.height_map, layout_rng)
+
+        code = np.full(geo.vol_shape, BOUNDARY, dtype=np.uint8)
+        inner = geo.interior_vol(code)
+        inner[:, :, 1:] = 0
+        levels = np.arange(cfg.size_z)[None, None, :]
+        inner[(levels >= 1) & (levels <= self.buildings.height_map[:, :, None])] = BUILDING
+        self.code = code.ravel()
+        self.pos = uav_pos
+        self._uav_v = geo.vol_index(uav_pos)
+        self.code[self._uav_v] |= UAV
+        self._debris_v = geo.vol_index(debris_pos)
+        self.code[self._debris_v] |= DEBRIS
+
+        blocked = self.buildings.id_map >= 0
+        self.mobility = SurvivorMobility(self._mobility, cfg.survivors, blocked, cfg.cell_m, cfg.step_s,
+                                         survivor_rng)
+        self._surv_v = geo.vol_index(np.pad(self.mobility.cells, ((0, 0), (0, 1))))
+        self.code[self._surv_v] |= SURVIVOR
+
+        self.stamp = np.full(geo.ground_shape, NEVER, dtype=np.float32).ravel()
+        geo.interior_ground(self.stamp)[~blocked] = -cfg.initial_cell_reward
+        self._owner = np.full(self.stamp.shape, -1, dtype=np.int64)
+        q, W = geo.ground_pad, cfg.reward_window
+        self._stamp_windows = sliding_window_view(self.stamp.reshape(geo.ground_shape),
+                                                  (2 * W + 1, 2 * W + 1))[q - W:, q - W:]
+        self._building_g = np.full(self.stamp.shape, -1, dtype=np.int32)
+        geo.interior_ground(self._building_g)[:] = self.buildings.id_map
+        C = cfg.summary_cells
+        bx = np.arange(cfg.size_x) * C // cfg.size_x
+        by = np.arange(cfg.size_y) * C // cfg.size_y
+        self._block_g = np.zeros(self.stamp.shape, dtype=np.intp)
+        geo.interior_ground(self._block_g)[:] = bx[:, None] * C + by[None, :]
+        free_blocks = (bx[:, None] * C + by[None, :])[~blocked]
+        self._block_free = np.bincount(free_blocks, minlength=C * C).astype(np.float64)
+        self._block_stamp = -cfg.initial_cell_reward * self._block_free
+        self.n_free = int((~blocked).sum())
+
+        self.assessed = np.zeros(len(self.buildings), dtype=bool)
+        self.detected = np.zeros(cfg.survivors, dtype=bool)
+        self._last_rewarded = np.full(cfg.survivors, -np.iinfo(np.int64).max // 2, dtype=np.int64)
+        self._visited = np.zeros((cfg.uavs, cfg.size_x * cfg.size_y), dtype=bool)
+        self.stats = EpisodeStats.start(cfg.uavs, self.n_free, cfg.survivors, len(self.buildings))
+        self._mark_visited()
+        self.t = 0
+        return self._observe(), {"t": 0, "metrics": self.stats.summary()}
+
+    # ------------------------------------------------------------------ step
+    def step(self, actions: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Advance the world one step for all UAVs at once. See the module docstring for the order."""
+        if self.t < 0 or self.t >= self.cfg.max_steps:
+            raise RuntimeError("step() called outside an episode: call reset() first")
+        a = check_actions(actions, self.n_agents)
+        kind = self._move_uavs(a)
+        strikes = self._move_debris()
+        self._move_survivors()
+        ground, assess, ids_assessed = self._look_down()
+        det_reward, detections = self._detect()
+        self.t += 1
+
+        n_coll = (kind > 0).astype(np.float64) + strikes
+        rewards = (ground * self.cfg.ground_reward_scale + assess + det_reward
+                   - n_coll * self.cfg.collision_penalty)
+        self.stats.add_step(rewards, kind, strikes, detections, len(ids_assessed))
+        self._mark_visited()
+        done = np.full(self.n_agents, self.t >= self.cfg.max_steps)
+        info = {"t": self.t, "collisions": kind, "strikes": strikes, "detections": detections,
+                "assessed": ids_assessed, "reward_parts": {"ground": ground * self.cfg.ground_reward_scale,
+                "assessment": assess, "survivor": det_reward, "penalty": n_coll * self.cfg.collision_penalty},
+                "metrics": self.stats.summary()}
+        return self._observe(), rewards, np.zeros(self.n_agents, dtype=bool), done, info
+
+    def _move_uavs(self, a: np.ndarray) -> np.ndarray:
+        old = self._uav_v
+        prop = old + self._move_off[a]
+        bits = self.code[prop] & (BOUNDARY | BUILDING | DEBRIS | UAV)
+        bits[a == HOVER] = 0  # a hovering UAV "enters" its own cube
+        kind = _KIND_OF_BITS[bits]
+        tgt = np.where(kind == 0, prop, old)
+        order = np.argsort(tgt, kind="stable")
+        same = tgt[order[1:]] == tgt[order[:-1]]
+        if same.any():  # two moves into one free cube: both refused
+            clash = np.zeros(self.n_agents, dtype=bool)
+            clash[order[1:][same]] = True
+            clash[order[:-1][same]] = True
+            clash &= tgt != old
+            kind[clash] = 4
+            tgt = np.where(clash, old, tgt)
+        moved = kind == 0
+        self.pos = self.pos + DELTAS[a] * moved[:, None]
+        self.code[old] &= ~np.uint8(UAV)
+        self.code[tgt] |= UAV
+        self._uav_v = tgt
+        return kind
+
+    def _move_debris(self) -> np.ndarray:
+        n = len(self._debris_v)
+        rng = self._debris_rng
+        # one uniform draw per cube decides both whether it moves and where (13 = stay)
+        p = self.cfg.debris_move_prob
+        u = rng.random(n)
+        direction = np.where(u < p, np.minimum(u * (27.0 / max(p, 1e-12)), 26).astype(np.intp), 13)
+        prop = self._debris_v + self._debris_off[direction]
+        stay = (self.code[prop] & (BOUNDARY | BUILDING)) > 0
+        self.code[self._debris_v] &= ~np.uint8(DEBRIS)
+        self._debris_v = np.where(stay, self._debris_v, prop)
+        self.code[self._debris_v] |= DEBRIS
+        return ((self.code[self._uav_v] & DEBRIS) > 0).astype(np.float64)
+
+    def _move_survivors(self) -> None:
+        self.mobility.step()
+        self.code[self._surv_v] &= ~np.uint8(SURVIVOR)
+        self._surv_v = self.mobility.cells @ self.geo.vol_strides[:2] + self.geo.vol_origin
+        self.code[self._surv_v] |= SURVIVOR
+
+    def _look_down(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Credit footprint cells to UAVs; return ground value and assessment reward per UAV."""
+        A, t = self.n_agents, self.t
+        order = np.argsort(-self.pos[:, 2], kind="stable")  # the lowest UAV writes last and owns shared cells
+        z = self.pos[order, 2]
+        count = self._foot_count[z]
+        first = np.cumsum(count) - count
+        uav = np.repeat(order, count)  # cells are grouped by UAV, in `order`
+        k = self._arange[:uav.size] - np.repeat(first - self._foot_start[z], count)
+        cells = np.repeat(self._uav_g_of(order), count) + self._foot_all[k]
+        key = uav + t * A
+        self._owner[cells] = key
+        won = self._owner[cells] == key
+        value = t - self.stamp[cells]
+        collect = won & (value >= 0)
+        gain = np.where(collect, value, 0)
+        ground = np.empty(A)
+        ground[order] = np.add.reduceat(gain, first)
+        self.stats.covered += int(np.count_nonzero(collect & (value > t - 1)))  # stamp < 1: first time
+        # every copy of a free cell writes t + 1 and every copy of a building cell its old stamp,
+        # so duplicates (overlapping footprints) agree and no boolean selection is needed
+        self.stamp[cells] = np.where(value >= 0, t + 1, t - value)
+        gain += collect
+        self._block_stamp += np.bincount(self._block_g[cells], weights=gain, minlength=self._block_stamp.size)
+        roof = np.flatnonzero(won & (value < 0))
+        if not roof.size:
+            return ground, np.zeros(A), roof
+        bid = self._building_g[cells[roof]]
+        fresh = bid >= 0
+        bid, by = bid[fresh], uav[roof[fresh]]
+        fresh = ~self.assessed[bid]
+        bid, first = np.unique(bid[fresh], return_index=True)
+        by = by[fresh][first]
+        self.assessed[bid] = True
+        rewards = np.asarray(self.cfg.assessment_rewards)[self.buildings.severity[bid]]
+        return ground, np.bincount(by, weights=rewards, minlength=A), bid
+
+    def _detect(self) -> tuple[np.ndarray, dict]:
+        """Detect survivors in owned footprint cells; reward first detections and reacquaintances."""
+        A, t, cfg = self.n_agents, self.t, self.cfg
+        u = self._detect_rng.random(cfg.survivors)  # drawn for all, so the stream never depends on policy
+        key = self._owner[self.mobility.cells @ self.geo.ground_strides + self.geo.ground_origin]
+        cand = np.flatnonzero(key >= t * A)
+        uav = key[cand] - t * A
+        d = np.sqrt(((self.pos[uav, :2] - self.mobility.cells[cand]) ** 2).sum(1) + self.pos[uav, 2] ** 2)
+        hit = u[cand] < cfg.detect_p_max * np.exp(-cfg.detect_decay * (d - 1.0))
+        sid, uav, d = cand[hit], uav[hit], d[hit]
+        first = ~self.detected[sid]
+        again = ~first & (t - self._last_rewarded[sid] >= cfg.reacquaintance_steps)
+        paid = first | again
+        self.detected[sid] = True
+        self._last_rewarded[sid[paid]] = t
+        value = cfg.survivor_reward * (2.0 * first + again)
+        detections = {"survivor": sid, "uav": uav, "distance": d, "first": first, "paid": paid,
+                      "missed": len(cand) - len(sid)}
+        return np.bincount(uav, weights=value, minlength=A), detections
+
+    # ------------------------------------------------------------------ views
+    def _uav_g_of(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        return self.pos[idx, :2] @ self.geo.ground_strides + self.geo.ground_origin
+
+    def _mark_visited(self) -> None:
+        cell = self.pos[:, 0] * self.cfg.size_y + self.pos[:, 1]
+        rows = np.arange(self.n_agents)
+        self.stats.unique_cells += ~self._visited[rows, cell]
+        self._visited[rows, cell] = True
+
+    def _observe(self) -> np.ndarray:
+        summary = np.where(self._block_free > 0, (self.t * self._block_free - self._block_stamp)
+                           / np.maximum(self._block_free, 1) * self._value_scale, -1.0)
+        return build_observations(self.code, self._uav_v, self._cube_off, self._stamp_windows, self.pos,
+                                  self.t, self._value_scale, summary.astype(np.float32),
+                                  self.pos * self._pos_scale)
+
+    def reward_map(self) -> np.ndarray:
+        """The shared ground reward map (X, Y) as float32; NaN on buildings."""
+        value = self.t - self.geo.interior_ground(self.stamp)
+        return np.where(value >= 0, value, np.nan).astype(np.float32)
+
+    def covered_map(self) -> np.ndarray:
+        """(X, Y) bool: ground cells some camera has covered this episode."""
+        stamp = self.geo.interior_ground(self.stamp)
+        return (stamp >= 1) & (stamp < NEVER)
+
+    @property
+    def debris_positions(self) -> np.ndarray:
+        return self._unravel(self._debris_v)
+
+    @property
+    def survivor_cells(self) -> np.ndarray:
+        return self.mobility.cells
+
+    def _unravel(self, v: np.ndarray) -> np.ndarray:
+        return np.stack(np.unravel_index(v, self.geo.vol_shape), axis=1) - self.geo.vol_pad
+
+    def metrics(self) -> dict:
+        """The episode's metrics so far (coverage %, survivors found %, collisions, ...)."""
+        return self.stats.summary(full=True)

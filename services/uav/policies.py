@@ -1,0 +1,190 @@
+"""Baseline swarm policies: the yardsticks a learned policy has to beat.
+
+All three act on observations only (the same vectors a DQN sees, plus the scenario's geometry),
+so they run unchanged in the trainer and in a UAV process. Each is vectorised over the batch.
+
+- ``random``: uniform over the 11 actions.
+- ``greedy``: climbs to a survey altitude, then heads where the shared reward map (egocentric
+  window, then the coarse summary) holds the most value, avoiding cubes its observation shows
+  blocked. Ties are broken by seeded noise so that neighbours do not move in lock-step.
+- ``lawnmower``: the ground is split into one rectangle per UAV (more UAVs than rectangles share
+  them), each swept in a boustrophedon at the altitude whose footprint width sets the lane spacing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from services.env.actions import DELTAS, HOVER, N_ACTIONS
+from services.env.config import WorldConfig
+from services.env.observe import ObsLayout
+
+
+class Policy(Protocol):
+    def reset(self, seed: int | None = None) -> None: ...
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+def _positions(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig) -> np.ndarray:
+    scale = np.maximum(np.array([cfg.size_x, cfg.size_y, cfg.size_z]) - 1, 1)
+    return np.rint(obs[:, layout.slices["position"]] * scale).astype(np.intp)
+
+
+def _blocked(obs: np.ndarray, layout: ObsLayout) -> np.ndarray:
+    """(A, 11) True where the cube an action moves into holds an obstacle or another UAV."""
+    L = layout.layers
+    n = 2 * L + 1
+    cube = layout.unflatten(obs)["cube"]
+    idx = ((DELTAS[:, 0] + L) * n + (DELTAS[:, 1] + L)) * n + (DELTAS[:, 2] + L)
+    blocked = (cube[:, idx, 0] > 0) | (cube[:, idx, 2] > 0)
+    blocked[:, HOVER] = False
+    return blocked
+
+
+class RandomPolicy:
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
+        self.cfg = cfg
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return self.rng.integers(0, N_ACTIONS, size=len(obs))
+
+
+def survey_altitude(cfg: WorldConfig) -> int:
+    """The altitude that maximises footprint area times detection probability at the footprint edge."""
+    z = np.arange(1, cfg.size_z)
+    half = np.floor(z * cfg.footprint_slope + 1e-9)
+    edge = np.sqrt(2 * half**2 + z**2)
+    gain = (2 * half + 1) ** 2 * cfg.detect_p_max * np.exp(-cfg.detect_decay * (edge - 1))
+    return int(z[np.argmax(gain)])
+
+
+class GreedyPolicy:
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
+        self.cfg, self.layout = cfg, ObsLayout.of(cfg)
+        self.altitude = survey_altitude(cfg)
+        W, C = cfg.reward_window, cfg.summary_cells
+        # how much each window cell / summary block counts toward each of the 11 moves
+        o = np.arange(-W, W + 1)
+        ox, oy = (g.ravel() for g in np.meshgrid(o, o, indexing="ij"))
+        self._w_window = self._direction_weights(ox, oy)
+        self._block_xy = (np.arange(C) + 0.5) / C  # block centres as fractions of the grid
+        self.reset(seed)
+
+    @staticmethod
+    def _direction_weights(ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
+        d = DELTAS[:, :2].astype(float)
+        dist = np.hypot(ox, oy)
+        cos = (d @ np.stack([ox, oy])) / np.maximum(np.linalg.norm(d, axis=1)[:, None] * dist, 1e-9)
+        w = np.clip(cos, 0, None) ** 2 / np.maximum(dist, 1.0)
+        w[np.linalg.norm(d, axis=1) == 0] = 0.0
+        return w  # (11, cells)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        cfg, parts = self.cfg, self.layout.unflatten(obs)
+        pos = _positions(obs, self.layout, cfg)
+        score = np.clip(parts["window"], 0, None) @ self._w_window.T
+        # far-away work: blocks of the summary, seen from the UAV's position
+        C = cfg.summary_cells
+        bx = self._block_xy[:, None] * cfg.size_x - pos[:, 0, None]  # (A, C)
+        by = self._block_xy[:, None] * cfg.size_y - pos[:, 1, None]
+        ox = np.repeat(bx, C, axis=1)
+        oy = np.tile(by, (1, C))
+        d = DELTAS[:, :2].astype(float)
+        dist = np.maximum(np.hypot(ox, oy), 1.0)
+        cos = (ox[:, None, :] * d[None, :, 0, None] + oy[:, None, :] * d[None, :, 1, None]) / (
+            dist[:, None, :] * np.maximum(np.linalg.norm(d, axis=1), 1e-9)[None, :, None])
+        far = (np.clip(cos, 0, None) ** 2 / dist[:, None, :] * np.clip(parts["summary"], 0, None)[:, None, :])
+        score = score + 0.5 * far.sum(-1) + 1e-3 * self.rng.random(score.shape)
+        score[:, [0, 1]] = -np.inf  # vertical moves are decided by altitude below
+        score[_blocked(obs, self.layout)] = -np.inf
+        actions = np.argmax(score, axis=1)
+        actions[~np.isfinite(score.max(axis=1))] = HOVER
+        z = pos[:, 2]
+        blocked = _blocked(obs, self.layout)
+        actions = np.where((z < self.altitude) & ~blocked[:, 0], 0, actions)
+        actions = np.where((z > self.altitude) & ~blocked[:, 1], 1, actions)
+        return actions
+
+
+def _split(n: int, X: int, Y: int) -> tuple[int, int]:
+    """Rows x columns of rectangles, at least n of them, as square as the grid allows."""
+    best = None
+    for rows in range(1, n + 1):
+        cols = math.ceil(n / rows)
+        if rows > X or cols > Y:
+            continue
+        waste = abs((X / rows) - (Y / cols)) + (rows * cols - n)
+        if best is None or waste < best[0]:
+            best = (waste, rows, cols)
+    if best is None:  # more UAVs than cells along an axis: one rectangle per cell, shared
+        return min(X, n), min(Y, math.ceil(n / min(X, n)))
+    return best[1], best[2]
+
+
+class LawnmowerPolicy:
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
+        self.cfg, self.layout = cfg, ObsLayout.of(cfg)
+        self.altitude = max(1, cfg.size_z - 1 if cfg.footprint_slope > 0 else 1)
+        half = int(math.floor(self.altitude * cfg.footprint_slope + 1e-9))
+        lane = 2 * half + 1
+        rows, cols = _split(cfg.uavs, cfg.size_x, cfg.size_y)
+        xs = np.linspace(0, cfg.size_x, rows + 1).astype(int)
+        ys = np.linspace(0, cfg.size_y, cols + 1).astype(int)
+        paths = []
+        for i in range(cfg.uavs):
+            r, c = divmod(i % (rows * cols), cols)
+            x_lanes = list(range(xs[r] + half, xs[r + 1], lane)) or [(xs[r] + xs[r + 1] - 1) // 2]
+            x_lanes[-1] = min(x_lanes[-1], xs[r + 1] - 1)
+            y_lo, y_hi = ys[c] + min(half, ys[c + 1] - ys[c] - 1), max(ys[c + 1] - 1 - half, ys[c])
+            path = []
+            for k, x in enumerate(x_lanes):
+                path += [(x, y_lo), (x, y_hi)] if k % 2 == 0 else [(x, y_hi), (x, y_lo)]
+            paths.append(path)
+        longest = max(len(p) for p in paths)
+        self.waypoints = np.array([p + p[-1:] * (longest - len(p)) for p in paths], dtype=np.intp)
+        self.lengths = np.array([len(p) for p in paths])
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.pointer = np.zeros(self.cfg.uavs, dtype=np.intp)
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        pos = _positions(obs, self.layout, self.cfg)
+        rows = np.arange(len(obs))
+        target = self.waypoints[rows, self.pointer]
+        reached = (pos[:, :2] == target).all(axis=1)
+        self.pointer = np.where(reached, (self.pointer + 1) % self.lengths, self.pointer)
+        target = np.concatenate([self.waypoints[rows, self.pointer],
+                                 np.full((len(obs), 1), self.altitude)], axis=1)
+        return steer(pos, target, _blocked(obs, self.layout), self.rng)
+
+
+def steer(pos: np.ndarray, target: np.ndarray, blocked: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The unblocked action that brings each UAV closest to its target (altitude first)."""
+    nxt = pos[:, None, :] + DELTAS[None, :, :]
+    gap = np.abs(target[:, None, :] - nxt)
+    cost = gap[..., :2].max(-1) + gap[..., :2].sum(-1) * 0.01 + 4.0 * gap[..., 2]
+    cost = cost + 1e-3 * rng.random(cost.shape)
+    cost[blocked] = np.inf
+    return np.argmin(cost, axis=1)
+
+
+POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}
+
+
+def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0) -> Policy:
+    try:
+        return POLICIES[name](cfg, seed)
+    except KeyError:
+        raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)})") from None
