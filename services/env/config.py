@@ -51,8 +51,9 @@ class WorldConfig:
     initial_cell_reward: float = rng_field(10.0, 0.0, 1e6, doc="ground reward map at reset")
     ground_reward_scale: float = rng_field(0.1, 0.0, 1e6, doc="factor on collected map values")
     reacquaintance_steps: int = rng_field(30, 1, 10_000_000)
-    # camera: half-width of the square footprint = floor(altitude * footprint_slope)
-    footprint_slope: float = rng_field(0.5, 0.0, 8.0)
+    # camera: half-width of the square footprint = floor(altitude * footprint_slope); the default 1/3
+    # (a 37 degree field of view) gives 1x1 cells up to altitude 2, 3x3 from 3, 5x5 from 6, 7x7 from 9
+    footprint_slope: float = rng_field(1 / 3, 0.0, 8.0)
     detect_p_max: float = rng_field(0.95, 0.0, 1.0, doc="detection probability at distance 1")
     detect_decay: float = rng_field(0.15, 0.0, 100.0, doc="p(d) = p_max * exp(-decay * (d - 1))")
     # dynamics

@@ -95,8 +95,8 @@ class GreedyPolicy:
         score = np.clip(parts["window"], 0, None) @ self._w_window.T
         # far-away work: blocks of the summary, seen from the UAV's position
         C = cfg.summary_cells
-        bx = self._block_xy[:, None] * cfg.size_x - pos[:, 0, None]  # (A, C)
-        by = self._block_xy[:, None] * cfg.size_y - pos[:, 1, None]
+        bx = self._block_xy[None, :] * cfg.size_x - pos[:, 0, None]  # (A, C)
+        by = self._block_xy[None, :] * cfg.size_y - pos[:, 1, None]
         ox = np.repeat(bx, C, axis=1)
         oy = np.tile(by, (1, C))
         d = DELTAS[:, :2].astype(float)
@@ -158,6 +158,7 @@ class LawnmowerPolicy:
     def reset(self, seed: int | None = None) -> None:
         self.pointer = np.zeros(self.cfg.uavs, dtype=np.intp)
         self.rng = np.random.default_rng(seed)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         pos = _positions(obs, self.layout, self.cfg)
@@ -167,7 +168,16 @@ class LawnmowerPolicy:
         self.pointer = np.where(reached, (self.pointer + 1) % self.lengths, self.pointer)
         target = np.concatenate([self.waypoints[rows, self.pointer],
                                  np.full((len(obs), 1), self.altitude)], axis=1)
-        return steer(pos, target, _blocked(obs, self.layout), self.rng)
+        blocked = _blocked(obs, self.layout)
+        actions = steer(pos, target, blocked, self.rng)
+        if self._last is not None:  # a move refused last step (two UAVs wanted one cube): dodge at random
+            last_pos, last_action = self._last
+            stuck = (pos == last_pos).all(axis=1) & (last_action != HOVER)
+            if stuck.any():
+                dodge = np.where(blocked[stuck], -1.0, self.rng.random((int(stuck.sum()), N_ACTIONS)))
+                actions[stuck] = np.argmax(dodge, axis=1)
+        self._last = (pos, actions)
+        return actions
 
 
 def steer(pos: np.ndarray, target: np.ndarray, blocked: np.ndarray, rng: np.random.Generator) -> np.ndarray:
