@@ -38,8 +38,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                          f"seed {args.seed}, {cfg.uavs} UAVs"))
     if args.picture:
         from services.env.render import record_episode
-        from services.uav.policies import make_policy
         from services.env.world import World
+        from services.uav.policies import make_policy
 
         record_episode(World(cfg), make_policy(args.policy, cfg, args.seed), args.seed,
                        out / "episode.gif", every=max(1, cfg.max_steps // 100))

@@ -60,7 +60,8 @@ class EpisodeStats:
         if full:
             dist = np.concatenate(self.distances) if self.distances else np.zeros(0)
             out.update({
-                "collisions_by_kind": {k: int(v) for k, v in zip(COLLISION_KINDS[1:], self.collisions[1:])},
+                "collisions_by_kind": dict(zip(COLLISION_KINDS[1:], self.collisions[1:].tolist(),
+                                               strict=True)),
                 "detections": self.detections,
                 "detection_failures": self.missed_in_view,
                 "detection_distance_mean": float(dist.mean()) if dist.size else float("nan"),

@@ -32,7 +32,7 @@ from services.env import layout as lay
 from services.env.actions import DELTAS, HOVER, check_actions
 from services.env.config import WorldConfig
 from services.env.geometry import Geometry
-from services.env.metrics import COLLISION_KINDS, EpisodeStats
+from services.env.metrics import EpisodeStats
 from services.env.mobility import SurvivorMobility, load_mobility_params
 from services.env.observe import BOUNDARY, BUILDING, DEBRIS, SURVIVOR, UAV, ObsLayout, build_observations
 
@@ -40,7 +40,8 @@ NEVER = np.float32(1e12)  # stamp of cells that are not free ground: their value
 # collision kind (index into COLLISION_KINDS) of a refused move, from the bits of the cube it entered
 _KIND_OF_BITS = np.zeros(32, dtype=np.int8)
 for _bits in range(1, 32):
-    _KIND_OF_BITS[_bits] = next((k for k, b in ((1, BOUNDARY), (2, BUILDING), (3, DEBRIS), (4, UAV)) if _bits & b), 0)
+    _KIND_OF_BITS[_bits] = next((k for k, b in ((1, BOUNDARY), (2, BUILDING), (3, DEBRIS), (4, UAV))
+                                 if _bits & b), 0)
 _DEBRIS_DELTAS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 
 
@@ -145,17 +146,19 @@ class World:
         det_reward, detections = self._detect()
         self.t += 1
 
-        n_coll = (kind > 0).astype(np.float64) + strikes
-        rewards = (ground * self.cfg.ground_reward_scale + assess + det_reward
-                   - n_coll * self.cfg.collision_penalty)
+        ground *= self.cfg.ground_reward_scale
+        penalty = ((kind > 0) + strikes) * self.cfg.collision_penalty
+        rewards = ground + assess + det_reward - penalty
         self.stats.add_step(rewards, kind, strikes, detections, len(ids_assessed))
         self._mark_visited()
-        done = np.full(self.n_agents, self.t >= self.cfg.max_steps)
+        over = self.t >= self.cfg.max_steps
         info = {"t": self.t, "collisions": kind, "strikes": strikes, "detections": detections,
-                "assessed": ids_assessed, "reward_parts": {"ground": ground * self.cfg.ground_reward_scale,
-                "assessment": assess, "survivor": det_reward, "penalty": n_coll * self.cfg.collision_penalty},
-                "metrics": self.stats.summary()}
-        return self._observe(), rewards, np.zeros(self.n_agents, dtype=bool), done, info
+                "assessed": ids_assessed, "reward_parts": {"ground": ground, "assessment": assess,
+                                                           "survivor": det_reward, "penalty": penalty}}
+        if over:
+            info["metrics"] = self.metrics()
+        truncated = np.full(self.n_agents, over)
+        return self._observe(), rewards, np.zeros(self.n_agents, dtype=bool), truncated, info
 
     def _move_uavs(self, a: np.ndarray) -> np.ndarray:
         old = self._uav_v
@@ -256,6 +259,48 @@ class World:
         detections = {"survivor": sid, "uav": uav, "distance": d, "first": first, "paid": paid,
                       "missed": len(cand) - len(sid)}
         return np.bincount(uav, weights=value, minlength=A), detections
+
+    # ------------------------------------------------------------------ placement
+    def place_uavs(self, positions: np.ndarray) -> None:
+        """Move every UAV to the given (A, 3) cells, e.g. when the env service re-admits a swarm.
+
+        The cells must be distinct, in free air, and free of debris; raises ``ValueError`` otherwise.
+        """
+        pos = np.asarray(positions, dtype=np.intp)
+        if pos.shape != (self.n_agents, 3):
+            raise ValueError(f"positions: expected shape ({self.n_agents}, 3), got {pos.shape}")
+        v = self.geo.vol_index(pos)
+        self.code[self._uav_v] &= ~np.uint8(UAV)
+        bad = (self.code[v] & (BOUNDARY | BUILDING | DEBRIS)) > 0
+        if bad.any() or len(np.unique(v)) < len(v):
+            self.code[self._uav_v] |= UAV
+            where = pos[np.argmax(bad)] if bad.any() else "a duplicate"
+            raise ValueError(f"positions: {where} is not a distinct free air cell")
+        self.pos, self._uav_v = pos.copy(), v
+        self.code[v] |= UAV
+
+    def place_debris(self, positions: np.ndarray) -> None:
+        """Put the debris cubes at the given (D, 3) cells (not checked against UAVs: a strike)."""
+        v = self.geo.vol_index(np.asarray(positions, dtype=np.intp).reshape(len(self._debris_v), 3))
+        if ((self.code[v] & (BOUNDARY | BUILDING)) > 0).any():
+            raise ValueError("positions: debris must be in free air")
+        self.code[self._debris_v] &= ~np.uint8(DEBRIS)
+        self._debris_v = v
+        self.code[v] |= DEBRIS
+
+    def place_survivors(self, cells: np.ndarray) -> None:
+        """Put the survivors on the given (S, 2) ground cells (not inside buildings)."""
+        cells = np.asarray(cells, dtype=np.intp).reshape(self.cfg.survivors, 2)
+        if (self.buildings.id_map[cells[:, 0], cells[:, 1]] >= 0).any():
+            raise ValueError("cells: a survivor cannot stand inside a building")
+        self.mobility.teleport(cells)
+        self.code[self._surv_v] &= ~np.uint8(SURVIVOR)
+        self._surv_v = cells @ self.geo.vol_strides[:2] + self.geo.vol_origin
+        self.code[self._surv_v] |= SURVIVOR
+
+    def observe(self) -> np.ndarray:
+        """The current observations (A, D), e.g. after placing things by hand."""
+        return self._observe()
 
     # ------------------------------------------------------------------ views
     def _uav_g_of(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:

@@ -46,9 +46,10 @@ def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
     world = World(cfg, seed=seed)
     policy = make_policy(policy_name, cfg, seed)
     results = []
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console,
-                  transient=False) as progress:
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(),
+               TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[last]}"),
+               TimeElapsedColumn())
+    with Progress(*columns, console=console) as progress:
         task = progress.add_task(f"{policy_name} on {cfg.name}", total=episodes, last="")
         for i in range(episodes):
             m = run_episode(world, policy, seed + i)

@@ -1,0 +1,82 @@
+"""The `dreus` command: real subprocesses, real files; bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def dreus(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=120)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["evaluate", "--episodes", "0"], "--episodes: 0 must be at least 1"),
+    (["evaluate", "--policy", "clever"], "invalid choice: 'clever'"),
+    (["evaluate", "--scenario", "tiny", "--set", "layers=9"], "layers: 9 is out of range [1, 3]"),
+    (["evaluate", "--scenario", "tiny", "--set", "layers"], "layers: an override must look like field=value"),
+    (["evaluate", "--scenario", "nowhere"], "scenario: unknown preset 'nowhere'"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+])
+def test_bad_arguments_print_one_line_and_exit_2(args, needle):
+    result = dreus(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert needle in lines[0]
+
+
+def test_bad_scenario_file_names_the_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("size_x: 12\nsize_y: 12\nsize_z: 4\nuavs: 3\nrpr: -1\n")
+    result = dreus("evaluate", "--scenario", str(bad))
+    assert result.returncode == 2 and result.stderr.strip().startswith("dreus: error: rpr: -1")
+
+
+def test_evaluate_writes_metrics_table_json_csv_and_pictures(tmp_path):
+    out = tmp_path / "ev"
+    result = dreus("evaluate", "--policy", "lawnmower", "--scenario", "tiny", "--episodes", "2",
+                   "--seed", "5", "--out", str(out), "--picture")
+    assert result.returncode == 0, result.stderr
+    assert "coverage_pct" in result.stdout
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert doc["episodes"] == 2 and [e["seed"] for e in doc["per_episode"]] == [5, 6]
+    assert 0 < doc["summary"]["coverage_pct"]["mean"] <= 100
+    with open(out / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and float(rows[0]["coverage_pct"]) == pytest.approx(
+        doc["per_episode"][0]["coverage_pct"])
+    assert (out / "episode.png").stat().st_size > 1000 and (out / "episode.gif").stat().st_size > 1000
+
+
+def test_evaluation_is_reproducible(tmp_path):
+    for name in ("a", "b"):
+        assert dreus("evaluate", "--policy", "random", "--scenario", "tiny", "--episodes", "1",
+                     "--out", str(tmp_path / name)).returncode == 0
+    a, b = (json.loads((tmp_path / n / "evaluation.json").read_text())["per_episode"] for n in "ab")
+    for e in a + b:
+        e.pop("agent_steps_per_s")
+    assert a == b
+
+
+def test_render_writes_an_animation(tmp_path):
+    out = tmp_path / "ep.gif"
+    result = dreus("render", "--scenario", "tiny", "--policy", "greedy", "--out", str(out), "--every", "4")
+    assert result.returncode == 0, result.stderr
+    assert out.exists() and out.with_suffix(".png").exists()
+
+
+def test_mobility_fit_rejects_a_malformed_csv_naming_row_and_column(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("disaster.event,user.anon,latitude,longitude.anon,time\n"
+                   "Napa,1,38.3,-122.3,2014-08-24 10:00:00\nNapa,1,north,-122.3,2014-08-24 11:00:00\n")
+    result = dreus("mobility", "fit", str(bad), "--out", str(tmp_path / "p.yaml"))
+    assert result.returncode == 2
+    assert "row" in result.stderr and "latitude" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
