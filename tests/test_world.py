@@ -7,8 +7,9 @@ import pytest
 from conftest import empty_world, make_world
 
 from services.env.actions import ACTION_NAMES, DELTAS, HOVER, N_ACTIONS
+from services.env.metrics import COLLISION_KINDS
 from services.env.observe import ObsLayout
-from services.env.world import COLLISION_KINDS, World
+from services.env.world import World
 
 A = {name: i for i, name in enumerate(ACTION_NAMES)}
 
