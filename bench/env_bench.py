@@ -32,6 +32,7 @@ PEER_VENV = ROOT / "bench" / ".peer-venv"
 DSSE_PIN = "DSSE==1.1.9"
 UAV_SWEEP = (50, 100, 150, 500)
 GRID_SWEEP = (64, 128, 256)
+BATCH_SWEEP = (1, 4, 8, 16)
 RATIO_KEY = f"step_time_ratio_{GRID_SWEEP[-1]}_over_{GRID_SWEEP[0]}"
 log = Console(stderr=True, log_path=False)
 
@@ -40,16 +41,16 @@ def shared_dir() -> Path:
     return Path(os.environ.get("DREUS_SHARED") or Path(__file__).resolve().parents[2] / "shared")
 
 
-def measure(cfg, seconds: float, seed: int = 0) -> dict:
-    """Random-action loop on one world for ``seconds`` (construction and first reset not timed)."""
-    world = World(cfg, seed=seed)
+def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1) -> dict:
+    """Random-action loop on a world (or a batch of worlds) for ``seconds`` (first reset not timed)."""
+    world = World(cfg, seed=seed, n_envs=n_envs)
     world.reset(seed)
     rng = np.random.default_rng(seed)
     steps = resets = 0
     reset_s = 0.0
     t0 = time.perf_counter()
     while True:
-        _, _, _, truncated, _ = world.step(rng.integers(0, 11, size=cfg.uavs))
+        _, _, _, truncated, _ = world.step(rng.integers(0, 11, size=world.n_agents))
         steps += 1
         if truncated.all():
             r0 = time.perf_counter()
@@ -59,8 +60,8 @@ def measure(cfg, seconds: float, seed: int = 0) -> dict:
         if time.perf_counter() - t0 >= seconds:
             break
     dt = time.perf_counter() - t0
-    return {"uavs": cfg.uavs, "grid": [cfg.size_x, cfg.size_y, cfg.size_z], "steps": steps,
-            "resets": resets, "seconds": dt, "agent_steps_per_s": steps * cfg.uavs / dt,
+    return {"uavs": cfg.uavs, "n_envs": n_envs, "grid": [cfg.size_x, cfg.size_y, cfg.size_z], "steps": steps,
+            "resets": resets, "seconds": dt, "agent_steps_per_s": steps * world.n_agents / dt,
             "us_per_step": dt / steps * 1e6, "us_per_step_excl_reset": (dt - reset_s) / steps * 1e6}
 
 
@@ -76,6 +77,19 @@ def headline(seconds: float, repeats: int = 3) -> dict:
                        "includes": "action sampling, observations, resets"},
             "agent_steps_per_s": float(np.median(rates)), "repeats": rates,
             "us_per_step": float(np.median([r["us_per_step"] for r in runs]))}
+
+
+def batched(seconds: float) -> dict:
+    """A batch of paper worlds (150 UAVs each) stepped as one array program: several seeds at once."""
+    cfg = load_scenario("paper", uavs=150)
+    runs = []
+    for n in BATCH_SWEEP:
+        runs.append(measure(cfg, seconds, n_envs=n))
+        log.log(f"batch of {n} paper worlds: {runs[-1]['agent_steps_per_s']:,.0f} agent-steps/s")
+    best = max(runs, key=lambda r: r["agent_steps_per_s"])
+    return {"config": {"preset": "paper", "uavs_per_world": 150, "seconds": seconds,
+                       "includes": "action sampling, observations, resets"},
+            "runs": runs, "best": {"n_envs": best["n_envs"], "agent_steps_per_s": best["agent_steps_per_s"]}}
 
 
 def scaling(seconds: float) -> dict:
@@ -245,6 +259,9 @@ def summary(report: dict) -> Table:
                       f"ratio ours/DSSE = {report['peer']['ratio']:.2f}")
     else:
         table.add_row("DSSE", "-", "-", report["peer"].get("error", "skipped")[:60])
+    for r in report["batched"]["runs"]:
+        table.add_row(f"batch of {r['n_envs']} paper worlds", f"{r['agent_steps_per_s']:,.0f}",
+                      f"{r['us_per_step']:,.0f}", f"{r['n_envs'] * 150} UAVs in all")
     fit, grid = report["scaling"]["uavs"]["fit_us_per_step_vs_uavs"], report["scaling"]["grid"]
     for r in report["scaling"]["uavs"]["runs"] + grid["runs"]:
         table.add_row(f"{r['uavs']} UAVs, {r['grid'][0]}x{r['grid'][1]}", f"{r['agent_steps_per_s']:,.0f}",
@@ -278,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
                     "seconds_per_measurement": seconds, "quick": a.quick}
     log.log(f"headline: paper preset, 150 UAVs, 3 x {seconds:g} s")
     report["headline"] = headline(seconds)
+    log.log(f"batched: {BATCH_SWEEP} paper worlds in one batch")
+    report["batched"] = batched(seconds)
     log.log("scaling: UAVs on 128x128, then grids at 150 UAVs")
     report["scaling"] = scaling(seconds)
     log.log("memory: paper preset in a fresh process")
@@ -297,6 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     grid = report["scaling"]["grid"]
     report["targets"] = {
         "agent_steps_per_s >= 1e6": report["headline"]["agent_steps_per_s"] >= 1e6,
+        "batched agent_steps_per_s >= 1e6": report["batched"]["best"]["agent_steps_per_s"] >= 1e6,
         "memory_mb < 200": mem < 200,
         "faster than DSSE (ratio >= 1)": None if ratio is None else ratio >= 1.0,
         "step time linear in UAVs (R^2 >= 0.95)":

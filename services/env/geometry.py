@@ -1,4 +1,4 @@
-"""Padded flat indexing of the voxel volume and of the ground plane.
+"""Padded flat indexing of the voxel volume and of the ground plane, for a batch of E worlds.
 
 The world keeps its grids as flat arrays with a margin of padding around the real cells, so that
 "the cubes around every UAV" or "the ground under every camera" is one fancy-index gather of
@@ -7,6 +7,8 @@ marked as the boundary in the volume and as "outside" on the ground.
 
 Volume: ``v = ((x + p) * PY + (y + p)) * PZ + (z + p)`` with ``PY = Y + 2p``, ``PZ = Z + 2p``.
 Ground: ``g = (x + q) * QY + (y + q)`` with ``QY = Y + 2q``.
+A batch of E worlds stacks E such arrays: world e's cells are at ``e * vol_size + v`` and
+``e * ground_size + g``. The padding keeps every gather inside its own world.
 """
 
 from __future__ import annotations
@@ -38,6 +40,14 @@ class Geometry:
     def ground_shape(self) -> tuple[int, int]:
         q = self.ground_pad
         return (self.size_x + 2 * q, self.size_y + 2 * q)
+
+    @property
+    def vol_size(self) -> int:
+        return int(np.prod(self.vol_shape))
+
+    @property
+    def ground_size(self) -> int:
+        return int(np.prod(self.ground_shape))
 
     @cached_property
     def vol_strides(self) -> np.ndarray:
@@ -78,11 +88,11 @@ class Geometry:
         return offsets.astype(np.intp), np.maximum(abs(dx), abs(dy)).ravel()
 
     def interior_ground(self, grid: np.ndarray) -> np.ndarray:
-        """The X x Y view of a padded ground array."""
+        """The (E, X, Y) view of E stacked padded ground arrays (flat or not)."""
         q = self.ground_pad
-        return grid.reshape(self.ground_shape)[q:q + self.size_x, q:q + self.size_y]
+        return grid.reshape(-1, *self.ground_shape)[:, q:q + self.size_x, q:q + self.size_y]
 
     def interior_vol(self, grid: np.ndarray) -> np.ndarray:
-        """The X x Y x Z view of a padded volume array."""
+        """The (E, X, Y, Z) view of E stacked padded volume arrays (flat or not)."""
         p = self.vol_pad
-        return grid.reshape(self.vol_shape)[p:p + self.size_x, p:p + self.size_y, p:p + self.size_z]
+        return grid.reshape(-1, *self.vol_shape)[:, p:p + self.size_x, p:p + self.size_y, p:p + self.size_z]

@@ -250,20 +250,28 @@ class SurvivorMobility:
     def __init__(self, params: MobilityParams, n: int, blocked: np.ndarray, cell_m: float, step_s: float,
                  rng: np.random.Generator) -> None:
         blocked = np.asarray(blocked)
-        if blocked.ndim != 2 or blocked.dtype != bool:
-            raise ValueError(f"blocked: expected a 2-D bool array, got {blocked.dtype} {blocked.shape}")
+        if blocked.ndim not in (2, 3) or blocked.dtype != bool:
+            raise ValueError(f"blocked: expected a 2-D or 3-D bool array, got {blocked.dtype} "
+                             f"{blocked.shape}")
         if n < 0 or not cell_m > 0 or not step_s > 0:
             raise ValueError(f"need n >= 0, cell_m > 0, step_s > 0; got {n}, {cell_m}, {step_s}")
-        free = np.flatnonzero(~blocked.ravel())
-        if n and free.size == 0:
+        areas = blocked.reshape(-1, *blocked.shape[-2:])  # (E, X, Y): n survivors in each area
+        self.n_areas = len(areas)
+        frees = [np.flatnonzero(~a.ravel()) for a in areas]
+        if n and min(f.size for f in frees) == 0:
             raise ValueError("blocked: no free ground cell to place survivors on")
-        self.params, self.n, self.rng = params, n, rng
-        sx, sy = self._shape = blocked.shape
+        self.params, self.rng = params, rng
+        self.n = n = n * self.n_areas
+        sx, sy = self._shape = areas.shape[1:]
         step_cells = params.speed_mps * step_s / cell_m  # walking distance per step, in cells
         k = max(1, int(np.ceil(step_cells)))  # substeps of at most one cell
-        # the border is a wall, k cells thick so that every substep indexes inside the padded grid
-        self._wall = np.pad(blocked, k, constant_values=True).ravel()
+        # the border is a wall, k cells thick so that every substep indexes inside the padded grid;
+        # areas are stacked, and survivor i indexes its own area's plane through _area_off[i]
+        wall = np.pad(areas, ((0, 0), (k, k), (k, k)), constant_values=True)
+        self._wall = wall.ravel()
         self._sy2, self._pad = np.intp(sy + 2 * k), float(k)
+        self.area = np.repeat(np.arange(self.n_areas), n // max(self.n_areas, 1))
+        self._area_off = self.area * np.intp(wall[0].size)
         self._frac = (np.arange(1, k + 1) / k)[:, None]  # substeps 1..k, as fractions of a step
         self._step_cells, self._cell_m, self._step_s = step_cells, cell_m, step_s
         self._flights, self._pauses, residual_law = _laws(params)
@@ -278,7 +286,9 @@ class SurvivorMobility:
         self._Sflat = self._S.reshape(-1)
         self._C = np.zeros((2, n), dtype=np.intp)
         self._Cflat = self._C.reshape(-1)
-        cell = free[rng.integers(free.size, size=n)] if n else np.empty(0, dtype=np.intp)
+        per = n // self.n_areas
+        cell = (np.concatenate([f[rng.integers(f.size, size=per)] for f in frees]) if n
+                else np.zeros(0, dtype=np.intp))
         self._S[:2] = np.stack([cell // sy, cell % sy]) + rng.random((2, n))
         np.copyto(self._C, self._S[:2], casting="unsafe")
         self.pos, self.cells = self._S[:2].T, self._C.T
@@ -327,7 +337,7 @@ class SurvivorMobility:
         cells = np.asarray(cells)
         if cells.shape != (self.n, 2) or (cells.size and not np.issubdtype(cells.dtype, np.integer)):
             raise ValueError(f"cells: expected ({self.n}, 2) integer cells, got {cells.dtype} {cells.shape}")
-        flat = (cells[:, 0] + int(self._pad)) * self._sy2 + cells[:, 1] + int(self._pad)
+        flat = (cells[:, 0] + int(self._pad)) * self._sy2 + cells[:, 1] + int(self._pad) + self._area_off
         outside = ((cells < 0) | (cells >= np.array(self._shape))).any(axis=1)
         if outside.any() or self._wall[flat[~outside]].any():
             raise ValueError("cells: a survivor must stand on a free cell inside the grid")
@@ -354,6 +364,8 @@ class SurvivorMobility:
         ci = c.astype(np.intp)
         flat = ci[0] * self._sy2
         flat += ci[1]
+        if self.n_areas > 1:
+            flat += self._area_off[mv]
         hit = self._wall.take(flat)
         if hit.any():  # stay put this step and bounce: reverse the velocity on each axis crossed
             b = hit[0] if len(hit) == 1 else hit.any(axis=0)

@@ -73,22 +73,23 @@ class ObsLayout:
 
 def build_observations(
     code: np.ndarray, uav_v: np.ndarray, cube_offsets: np.ndarray,
-    stamp_windows: np.ndarray, xy: np.ndarray, t: int, value_scale: float,
+    stamp_windows: np.ndarray, env: np.ndarray, xy: np.ndarray, t: int, value_scale: float,
     summary: np.ndarray, pos_scaled: np.ndarray,
 ) -> np.ndarray:
     """Observations (A, size) of UAVs at volume indices ``uav_v`` and ground cells ``xy``.
 
-    ``stamp_windows`` is a sliding-window view of the padded ground map's step of last coverage,
-    indexed by interior cell (the map's value is ``t - stamp``; buildings and padding hold a huge
-    stamp so that their value clips to -1).
+    ``stamp_windows`` is a sliding-window view of the padded ground maps' step of last coverage,
+    indexed by world and interior cell (the map's value is ``t - stamp``; buildings and padding
+    hold a huge stamp so that their value clips to -1). ``summary`` is one row for all UAVs, or one
+    row per UAV.
     """
     A = len(uav_v)
     cells = code[uav_v[:, None] + cube_offsets]
     cells[:, len(cube_offsets) // 2] &= ~np.uint8(UAV)  # the centre cell holds the UAV itself
     cube = np.take(CHANNELS, cells, axis=0).reshape(A, -1)
-    window = stamp_windows[xy[:, 0], xy[:, 1]].reshape(A, -1)
+    window = stamp_windows[env, xy[:, 0], xy[:, 1]].reshape(A, -1)
     np.subtract(t, window, out=window)
     window *= np.float32(value_scale)
     np.maximum(window, -1.0, out=window)
-    return np.concatenate([cube, window, np.broadcast_to(summary, (A, summary.size)), pos_scaled],
+    return np.concatenate([cube, window, np.broadcast_to(summary, (A, summary.shape[-1])), pos_scaled],
                           axis=1, dtype=np.float32)

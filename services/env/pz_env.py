@@ -72,7 +72,7 @@ class DreusParallelEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The global state: the whole ground reward map, normalised like the observations."""
-        m = self.world.reward_map() * np.float32(self.world._value_scale)
+        m = self.world.reward_map() * np.float32(self.world.value_scale)
         return np.nan_to_num(m, nan=-1.0).ravel()
 
     def render(self) -> np.ndarray | str | None:

@@ -46,27 +46,41 @@ _DEBRIS_DELTAS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -
 
 
 class World:
-    """A batch of ``config.uavs`` UAVs in one disaster area. Call ``reset`` before ``step``."""
+    """``n_envs`` independent disaster areas, each with ``config.uavs`` UAVs, stepped as one batch.
 
-    def __init__(self, config: WorldConfig, seed: int | None = None) -> None:
+    With the default ``n_envs=1`` this is one world. A batch of E worlds shares one array program,
+    so the fixed cost of a step (numpy call overhead, survivors, debris) is paid once for all of
+    them: it is how several seeds are run at once. Agents are numbered world by world
+    (``agent = e * uavs + i``); positions are local to each world. Layouts come from per-world
+    seeds; the per-step randomness (debris, survivors, detections) is one stream for the batch, so
+    a batch is reproducible from its seed but world e of a batch is not the same as a lone world.
+    """
+
+    def __init__(self, config: WorldConfig, seed: int | None = None, n_envs: int = 1) -> None:
+        if not isinstance(n_envs, int) or n_envs < 1:
+            raise ValueError(f"n_envs: expected a positive integer, got {n_envs!r}")
         cfg = self.cfg = config
-        self.n_agents = cfg.uavs
+        self.n_envs, self.uavs_per_env = n_envs, cfg.uavs
+        self.n_agents = n_envs * cfg.uavs
+        self.agent_env = np.repeat(np.arange(n_envs), cfg.uavs)
         self.layout = ObsLayout.of(cfg)
         self.radius_by_z = np.floor(np.arange(cfg.size_z) * cfg.footprint_slope + 1e-9).astype(np.intp)
-        self.geo = Geometry(cfg.size_x, cfg.size_y, cfg.size_z,
-                            ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window))
-        self._cube_off = self.geo.cube_offsets(cfg.layers)
+        geo = self.geo = Geometry(cfg.size_x, cfg.size_y, cfg.size_z,
+                                  ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window))
+        self._agent_voff = self.agent_env * geo.vol_size
+        self._agent_goff = self.agent_env * geo.ground_size
+        self._cube_off = geo.cube_offsets(cfg.layers)
         # footprint offsets of every altitude, concatenated: altitude z uses
         # _foot_all[_foot_start[z]:_foot_start[z] + _foot_count[z]]
-        foot_off, cheb = self.geo.square_offsets(int(self.radius_by_z[-1]))
+        foot_off, cheb = geo.square_offsets(int(self.radius_by_z[-1]))
         per_z = [foot_off[cheb <= r] for r in self.radius_by_z]
         self._foot_all = np.concatenate(per_z)
         self._foot_count = np.array([len(o) for o in per_z], dtype=np.intp)
         self._foot_start = np.cumsum(self._foot_count) - self._foot_count
-        self._arange = np.arange(cfg.uavs * int(self._foot_count.max()), dtype=np.intp)
-        self._move_off = DELTAS @ self.geo.vol_strides
-        self._debris_off = _DEBRIS_DELTAS @ self.geo.vol_strides
-        self._value_scale = 1.0 / (cfg.initial_cell_reward + cfg.max_steps)
+        self._arange = np.arange(self.n_agents * int(self._foot_count.max()), dtype=np.intp)
+        self._move_off = DELTAS @ geo.vol_strides
+        self._debris_off = _DEBRIS_DELTAS @ geo.vol_strides
+        self.value_scale = 1.0 / (cfg.initial_cell_reward + cfg.max_steps)
         self._pos_scale = (1.0 / np.maximum(np.array([cfg.size_x, cfg.size_y, cfg.size_z]) - 1, 1)
                            ).astype(np.float32)
         self._mobility = load_mobility_params(cfg.mobility_params or None)[cfg.disaster]
@@ -75,63 +89,77 @@ class World:
 
     # ------------------------------------------------------------------ reset
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict]:
-        """Start an episode. The same seed gives the same episode, step for step.
+        """Start an episode in every world. The same seed gives the same episodes, step for step.
 
         Without a seed, the next episode of the sequence started by the last seed is used.
         """
         if seed is not None:
             self._seeds = np.random.SeedSequence(seed)
-        layout_rng, debris_rng, survivor_rng, detect_rng = (
-            np.random.Generator(np.random.PCG64(s)) for s in self._seeds.spawn(1)[0].spawn(4))
-        self._debris_rng, self._detect_rng = debris_rng, detect_rng
-        cfg, geo = self.cfg, self.geo
-        self.buildings = lay.place_buildings(cfg, layout_rng)
-        uav_pos, debris_pos = lay.spawn_positions(cfg, self.buildings.height_map, layout_rng)
+        cfg, geo, E = self.cfg, self.geo, self.n_envs
+        streams = [np.random.Generator(np.random.PCG64(s)) for s in self._seeds.spawn(1)[0].spawn(E + 3)]
+        layout_rngs, (debris_rng, survivor_rng, self._detect_rng) = streams[:E], streams[E:]
+        self._debris_rng = debris_rng
+        self.env_buildings = [lay.place_buildings(cfg, r) for r in layout_rngs]
+        spawned = [lay.spawn_positions(cfg, b.height_map, r) for b, r in zip(self.env_buildings, layout_rngs,
+                                                                            strict=True)]
+        heights = np.stack([b.height_map for b in self.env_buildings])
+        counts = np.array([len(b) for b in self.env_buildings])
+        first_id = np.cumsum(counts) - counts
+        id_maps = np.stack([np.where(b.id_map >= 0, b.id_map + f, -1)
+                            for b, f in zip(self.env_buildings, first_id, strict=True)])
+        self.severity = np.concatenate([b.severity for b in self.env_buildings]).astype(np.intp)
+        self.building_env = np.repeat(np.arange(E), counts)
 
-        code = np.full(geo.vol_shape, BOUNDARY, dtype=np.uint8)
+        code = np.full((E, *geo.vol_shape), BOUNDARY, dtype=np.uint8)
         inner = geo.interior_vol(code)
-        inner[:, :, 1:] = 0
-        levels = np.arange(cfg.size_z)[None, None, :]
-        inner[(levels >= 1) & (levels <= self.buildings.height_map[:, :, None])] = BUILDING
+        inner[..., 1:] = 0
+        levels = np.arange(cfg.size_z)
+        inner[(levels >= 1) & (levels <= heights[..., None])] = BUILDING
         self.code = code.ravel()
-        self.pos = uav_pos
-        self._uav_v = geo.vol_index(uav_pos)
+        self.pos = np.concatenate([u for u, _ in spawned])
+        self._uav_v = geo.vol_index(self.pos) + self._agent_voff
         self.code[self._uav_v] |= UAV
-        self._debris_v = geo.vol_index(debris_pos)
+        debris = np.concatenate([d for _, d in spawned])
+        self._debris_env = np.repeat(np.arange(E), cfg.debris)
+        self._debris_v = geo.vol_index(debris) + self._debris_env * geo.vol_size
         self.code[self._debris_v] |= DEBRIS
 
-        blocked = self.buildings.id_map >= 0
+        blocked = id_maps >= 0
         self.mobility = SurvivorMobility(self._mobility, cfg.survivors, blocked, cfg.cell_m, cfg.step_s,
                                          survivor_rng)
-        self._surv_v = geo.vol_index(np.pad(self.mobility.cells, ((0, 0), (0, 1))))
+        self.survivor_env = self.mobility.area
+        self._surv_voff = geo.vol_origin + self.survivor_env * geo.vol_size
+        self._surv_goff = geo.ground_origin + self.survivor_env * geo.ground_size
+        self._surv_v = self.mobility.cells @ geo.vol_strides[:2] + self._surv_voff
         self.code[self._surv_v] |= SURVIVOR
 
-        self.stamp = np.full(geo.ground_shape, NEVER, dtype=np.float32).ravel()
+        self.stamp = np.full((E, *geo.ground_shape), NEVER, dtype=np.float32)
         geo.interior_ground(self.stamp)[~blocked] = -cfg.initial_cell_reward
-        self._owner = np.full(self.stamp.shape, -1, dtype=np.int64)
         q, W = geo.ground_pad, cfg.reward_window
-        self._stamp_windows = sliding_window_view(self.stamp.reshape(geo.ground_shape),
-                                                  (2 * W + 1, 2 * W + 1))[q - W:, q - W:]
+        self._stamp_windows = sliding_window_view(self.stamp, (2 * W + 1, 2 * W + 1), axis=(1, 2)
+                                                  )[:, q - W:, q - W:]
+        self.stamp = self.stamp.ravel()
+        self._owner = np.full(self.stamp.shape, -1, dtype=np.int64)
         self._building_g = np.full(self.stamp.shape, -1, dtype=np.int32)
-        geo.interior_ground(self._building_g)[:] = self.buildings.id_map
+        geo.interior_ground(self._building_g)[:] = id_maps
         C = cfg.summary_cells
-        bx = np.arange(cfg.size_x) * C // cfg.size_x
-        by = np.arange(cfg.size_y) * C // cfg.size_y
+        local_block = ((np.arange(cfg.size_x) * C // cfg.size_x)[:, None] * C
+                       + (np.arange(cfg.size_y) * C // cfg.size_y)[None, :])
+        blocks = local_block + (np.arange(E) * C * C)[:, None, None]
         self._block_g = np.zeros(self.stamp.shape, dtype=np.intp)
-        geo.interior_ground(self._block_g)[:] = bx[:, None] * C + by[None, :]
-        free_blocks = (bx[:, None] * C + by[None, :])[~blocked]
-        self._block_free = np.bincount(free_blocks, minlength=C * C).astype(np.float64)
+        geo.interior_ground(self._block_g)[:] = blocks
+        self._block_free = np.bincount(blocks[~blocked], minlength=E * C * C).astype(np.float64)
         self._block_stamp = -cfg.initial_cell_reward * self._block_free
-        self.n_free = int((~blocked).sum())
+        self.n_free = (~blocked).sum(axis=(1, 2))
 
-        self.assessed = np.zeros(len(self.buildings), dtype=bool)
-        self.detected = np.zeros(cfg.survivors, dtype=bool)
-        self._last_rewarded = np.full(cfg.survivors, -np.iinfo(np.int64).max // 2, dtype=np.int64)
-        self._visited = np.zeros((cfg.uavs, cfg.size_x * cfg.size_y), dtype=bool)
-        self.stats = EpisodeStats.start(cfg.uavs, self.n_free, cfg.survivors, len(self.buildings))
+        self.assessed = np.zeros(len(self.severity), dtype=bool)
+        self.detected = np.zeros(len(self.survivor_env), dtype=bool)
+        self._last_rewarded = np.full(len(self.survivor_env), -np.iinfo(np.int64).max // 2, dtype=np.int64)
+        self._visited = np.zeros((self.n_agents, cfg.size_x * cfg.size_y), dtype=bool)
+        self.stats = EpisodeStats.start(self.agent_env, self.n_free, cfg.survivors, counts)
         self._mark_visited()
         self.t = 0
-        return self._observe(), {"t": 0, "metrics": self.stats.summary()}
+        return self._observe(), {"t": 0}
 
     # ------------------------------------------------------------------ step
     def step(self, actions: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -149,7 +177,8 @@ class World:
         ground *= self.cfg.ground_reward_scale
         penalty = ((kind > 0) + strikes) * self.cfg.collision_penalty
         rewards = ground + assess + det_reward - penalty
-        self.stats.add_step(rewards, kind, strikes, detections, len(ids_assessed))
+        self.stats.add_step(rewards, kind, strikes, self.survivor_env, detections,
+                            self.building_env[ids_assessed])
         self._mark_visited()
         over = self.t >= self.cfg.max_steps
         info = {"t": self.t, "collisions": kind, "strikes": strikes, "detections": detections,
@@ -200,13 +229,14 @@ class World:
     def _move_survivors(self) -> None:
         self.mobility.step()
         self.code[self._surv_v] &= ~np.uint8(SURVIVOR)
-        self._surv_v = self.mobility.cells @ self.geo.vol_strides[:2] + self.geo.vol_origin
+        self._surv_v = self.mobility.cells @ self.geo.vol_strides[:2] + self._surv_voff
         self.code[self._surv_v] |= SURVIVOR
 
     def _look_down(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Credit footprint cells to UAVs; return ground value and assessment reward per UAV."""
         A, t = self.n_agents, self.t
-        order = np.argsort(-self.pos[:, 2], kind="stable")  # the lowest UAV writes last and owns shared cells
+        # the lowest UAV writes last and owns shared cells (a stable int8 sort is a radix sort)
+        order = np.argsort((self.cfg.size_z - self.pos[:, 2]).astype(np.int8), kind="stable")
         z = self.pos[order, 2]
         count = self._foot_count[z]
         first = np.cumsum(count) - count
@@ -221,7 +251,6 @@ class World:
         gain = np.where(collect, value, 0)
         ground = np.empty(A)
         ground[order] = np.add.reduceat(gain, first)
-        self.stats.covered += int(np.count_nonzero(collect & (value > t - 1)))  # stamp < 1: first time
         # every copy of a free cell writes t + 1 and every copy of a building cell its old stamp,
         # so duplicates (overlapping footprints) agree and no boolean selection is needed
         self.stamp[cells] = np.where(value >= 0, t + 1, t - value)
@@ -237,14 +266,14 @@ class World:
         bid, first = np.unique(bid[fresh], return_index=True)
         by = by[fresh][first]
         self.assessed[bid] = True
-        rewards = np.asarray(self.cfg.assessment_rewards)[self.buildings.severity[bid]]
+        rewards = np.asarray(self.cfg.assessment_rewards)[self.severity[bid]]
         return ground, np.bincount(by, weights=rewards, minlength=A), bid
 
     def _detect(self) -> tuple[np.ndarray, dict]:
         """Detect survivors in owned footprint cells; reward first detections and reacquaintances."""
         A, t, cfg = self.n_agents, self.t, self.cfg
-        u = self._detect_rng.random(cfg.survivors)  # drawn for all, so the stream never depends on policy
-        key = self._owner[self.mobility.cells @ self.geo.ground_strides + self.geo.ground_origin]
+        u = self._detect_rng.random(len(self.detected))  # drawn for all: the stream never depends on policy
+        key = self._owner[self.mobility.cells @ self.geo.ground_strides + self._surv_goff]
         cand = np.flatnonzero(key >= t * A)
         uav = key[cand] - t * A
         d = np.sqrt(((self.pos[uav, :2] - self.mobility.cells[cand]) ** 2).sum(1) + self.pos[uav, 2] ** 2)
@@ -257,19 +286,19 @@ class World:
         self._last_rewarded[sid[paid]] = t
         value = cfg.survivor_reward * (2.0 * first + again)
         detections = {"survivor": sid, "uav": uav, "distance": d, "first": first, "paid": paid,
-                      "missed": len(cand) - len(sid)}
+                      "missed": cand[~hit]}
         return np.bincount(uav, weights=value, minlength=A), detections
 
     # ------------------------------------------------------------------ placement
     def place_uavs(self, positions: np.ndarray) -> None:
-        """Move every UAV to the given (A, 3) cells, e.g. when the env service re-admits a swarm.
+        """Move every UAV to the given (N, 3) local cells, e.g. when the env service re-admits a swarm.
 
         The cells must be distinct, in free air, and free of debris; raises ``ValueError`` otherwise.
         """
         pos = np.asarray(positions, dtype=np.intp)
         if pos.shape != (self.n_agents, 3):
             raise ValueError(f"positions: expected shape ({self.n_agents}, 3), got {pos.shape}")
-        v = self.geo.vol_index(pos)
+        v = self.geo.vol_index(pos) + self._agent_voff
         self.code[self._uav_v] &= ~np.uint8(UAV)
         bad = (self.code[v] & (BOUNDARY | BUILDING | DEBRIS)) > 0
         if bad.any() or len(np.unique(v)) < len(v):
@@ -280,8 +309,9 @@ class World:
         self.code[v] |= UAV
 
     def place_debris(self, positions: np.ndarray) -> None:
-        """Put the debris cubes at the given (D, 3) cells (not checked against UAVs: a strike)."""
-        v = self.geo.vol_index(np.asarray(positions, dtype=np.intp).reshape(len(self._debris_v), 3))
+        """Put the debris cubes at the given (D, 3) local cells (not checked against UAVs: a strike)."""
+        pos = np.asarray(positions, dtype=np.intp).reshape(len(self._debris_v), 3)
+        v = self.geo.vol_index(pos) + self._debris_env * self.geo.vol_size
         if ((self.code[v] & (BOUNDARY | BUILDING)) > 0).any():
             raise ValueError("positions: debris must be in free air")
         self.code[self._debris_v] &= ~np.uint8(DEBRIS)
@@ -289,22 +319,20 @@ class World:
         self.code[v] |= DEBRIS
 
     def place_survivors(self, cells: np.ndarray) -> None:
-        """Put the survivors on the given (S, 2) ground cells (not inside buildings)."""
-        cells = np.asarray(cells, dtype=np.intp).reshape(self.cfg.survivors, 2)
-        if (self.buildings.id_map[cells[:, 0], cells[:, 1]] >= 0).any():
-            raise ValueError("cells: a survivor cannot stand inside a building")
-        self.mobility.teleport(cells)
+        """Put the survivors on the given (S, 2) local ground cells (not inside buildings)."""
+        cells = np.asarray(cells, dtype=np.intp).reshape(len(self.survivor_env), 2)
+        self.mobility.teleport(cells)  # refuses building cells
         self.code[self._surv_v] &= ~np.uint8(SURVIVOR)
-        self._surv_v = cells @ self.geo.vol_strides[:2] + self.geo.vol_origin
+        self._surv_v = cells @ self.geo.vol_strides[:2] + self._surv_voff
         self.code[self._surv_v] |= SURVIVOR
 
     def observe(self) -> np.ndarray:
-        """The current observations (A, D), e.g. after placing things by hand."""
+        """The current observations (N, D), e.g. after placing things by hand."""
         return self._observe()
 
     # ------------------------------------------------------------------ views
     def _uav_g_of(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
-        return self.pos[idx, :2] @ self.geo.ground_strides + self.geo.ground_origin
+        return self.pos[idx, :2] @ self.geo.ground_strides + self.geo.ground_origin + self._agent_goff[idx]
 
     def _mark_visited(self) -> None:
         cell = self.pos[:, 0] * self.cfg.size_y + self.pos[:, 1]
@@ -314,32 +342,92 @@ class World:
 
     def _observe(self) -> np.ndarray:
         summary = np.where(self._block_free > 0, (self.t * self._block_free - self._block_stamp)
-                           / np.maximum(self._block_free, 1) * self._value_scale, -1.0)
-        return build_observations(self.code, self._uav_v, self._cube_off, self._stamp_windows, self.pos,
-                                  self.t, self._value_scale, summary.astype(np.float32),
+                           / np.maximum(self._block_free, 1) * self.value_scale, -1.0).astype(np.float32)
+        summary = summary.reshape(self.n_envs, -1)
+        return build_observations(self.code, self._uav_v, self._cube_off, self._stamp_windows, self.agent_env,
+                                  self.pos, self.t, self.value_scale,
+                                  summary[0] if self.n_envs == 1 else summary[self.agent_env],
                                   self.pos * self._pos_scale)
 
-    def reward_map(self) -> np.ndarray:
-        """The shared ground reward map (X, Y) as float32; NaN on buildings."""
-        value = self.t - self.geo.interior_ground(self.stamp)
-        return np.where(value >= 0, value, np.nan).astype(np.float32)
+    # ------------------------------------------------------------------ per-world views
+    def env(self, e: int) -> WorldView:
+        """World ``e`` of the batch, with the attributes of a lone world (for rendering, tests)."""
+        if not 0 <= e < self.n_envs:
+            raise IndexError(f"env: {e} is not in [0, {self.n_envs})")
+        return WorldView(self, e)
 
-    def covered_map(self) -> np.ndarray:
-        """(X, Y) bool: ground cells some camera has covered this episode."""
-        stamp = self.geo.interior_ground(self.stamp)
-        return (stamp >= 1) & (stamp < NEVER)
+    @property
+    def buildings(self) -> lay.Buildings:
+        """World 0's buildings (the only world unless ``n_envs > 1``; see :meth:`env`)."""
+        return self.env_buildings[0]
 
     @property
     def debris_positions(self) -> np.ndarray:
-        return self._unravel(self._debris_v)
+        return self.env(0).debris_positions
 
     @property
     def survivor_cells(self) -> np.ndarray:
-        return self.mobility.cells
+        return self.env(0).survivor_cells
 
-    def _unravel(self, v: np.ndarray) -> np.ndarray:
-        return np.stack(np.unravel_index(v, self.geo.vol_shape), axis=1) - self.geo.vol_pad
+    def reward_map(self, e: int = 0) -> np.ndarray:
+        """World e's shared ground reward map (X, Y) as float32; NaN on buildings."""
+        value = self.t - self.geo.interior_ground(self.stamp)[e]
+        return np.where(value >= 0, value, np.nan).astype(np.float32)
+
+    def covered_map(self, e: int = 0) -> np.ndarray:
+        """(X, Y) bool: world e's ground cells that some camera has covered this episode."""
+        stamp = self.geo.interior_ground(self.stamp)[e]
+        return (stamp >= 1) & (stamp < NEVER)
+
+    def metrics(self, e: int = 0) -> dict:
+        """World e's metrics of the episode so far (coverage %, survivors found %, collisions, ...)."""
+        self.stats.covered[e] = self.covered_map(e).sum()  # counted here, not on every step
+        return self.stats.summary(e, full=True)
+
+    def all_metrics(self) -> list[dict]:
+        return [self.metrics(e) for e in range(self.n_envs)]
+
+
+class WorldView:
+    """One world of a batch, seen as a lone world: local UAVs, debris, survivors and buildings."""
+
+    def __init__(self, world: World, e: int) -> None:
+        self.world, self.e = world, e
+        self.cfg, self.radius_by_z, self.n_agents = world.cfg, world.radius_by_z, world.uavs_per_env
+        self.buildings = world.env_buildings[e]
+        self._agents = slice(e * world.uavs_per_env, (e + 1) * world.uavs_per_env)
+
+    @property
+    def t(self) -> int:
+        return self.world.t
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self.world.pos[self._agents]
+
+    @property
+    def debris_positions(self) -> np.ndarray:
+        w = self.world
+        v = w._debris_v[w._debris_env == self.e] - self.e * w.geo.vol_size
+        return np.stack(np.unravel_index(v, w.geo.vol_shape), axis=1) - w.geo.vol_pad
+
+    @property
+    def survivor_cells(self) -> np.ndarray:
+        return self.world.mobility.cells[self.world.survivor_env == self.e].copy()
+
+    @property
+    def detected(self) -> np.ndarray:
+        return self.world.detected[self.world.survivor_env == self.e]
+
+    @property
+    def assessed(self) -> np.ndarray:
+        return self.world.assessed[self.world.building_env == self.e]
+
+    def reward_map(self) -> np.ndarray:
+        return self.world.reward_map(self.e)
+
+    def covered_map(self) -> np.ndarray:
+        return self.world.covered_map(self.e)
 
     def metrics(self) -> dict:
-        """The episode's metrics so far (coverage %, survivors found %, collisions, ...)."""
-        return self.stats.summary(full=True)
+        return self.world.metrics(self.e)
