@@ -25,6 +25,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.env.config import load_scenario
+from services.env.vector import ParallelWorlds
 from services.env.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +34,7 @@ DSSE_PIN = "DSSE==1.1.9"
 UAV_SWEEP = (50, 100, 150, 500)
 GRID_SWEEP = (64, 128, 256)
 BATCH_SWEEP = (1, 4, 8, 16)
+PARALLEL_SWEEP = (8, 16, 32)
 RATIO_KEY = f"step_time_ratio_{GRID_SWEEP[-1]}_over_{GRID_SWEEP[0]}"
 log = Console(stderr=True, log_path=False)
 
@@ -41,9 +43,11 @@ def shared_dir() -> Path:
     return Path(os.environ.get("DREUS_SHARED") or Path(__file__).resolve().parents[2] / "shared")
 
 
-def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1) -> dict:
-    """Random-action loop on a world (or a batch of worlds) for ``seconds`` (first reset not timed)."""
-    world = World(cfg, seed=seed, n_envs=n_envs)
+def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1, workers: int = 0) -> dict:
+    """Random-action loop on a world, a batch of worlds, or (workers > 0) a batch over worker
+    processes, for ``seconds`` (construction and the first reset are not timed)."""
+    world = (ParallelWorlds(cfg, n_envs, workers, seed=seed, copy=False) if workers
+             else World(cfg, seed=seed, n_envs=n_envs))
     world.reset(seed)
     rng = np.random.default_rng(seed)
     steps = resets = 0
@@ -60,7 +64,10 @@ def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1) -> dict:
         if time.perf_counter() - t0 >= seconds:
             break
     dt = time.perf_counter() - t0
-    return {"uavs": cfg.uavs, "n_envs": n_envs, "grid": [cfg.size_x, cfg.size_y, cfg.size_z], "steps": steps,
+    if workers:
+        world.close()
+    return {"uavs": cfg.uavs, "n_envs": n_envs, "workers": workers,
+            "grid": [cfg.size_x, cfg.size_y, cfg.size_z], "steps": steps,
             "resets": resets, "seconds": dt, "agent_steps_per_s": steps * world.n_agents / dt,
             "us_per_step": dt / steps * 1e6, "us_per_step_excl_reset": (dt - reset_s) / steps * 1e6}
 
@@ -86,10 +93,15 @@ def batched(seconds: float) -> dict:
     for n in BATCH_SWEEP:
         runs.append(measure(cfg, seconds, n_envs=n))
         log.log(f"batch of {n} paper worlds: {runs[-1]['agent_steps_per_s']:,.0f} agent-steps/s")
+    for n in PARALLEL_SWEEP:
+        runs.append(measure(cfg, seconds, n_envs=n, workers=2))
+        log.log(f"{n} paper worlds over 2 processes: {runs[-1]['agent_steps_per_s']:,.0f} agent-steps/s")
     best = max(runs, key=lambda r: r["agent_steps_per_s"])
     return {"config": {"preset": "paper", "uavs_per_world": 150, "seconds": seconds,
-                       "includes": "action sampling, observations, resets"},
-            "runs": runs, "best": {"n_envs": best["n_envs"], "agent_steps_per_s": best["agent_steps_per_s"]}}
+                       "includes": "action sampling, observations, resets",
+                       "workers": "0 = one process; 2 = ParallelWorlds over 2 processes (shared memory, "
+                                  "observations not copied out of it)"},
+            "runs": runs, "best": {k: best[k] for k in ("n_envs", "workers", "agent_steps_per_s")}}
 
 
 def scaling(seconds: float) -> dict:
@@ -260,7 +272,8 @@ def summary(report: dict) -> Table:
     else:
         table.add_row("DSSE", "-", "-", report["peer"].get("error", "skipped")[:60])
     for r in report["batched"]["runs"]:
-        table.add_row(f"batch of {r['n_envs']} paper worlds", f"{r['agent_steps_per_s']:,.0f}",
+        where = f"over {r['workers']} processes" if r["workers"] else "in one process"
+        table.add_row(f"{r['n_envs']} paper worlds {where}", f"{r['agent_steps_per_s']:,.0f}",
                       f"{r['us_per_step']:,.0f}", f"{r['n_envs'] * 150} UAVs in all")
     fit, grid = report["scaling"]["uavs"]["fit_us_per_step_vs_uavs"], report["scaling"]["grid"]
     for r in report["scaling"]["uavs"]["runs"] + grid["runs"]:
@@ -316,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
     grid = report["scaling"]["grid"]
     report["targets"] = {
         "agent_steps_per_s >= 1e6": report["headline"]["agent_steps_per_s"] >= 1e6,
-        "batched agent_steps_per_s >= 1e6": report["batched"]["best"]["agent_steps_per_s"] >= 1e6,
+        "batched or 2 processes agent_steps_per_s >= 1e6":
+            report["batched"]["best"]["agent_steps_per_s"] >= 1e6,
         "memory_mb < 200": mem < 200,
         "faster than DSSE (ratio >= 1)": None if ratio is None else ratio >= 1.0,
         "step time linear in UAVs (R^2 >= 0.95)":

@@ -222,7 +222,10 @@ def pause_law(p: MobilityParams, **kw: Any) -> TruncatedPowerLaw:
 
 
 class SurvivorMobility:
-    """n survivors walking on a grid with buildings.
+    """n survivors walking on a grid with buildings (or n in each of E areas, for a batch of worlds).
+
+    ``blocked`` is (X, Y), or (E, X, Y) for E areas of the same size, each with its own buildings;
+    ``area[i]`` tells which area survivor i walks in, and ``pos`` / ``cells`` are local to it.
 
     Each mobile survivor repeats a cycle: a pause (drawn, rounded stochastically to whole steps so
     the mean pause is kept), then a walk of the drawn displacement in a uniform direction, taking

@@ -74,7 +74,7 @@ class ObsLayout:
 def build_observations(
     code: np.ndarray, uav_v: np.ndarray, cube_offsets: np.ndarray,
     stamp_windows: np.ndarray, env: np.ndarray, xy: np.ndarray, t: int, value_scale: float,
-    summary: np.ndarray, pos_scaled: np.ndarray,
+    summary: np.ndarray, pos_scaled: np.ndarray, out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Observations (A, size) of UAVs at volume indices ``uav_v`` and ground cells ``xy``.
 
@@ -91,5 +91,7 @@ def build_observations(
     np.subtract(t, window, out=window)
     window *= np.float32(value_scale)
     np.maximum(window, -1.0, out=window)
-    return np.concatenate([cube, window, np.broadcast_to(summary, (A, summary.shape[-1])), pos_scaled],
-                          axis=1, dtype=np.float32)
+    parts = [cube, window, np.broadcast_to(summary, (A, summary.shape[-1])), pos_scaled]
+    if out is None:
+        return np.concatenate(parts, axis=1, dtype=np.float32)
+    return np.concatenate(parts, axis=1, out=out, casting="same_kind")

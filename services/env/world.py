@@ -56,7 +56,10 @@ class World:
     a batch is reproducible from its seed but world e of a batch is not the same as a lone world.
     """
 
-    def __init__(self, config: WorldConfig, seed: int | None = None, n_envs: int = 1) -> None:
+    def __init__(self, config: WorldConfig, seed: int | None = None, n_envs: int = 1,
+                 obs_buffer: np.ndarray | None = None) -> None:
+        """``obs_buffer``: an (N, D) float32 array that observations are written into and returned as
+        (e.g. shared memory read by another process); by default each step returns a new array."""
         if not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs: expected a positive integer, got {n_envs!r}")
         cfg = self.cfg = config
@@ -64,6 +67,11 @@ class World:
         self.n_agents = n_envs * cfg.uavs
         self.agent_env = np.repeat(np.arange(n_envs), cfg.uavs)
         self.layout = ObsLayout.of(cfg)
+        if obs_buffer is not None and (obs_buffer.shape != (self.n_agents, self.layout.size)
+                                       or obs_buffer.dtype != np.float32):
+            raise ValueError(f"obs_buffer: expected float32 ({self.n_agents}, {self.layout.size}), "
+                             f"got {obs_buffer.dtype} {obs_buffer.shape}")
+        self._obs_buffer = obs_buffer
         self.radius_by_z = np.floor(np.arange(cfg.size_z) * cfg.footprint_slope + 1e-9).astype(np.intp)
         geo = self.geo = Geometry(cfg.size_x, cfg.size_y, cfg.size_z,
                                   ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window))
@@ -146,7 +154,7 @@ class World:
         local_block = ((np.arange(cfg.size_x) * C // cfg.size_x)[:, None] * C
                        + (np.arange(cfg.size_y) * C // cfg.size_y)[None, :])
         blocks = local_block + (np.arange(E) * C * C)[:, None, None]
-        self._block_g = np.zeros(self.stamp.shape, dtype=np.intp)
+        self._block_g = np.zeros(self.stamp.shape, dtype=np.int16 if E * C * C < 2**15 else np.int32)
         geo.interior_ground(self._block_g)[:] = blocks
         self._block_free = np.bincount(blocks[~blocked], minlength=E * C * C).astype(np.float64)
         self._block_stamp = -cfg.initial_cell_reward * self._block_free
@@ -347,7 +355,7 @@ class World:
         return build_observations(self.code, self._uav_v, self._cube_off, self._stamp_windows, self.agent_env,
                                   self.pos, self.t, self.value_scale,
                                   summary[0] if self.n_envs == 1 else summary[self.agent_env],
-                                  self.pos * self._pos_scale)
+                                  self.pos * self._pos_scale, out=self._obs_buffer)
 
     # ------------------------------------------------------------------ per-world views
     def env(self, e: int) -> WorldView:
