@@ -34,7 +34,7 @@ DSSE_PIN = "DSSE==1.1.9"
 UAV_SWEEP = (50, 100, 150, 500)
 GRID_SWEEP = (64, 128, 256)
 BATCH_SWEEP = (1, 4, 8, 16)
-PARALLEL_SWEEP = (8, 16, 32)
+PARALLEL_SWEEP = (16, 32)
 RATIO_KEY = f"step_time_ratio_{GRID_SWEEP[-1]}_over_{GRID_SWEEP[0]}"
 log = Console(stderr=True, log_path=False)
 
@@ -54,7 +54,7 @@ def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1, workers: int = 
     reset_s = 0.0
     t0 = time.perf_counter()
     while True:
-        _, _, _, truncated, _ = world.step(rng.integers(0, 11, size=world.n_agents))
+        _, _, _, truncated, _ = world.step(rng.integers(0, 11, size=world.n_agents, dtype=np.int8))
         steps += 1
         if truncated.all():
             r0 = time.perf_counter()
