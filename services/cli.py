@@ -27,21 +27,29 @@ def _scenario(args: argparse.Namespace):
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from services.train.evaluate import evaluate, metrics_table, write_results
+    from services.train.evaluate import compare_table, evaluate, metrics_table, write_results
 
     cfg = _scenario(args)
     console = Console()
-    results = evaluate(cfg, args.policy, args.episodes, args.seed, console)
-    out = Path(args.out or f"runs/evaluate-{args.policy}-{cfg.name}-s{args.seed}")
-    summary = write_results(out, cfg, args.policy, args.seed, results)
-    console.print(metrics_table(summary, f"{args.policy} on {cfg.name}: {args.episodes} episodes, "
-                                         f"seed {args.seed}, {cfg.uavs} UAVs"))
+    policy = "dqn" if args.checkpoint else args.policy
+    results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint)
+    out = Path(args.out or f"runs/evaluate-{policy}-{cfg.name}-s{args.seed}")
+    summary = write_results(out, cfg, policy, args.seed, results)
+    title = f"{policy} on {cfg.name}: {args.episodes} episodes, seed {args.seed}, {cfg.uavs} UAVs"
+    if args.checkpoint and not args.no_baselines:  # the trained swarm beside the baselines, same seeds
+        summaries = {policy: summary}
+        for name in ("random", "greedy", "lawnmower"):
+            summaries[name] = write_results(out / name, cfg, name, args.seed,
+                                            evaluate(cfg, name, args.episodes, args.seed, console))
+        console.print(compare_table(summaries, title))
+    else:
+        console.print(metrics_table(summary, title))
     if args.picture:
         from services.env.render import record_episode
         from services.env.world import World
         from services.uav.policies import make_policy
 
-        record_episode(World(cfg), make_policy(args.policy, cfg, args.seed), args.seed,
+        record_episode(World(cfg), make_policy(policy, cfg, args.seed, args.checkpoint), args.seed,
                        out / "episode.gif", every=max(1, cfg.max_steps // 100))
         console.print(f"picture: {out / 'episode.png'}  animation: {out / 'episode.gif'}")
     console.print(f"metrics: {out / 'evaluation.json'}  {out / 'episodes.csv'}")
@@ -58,6 +66,45 @@ def cmd_render(args: argparse.Namespace) -> int:
                              Path(args.out), every=args.every)
     print(f"{args.out}: coverage {metrics['coverage_pct']:.1f}%, found {metrics['survivors_found_pct']:.1f}%,"
           f" collisions {metrics['collisions']}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from services.aggregator.federated import AggregatorConfig
+    from services.train.trainer import TrainConfig, Trainer
+    from services.uav.dqn import DQNConfig
+
+    console = Console()
+    if args.resume:
+        trainer = Trainer.resume(Path(args.resume), episodes=args.episodes)
+        console.print(f"resuming {args.resume} at episode {trainer.episode}")
+    else:
+        overrides = dict(parse_override(s) for s in args.set)
+        for name in ("uavs", "rpr"):
+            if getattr(args, name) is not None:
+                overrides[name] = getattr(args, name)
+        dqn = DQNConfig(hidden=tuple(args.hidden), lr=args.lr, gamma=args.gamma, batch_size=args.batch_size,
+                        train_freq=args.train_freq, target_update=args.target_update,
+                        eps_decay_steps=args.eps_decay_steps, double=args.double, phi=args.phi,
+                        phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
+                        srmb_size=args.srmb_size)
+        agg = AggregatorConfig(name=args.aggregator, k=args.k, fraction=args.fraction, weighted=args.weighted,
+                               seed=args.seed)
+        cfg = TrainConfig(scenario=args.scenario, overrides=overrides, episodes=args.episodes or 100,
+                          seed=args.seed, checkpoint_every=args.checkpoint_every, dqn=dqn, aggregator=agg)
+        cfg.world_config()  # validate the scenario before anything is written
+        out = Path(args.out or f"runs/train-{args.scenario}-{args.aggregator}-s{args.seed}")
+        if (out / "resume.pt").exists():
+            raise ConfigError(f"out: {out} already holds a run (use --resume {out / 'resume.pt'})")
+        trainer = Trainer(cfg, out)
+    rows = trainer.run(console)
+    if rows:
+        last = rows[-1]
+        console.print(f"episode {last['episode']}: coverage {last['coverage_pct']:.1f}%, found "
+                      f"{last['survivors_found_pct']:.1f}%, reward {last['reward']:.0f}; "
+                      f"model {trainer.out / 'model.pt'}")
     return 0
 
 
@@ -99,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=_positive, default=3)
     ev.add_argument("--out", help="output folder (default runs/evaluate-POLICY-SCENARIO-sSEED)")
     ev.add_argument("--picture", action="store_true", help="also render the first episode (PNG + GIF)")
+    ev.add_argument("--checkpoint", help="a trained swarm (model.pt): epsilon 0, beside the baselines")
+    ev.add_argument("--no-baselines", action="store_true", help="with --checkpoint: skip the baselines")
     ev.set_defaults(func=cmd_evaluate)
 
     rd = sub.add_parser("render", help="write an animation (GIF) of one episode")
@@ -107,6 +156,35 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", default="episode.gif")
     rd.add_argument("--every", type=_positive, default=1, help="keep one frame in EVERY steps")
     rd.set_defaults(func=cmd_render)
+
+    tr = sub.add_parser("train", help="train the swarm (per-UAV DQN + SRMB, federated) in one process")
+    tr.add_argument("--scenario", default="small")
+    tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    tr.add_argument("--uavs", type=int)
+    tr.add_argument("--rpr", type=float)
+    tr.add_argument("--episodes", type=_positive)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out")
+    tr.add_argument("--resume", metavar="RESUME_PT", help="continue a run exactly (optionally to --episodes)")
+    tr.add_argument("--checkpoint-every", type=_positive, default=10)
+    tr.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg")
+    tr.add_argument("--k", type=int, default=6, help="aggregate every K episodes")
+    tr.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
+    tr.add_argument("--weighted", action="store_true", help="FedAvg/FedMA weighted by experience")
+    tr.add_argument("--phi", type=float, default=0.75)
+    tr.add_argument("--phi-every", type=int, default=0, help="raise phi by delta every N episodes")
+    tr.add_argument("--sigma", type=float, default=0.66)
+    tr.add_argument("--lr", type=float, default=5e-4)
+    tr.add_argument("--gamma", type=float, default=0.95)
+    tr.add_argument("--batch-size", type=int, default=64)
+    tr.add_argument("--train-freq", type=int, default=4)
+    tr.add_argument("--target-update", type=int, default=500)
+    tr.add_argument("--eps-decay-steps", type=int, default=20_000)
+    tr.add_argument("--buffer-size", type=int, default=5000)
+    tr.add_argument("--srmb-size", type=int, default=2000)
+    tr.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
+    tr.add_argument("--double", action="store_true", help="Double DQN targets")
+    tr.set_defaults(func=cmd_train)
 
     mob = sub.add_parser("mobility", help="survivor mobility tools")
     mob_sub = mob.add_subparsers(dest="mobility_command", required=True, parser_class=_Parser)

@@ -41,10 +41,10 @@ def run_episode(world: World, policy: Policy, seed: int) -> dict:
 
 
 def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
-             console: Console | None = None) -> list[dict]:
+             console: Console | None = None, checkpoint: str | None = None) -> list[dict]:
     """Run ``episodes`` seeded episodes with a live progress bar."""
     world = World(cfg, seed=seed)
-    policy = make_policy(policy_name, cfg, seed)
+    policy = make_policy(policy_name, cfg, seed, checkpoint)
     results = []
     columns = (TextColumn("[bold]{task.description}"), BarColumn(),
                TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[last]}"),
@@ -76,6 +76,17 @@ def metrics_table(summary: dict[str, dict[str, float]], title: str) -> Table:
     table.add_column("std", justify="right")
     for key, v in summary.items():
         table.add_row(key, f"{v['mean']:.2f}", f"{v['std']:.2f}")
+    return table
+
+
+def compare_table(summaries: dict[str, dict[str, dict[str, float]]], title: str) -> Table:
+    """Policies side by side: mean +- std of each metric."""
+    table = Table(title=title)
+    table.add_column("metric")
+    for name in summaries:
+        table.add_column(name, justify="right")
+    for key in TABLE_KEYS:
+        table.add_row(key, *(f"{s[key]['mean']:.2f} +- {s[key]['std']:.2f}" for s in summaries.values()))
     return table
 
 

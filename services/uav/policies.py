@@ -190,11 +190,37 @@ def steer(pos: np.ndarray, target: np.ndarray, blocked: np.ndarray, rng: np.rand
     return np.argmin(cost, axis=1)
 
 
+class DQNPolicy:
+    """A trained swarm from a model checkpoint, acting greedily (epsilon 0)."""
+
+    def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0) -> None:
+        import torch
+
+        from services.train.checkpoint import load_policy_params
+        from services.uav import qnet
+
+        self._torch, self._qnet = torch, qnet
+        self.params = load_policy_params(checkpoint, cfg)
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with self._torch.no_grad():
+            q = self._qnet.forward(self.params, self._torch.from_numpy(obs).unsqueeze(1))
+        return q.squeeze(1).argmax(dim=1).numpy()
+
+
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}
 
 
-def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0) -> Policy:
+def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0, checkpoint: str | None = None) -> Policy:
+    """A baseline by name, or the trained swarm of ``checkpoint`` when name is 'dqn'."""
+    if name == "dqn":
+        if not checkpoint:
+            raise ValueError("policy: 'dqn' needs a checkpoint")
+        return DQNPolicy(cfg, checkpoint, seed)
     try:
         return POLICIES[name](cfg, seed)
     except KeyError:
-        raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)})") from None
+        raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)}, dqn)") from None

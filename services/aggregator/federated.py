@@ -1,0 +1,250 @@
+"""Federated aggregation of the swarm's per-UAV Q-networks: FedAvg, FedSGD and FedMA.
+
+Every function is pure: it takes a *stacked* swarm (``{"w0": [A, D, h1], "b0": [A, h1], ...,
+"wL": [A, h, 11], "bL": [A, 11]}``, weights ``[in, out]``: ``y = x @ w + b``) and returns a *global*
+model (same keys, no agent dimension) as new tensors of the input's dtype and device. Stacking lets
+the learner run all agents in one batched matmul and makes aggregation a reduction over dim 0; the
+price is one shared architecture, which the paper assumes anyway. The :class:`Aggregator` objects
+are a small Strategy interface (as in Flower), called every K episodes by the learner and later by
+the aggregator service.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+from services.common.config import ConfigError, check, rng_field
+
+Model = dict[str, Tensor]
+NAMES = ("none", "fedavg", "fedsgd", "fedma")
+
+
+def n_layers(model: Model) -> int:
+    """The number of linear layers; refuses a dict that is not exactly ``w0, b0, ..., wL, bL``."""
+    n = len(model) // 2
+    if n == 0 or set(model) != {f"{p}{i}" for i in range(n) for p in "wb"}:
+        raise ValueError(f"expected keys w0, b0, ..., w{{L}}, b{{L}}; got {sorted(model)}")
+    return n
+
+
+def stack(models: list[Model]) -> Model:
+    """Stack per-agent models into one swarm dict (new tensors; agent order is list order)."""
+    if not models:
+        raise ValueError("stack: need at least one model")
+    n_layers(models[0])
+    if any(set(m) != set(models[0]) for m in models):
+        raise ValueError("stack: all models must have the same keys")
+    return {k: torch.stack([m[k] for m in models]) for k in models[0]}
+
+
+def unstack(stacked: Model) -> list[Model]:
+    """Split a swarm into per-agent models; cloned, so editing one cannot corrupt the swarm."""
+    return [{k: v[a].clone() for k, v in stacked.items()} for a in range(_n_agents(stacked))]
+
+
+def broadcast(global_model: Model, n_agents: int) -> Model:
+    """Give every agent its own copy of the global model (what the learner loads after a round)."""
+    n_layers(global_model)
+    if n_agents < 1:
+        raise ValueError(f"broadcast: n_agents must be >= 1, got {n_agents}")
+    return {k: v.unsqueeze(0).repeat(n_agents, *([1] * v.dim())) for k, v in global_model.items()}
+
+
+def _n_agents(stacked: Model) -> int:
+    n_layers(stacked)  # validates the keys
+    sizes = {v.shape[0] for v in stacked.values()}
+    if len(sizes) != 1:
+        raise ValueError(f"stacked model: inconsistent agent dimension {sorted(sizes)}")
+    return sizes.pop()
+
+
+def _normalise(weights: Tensor | None, n_agents: int) -> Tensor | None:
+    """Weights as float64 summing to 1; zero total is an error, not a silent uniform fallback."""
+    if weights is None:
+        return None
+    w = torch.as_tensor(weights).detach().cpu().to(torch.float64).reshape(-1)
+    if w.numel() != n_agents:
+        raise ValueError(f"weights: expected {n_agents} values, got {w.numel()}")
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+        raise ValueError("weights: must be finite and non-negative")
+    total = float(w.sum())
+    if total <= 0:
+        raise ValueError("weights: total is zero, nothing to average")
+    return w / total
+
+
+def _mean(x: Tensor, w: Tensor | None) -> Tensor:
+    """(Weighted) mean over dim 0, accumulated in x's dtype on x's device."""
+    if w is None:
+        return x.mean(0)
+    return (x * w.to(device=x.device, dtype=x.dtype).view(-1, *([1] * (x.dim() - 1)))).sum(0)
+
+
+def fedavg(stacked: Model, weights: Tensor | None = None) -> Model:
+    """FedAvg: the (weighted) mean of every parameter over agents.
+
+    Weights are e.g. experience counts since the last round, normalised here, so an agent that saw
+    more of the world counts more; unweighted treats every UAV alike. Averaging ignores that hidden
+    units of independently trained nets need not line up (see :func:`fedma`).
+    """
+    w = _normalise(weights, _n_agents(stacked))
+    return {k: _mean(v, w) for k, v in stacked.items()}
+
+
+def chosen_count(fraction: float, n_agents: int) -> int:
+    """``ceil(fraction * A)``, at least 1; rounded first so 0.07 * 100 gives 7, not 8."""
+    if not 0 < fraction <= 1:
+        raise ValueError(f"fraction: {fraction!r} is out of range (0, 1]")
+    return max(1, min(n_agents, math.ceil(round(fraction * n_agents, 9))))
+
+
+def fedsgd(stacked: Model, previous: Model, fraction: float, generator: torch.Generator,
+           weights: Tensor | None = None) -> tuple[Model, Tensor]:
+    """FedSGD: previous global + mean update (local - previous) of a random subset of agents.
+
+    Returns ``(new global, chosen agent indices, sorted)``. The subset is drawn with ``generator``
+    (CPU) so a seeded run picks the same UAVs each round. With plain averaging this equals FedAvg
+    over the subset; ``previous`` only sets the base the updates are measured from (and keeps the
+    arithmetic in update space, where a server step size could later be applied). ``weights`` are
+    restricted to the chosen agents and re-normalised.
+    """
+    n_agents = _n_agents(stacked)
+    n = chosen_count(fraction, n_agents)
+    chosen = torch.randperm(n_agents, generator=generator)[:n].sort().values
+    full = _normalise(weights, n_agents)  # validates length and sign before indexing
+    w = None if full is None else _normalise(full[chosen], n)
+    out = {k: previous[k] + _mean(v[chosen.to(v.device)] - previous[k], w) for k, v in stacked.items()}
+    return out, chosen
+
+
+def _units(w: Tensor, b: Tensor) -> Tensor:
+    """Each hidden unit as one row: its incoming weight column followed by its bias."""
+    return torch.cat([w.transpose(-1, -2), b.unsqueeze(-1)], dim=-1)
+
+
+def _match(stacked: Model, reference: Model) -> Model:
+    """Permute every agent's hidden units, layer by layer, to line up with ``reference``'s.
+
+    Layer l is matched after the agent's inputs to it were permuted by layer l-1's matching, so
+    units are compared in the reference's coordinates. The output layer (actions) keeps its order.
+    """
+    n = n_layers(stacked)
+    out: Model = {}
+    perm_in: Tensor | None = None
+    for layer in range(n):
+        w, b = stacked[f"w{layer}"], stacked[f"b{layer}"]
+        if perm_in is not None:  # rows of w follow the previous layer's new unit order
+            w = w.gather(1, perm_in.unsqueeze(-1).expand(-1, -1, w.shape[2]))
+        if layer == n - 1:
+            out[f"w{layer}"], out[f"b{layer}"] = w, b
+            break
+        ref, feats = _units(reference[f"w{layer}"], reference[f"b{layer}"]).double(), _units(w, b).double()
+        # cost[a, j, i]: squared distance between reference unit j and agent a's unit i
+        cost = torch.cdist(ref.expand(feats.shape[0], -1, -1), feats).square().cpu().numpy()
+        # the Hungarian itself is scipy, one call per agent; col[j] = agent unit placed in slot j
+        perm = torch.stack([torch.as_tensor(linear_sum_assignment(c)[1]) for c in cost]).to(w.device)
+        out[f"w{layer}"] = w.gather(2, perm.unsqueeze(1).expand(-1, w.shape[1], -1))
+        out[f"b{layer}"] = b.gather(1, perm)
+        perm_in = perm
+    return out
+
+
+def fedma(stacked: Model, weights: Tensor | None = None, iterations: int = 1) -> Model:
+    """FedMA (simplified): match hidden units across agents by Hungarian assignment, then average.
+
+    Hidden units of a net can be permuted without changing its function, so two agents that learnt
+    the same features in different slots are destroyed by plain averaging. The first round matches
+    every agent to a reference agent (the heaviest weight; agent 0 when unweighted), which is cheap
+    and exact for permuted copies but biased toward that agent; each further iteration re-matches
+    the original agents against the new average. Unlike the paper's FedMA, layer sizes never grow.
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations: must be >= 1, got {iterations}")
+    w = _normalise(weights, _n_agents(stacked))
+    ref_agent = 0 if w is None else int(torch.argmax(w))
+    glob = {k: v[ref_agent] for k, v in stacked.items()}
+    for _ in range(iterations):
+        glob = fedavg(_match(stacked, glob), weights)
+    return glob
+
+
+@runtime_checkable
+class Aggregator(Protocol):
+    """The strategy the learner calls every K episodes; returns the new global model."""
+    name: str
+
+    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model: ...
+
+
+class FedAvg:
+    """:func:`fedavg`; ``weights`` are used only when ``weighted``."""
+    name = "fedavg"
+
+    def __init__(self, weighted: bool = False) -> None:
+        self.weighted = weighted
+
+    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model:
+        return fedavg(stacked, weights if self.weighted else None)
+
+
+class FedSGD:
+    """:func:`fedsgd` with its own seeded generator; ``last_chosen`` records the latest subset."""
+    name = "fedsgd"
+
+    def __init__(self, fraction: float, weighted: bool = False, seed: int = 0) -> None:
+        chosen_count(fraction, 1)  # validate early
+        self.fraction, self.weighted = fraction, weighted
+        self.generator = torch.Generator().manual_seed(seed)
+        self.last_chosen: Tensor | None = None
+
+    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model:
+        # no previous global yet (first round): any base gives the same subset mean
+        base = previous if previous is not None else fedavg(stacked)
+        out, self.last_chosen = fedsgd(stacked, base, self.fraction, self.generator,
+                                       weights if self.weighted else None)
+        return out
+
+
+class FedMA:
+    """:func:`fedma` with a fixed number of matching iterations."""
+    name = "fedma"
+
+    def __init__(self, weighted: bool = False, iterations: int = 1) -> None:
+        self.weighted, self.iterations = weighted, iterations
+
+    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model:
+        return fedma(stacked, weights if self.weighted else None, self.iterations)
+
+
+@dataclass(frozen=True)
+class AggregatorConfig:
+    """Which aggregation runs and how often; 'none' means independent DQNs (the paper's "DRL")."""
+
+    name: str = rng_field("fedavg", choices=NAMES)
+    k: int = rng_field(6, 1, 1_000_000, doc="K: aggregate every K episodes (6 best in the paper)")
+    fraction: float = rng_field(0.5, 0.0, 1.0, doc="FedSGD: share of UAVs per round, in (0, 1]")
+    weighted: bool = rng_field(False, doc="weight agents by their experience counts")
+    fedma_iterations: int = rng_field(1, 1, 100)
+    seed: int = rng_field(0, 0, 2**63 - 1, doc="seeds FedSGD's subset draws")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if self.fraction <= 0:
+            raise ConfigError(f"fraction: {self.fraction!r} is out of range (0, 1]")
+
+
+def make_aggregator(cfg: AggregatorConfig) -> Aggregator | None:
+    """The strategy for ``cfg``, or None for 'none' (the learner then skips aggregation)."""
+    if cfg.name == "fedavg":
+        return FedAvg(cfg.weighted)
+    if cfg.name == "fedsgd":
+        return FedSGD(cfg.fraction, cfg.weighted, cfg.seed)
+    if cfg.name == "fedma":
+        return FedMA(cfg.weighted, cfg.fedma_iterations)
+    return None

@@ -1,0 +1,193 @@
+"""A batch of independent DQN learners (one per UAV) with SRMB replay, trained in one batched pass.
+
+Modelled on CleanRL's dqn.py: one readable learner, seeded, nothing hidden. What is batched:
+the Q-networks (stacked weights, ``qnet.py``), the replay (``replay.py``), the loss (each agent's
+Huber loss is the mean over its own batch; the agents' losses are summed, so each agent's gradient
+is exactly its own), gradient clipping (per agent: a global norm would couple the agents) and Adam
+(elementwise, so one optimiser over stacked tensors is A independent optimisers).
+
+Per environment step: ``act`` (epsilon-greedy), ``observe`` (sort each transition into the
+regular buffer or the SRMB), every ``train_freq`` steps one gradient step for every agent that
+holds at least B experiences, the target networks copied every ``target_update`` steps; at the
+end of each episode ``episode_updates`` more gradient steps (the paper's Algorithm 1, line 34).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor
+
+from services.common.config import check, rng_field
+from services.env.actions import N_ACTIONS
+from services.env.observe import ObsLayout
+from services.uav import qnet
+from services.uav.replay import Replay, SignificanceSorter
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """The learner's hyperparameters (the paper's B, N, epsilon, gamma, phi, sigma and the rest)."""
+
+    hidden: tuple = (64, 64)
+    lr: float = rng_field(5e-4, 1e-8, 1.0)
+    gamma: float = rng_field(0.95, 0.0, 1.0)
+    batch_size: int = rng_field(64, 1, 65536, doc="B")
+    train_freq: int = rng_field(4, 1, 1_000_000)
+    target_update: int = rng_field(500, 1, 1_000_000_000, doc="N: steps between target copies")
+    eps_start: float = rng_field(1.0, 0.0, 1.0)
+    eps_end: float = rng_field(0.05, 0.0, 1.0)
+    eps_decay_steps: int = rng_field(20_000, 1, 1_000_000_000, doc="steps from eps_start to eps_end")
+    double: bool = False
+    grad_clip: float = rng_field(10.0, 0.0, 1e9, doc="per-agent gradient norm; 0 = off")
+    huber_delta: float = rng_field(1.0, 1e-6, 1e9)
+    buffer_size: int = rng_field(5000, 1, 100_000_000, doc="regular buffer per agent")
+    srmb_size: int = rng_field(2000, 1, 100_000_000, doc="SRMB per agent")
+    phi: float = rng_field(0.75, 0.0, 1.0, doc="SRMB sorting parameter")
+    phi_every: int = rng_field(0, 0, 1_000_000, doc="raise phi by delta every this many episodes (0: fixed)")
+    sigma: float = rng_field(0.66, 0.0, 1.0, doc="share of each batch drawn from the SRMB")
+    episode_updates: int = rng_field(1, 0, 10_000, doc="gradient steps at the end of each episode")
+    replay_dtype: str = rng_field("float32", choices=("float32", "float16"))
+
+    def __post_init__(self) -> None:
+        check(self)
+        from services.common.config import ConfigError
+
+        if not self.hidden or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 65536
+                                       for h in self.hidden):
+            raise ConfigError(f"hidden: expected layer widths in [1, 65536], got {self.hidden!r}")
+        if self.eps_end > self.eps_start:
+            raise ConfigError(f"eps_end: {self.eps_end} is above eps_start {self.eps_start}")
+
+
+class BatchedDQN:
+    """A DQN learners, one per agent, for observations laid out as ``layout``."""
+
+    def __init__(self, n_agents: int, layout: ObsLayout, size_z: int, cfg: DQNConfig, seed: int = 0) -> None:
+        self.cfg, self.n_agents, self.layout = cfg, n_agents, layout
+        self.generator = torch.Generator().manual_seed(seed)
+        self.sizes = qnet.layer_sizes(layout.size, tuple(cfg.hidden), N_ACTIONS)
+        self.params = {k: v.requires_grad_() for k, v in qnet.init_params(n_agents, self.sizes,
+                                                                          self.generator).items()}
+        self.target = {k: v.detach().clone() for k, v in self.params.items()}
+        self.optimizer = torch.optim.Adam(self.params.values(), lr=cfg.lr, fused=True)
+        self.replay = Replay(n_agents, cfg.buffer_size, cfg.srmb_size, layout.size,
+                             getattr(torch, cfg.replay_dtype))
+        self.sorter = SignificanceSorter(layout, size_z, cfg.phi)
+        self.steps = 0  # environment steps seen
+        self.updates = 0  # gradient steps taken
+        self.experience = torch.zeros(n_agents)  # transitions seen per agent (FedAvg weights)
+
+    # ------------------------------------------------------------------ acting
+    @property
+    def epsilon(self) -> float:
+        c = self.cfg
+        frac = min(1.0, self.steps / c.eps_decay_steps)
+        return c.eps_start + frac * (c.eps_end - c.eps_start)
+
+    @torch.no_grad()
+    def act(self, obs: Tensor, epsilon: float | None = None) -> Tensor:
+        """Epsilon-greedy actions [A] for observations [A, D] (epsilon 0: greedy)."""
+        eps = self.epsilon if epsilon is None else epsilon
+        greedy = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1).argmax(dim=1)
+        if eps <= 0:
+            return greedy
+        explore = torch.rand(self.n_agents, generator=self.generator) < eps
+        random = torch.randint(0, N_ACTIONS, (self.n_agents,), generator=self.generator)
+        return torch.where(explore, random, greedy)
+
+    # ------------------------------------------------------------------ learning
+    def observe(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, done: Tensor,
+                encounter: Tensor) -> dict[str, float]:
+        """Store one transition per agent, then train if it is time. Returns training stats."""
+        self.replay.add(self.sorter.significant(obs, encounter), obs, action, reward, next_obs, done)
+        self.experience += 1
+        self.steps += 1
+        stats = {}
+        if self.steps % self.cfg.train_freq == 0:
+            stats = self.train_step()
+        if self.steps % self.cfg.target_update == 0:
+            self.sync_target()
+        return stats
+
+    def end_episode(self, episode: int) -> dict[str, float]:
+        """The end-of-episode training pass, and phi raised on schedule."""
+        stats = {}
+        for _ in range(self.cfg.episode_updates):
+            stats = self.train_step()
+        if self.cfg.phi_every and (episode + 1) % self.cfg.phi_every == 0:
+            self.sorter.raise_phi()
+        return stats
+
+    def sync_target(self) -> None:
+        with torch.no_grad():
+            for k, v in self.params.items():
+                self.target[k].copy_(v)
+
+    def train_step(self) -> dict[str, float]:
+        """One gradient step for every agent with at least B experiences."""
+        c = self.cfg
+        live = self.replay.ready(c.batch_size)
+        if not live.any():
+            return {}
+        batch = self.replay.sample(c.batch_size, c.sigma, self.generator)
+        obs, action, reward, next_obs, done, from_srmb = batch
+        q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
+        with torch.no_grad():
+            next_target = qnet.forward(self.target, next_obs)
+            if c.double:
+                best = qnet.forward(self.params, next_obs).argmax(dim=2, keepdim=True)
+                next_q = next_target.gather(2, best).squeeze(2)
+            else:
+                next_q = next_target.max(dim=2).values
+            y = reward + c.gamma * (~done) * next_q
+        per_agent = torch.nn.functional.huber_loss(q, y, reduction="none", delta=c.huber_delta).mean(dim=1)
+        loss = (per_agent * live).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.grad_clip > 0:
+            self._clip_per_agent(c.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        with torch.no_grad():
+            return {"loss": per_agent[live].mean().item(), "q": q[live].mean().item(),
+                    "srmb_share": from_srmb[live].float().mean().item(), "trained_agents": int(live.sum())}
+
+    def _clip_per_agent(self, max_norm: float) -> None:
+        grads = [p.grad for p in self.params.values()]
+        sq = sum(g.pow(2).flatten(1).sum(dim=1) for g in grads)
+        scale = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+        for g in grads:
+            g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
+
+    # ------------------------------------------------------------------ models and state
+    def load_params(self, params: dict[str, Tensor]) -> None:
+        """Adopt new weights (e.g. the global model broadcast after aggregation); Adam state is kept."""
+        with torch.no_grad():
+            for k, v in params.items():
+                self.params[k].copy_(v)
+
+    def state(self, with_replay: bool = True) -> dict:
+        out = {"params": {k: v.detach().clone() for k, v in self.params.items()},
+               "target": {k: v.clone() for k, v in self.target.items()},
+               "optimizer": copy.deepcopy(self.optimizer.state_dict()),  # no aliasing of live moments
+               "generator": self.generator.get_state(),
+               "steps": self.steps, "updates": self.updates, "experience": self.experience.clone(),
+               "phi": self.sorter.phi, "config": asdict(self.cfg)}
+        if with_replay:
+            out["replay"] = self.replay.state()
+        return out
+
+    def load_state(self, state: dict) -> None:
+        self.load_params(state["params"])
+        for k, v in state["target"].items():
+            self.target[k].copy_(v)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.steps, self.updates = state["steps"], state["updates"]
+        self.experience = state["experience"].clone()
+        self.sorter.phi = state["phi"]
+        if "replay" in state:
+            self.replay.load_state(state["replay"])

@@ -1,0 +1,228 @@
+"""Federated aggregation: FedAvg is the exact mean, FedSGD uses only its subset, FedMA undoes permutations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from services.aggregator.federated import (
+    Aggregator,
+    AggregatorConfig,
+    broadcast,
+    fedavg,
+    fedma,
+    fedsgd,
+    make_aggregator,
+    stack,
+    unstack,
+)
+from services.common.config import ConfigError
+
+N_ACTIONS = 11
+Net = dict[str, torch.Tensor]
+
+
+def make_net(sizes: tuple[int, ...], seed: int, dtype: torch.dtype = torch.float32) -> Net:
+    g = torch.Generator().manual_seed(seed)
+    dims = (*sizes, N_ACTIONS)
+    net = {}
+    for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+        net[f"w{i}"] = torch.randn(d_in, d_out, generator=g, dtype=dtype)
+        net[f"b{i}"] = torch.randn(d_out, generator=g, dtype=dtype)
+    return net
+
+
+def make_swarm(n_agents: int, sizes: tuple[int, ...] = (5, 8, 6), seed: int = 0) -> Net:
+    return stack([make_net(sizes, seed + a) for a in range(n_agents)])
+
+
+def forward(net: Net, x: torch.Tensor) -> torch.Tensor:
+    n = len(net) // 2
+    for i in range(n):
+        x = x @ net[f"w{i}"] + net[f"b{i}"]
+        if i < n - 1:
+            x = torch.relu(x)
+    return x
+
+
+def permute(net: Net, perms: list[torch.Tensor]) -> Net:
+    """Reorder each hidden layer's units by perms[l], consistently through the next layer's rows."""
+    out = {k: v.clone() for k, v in net.items()}
+    for i, p in enumerate(perms):
+        out[f"w{i}"], out[f"b{i}"] = out[f"w{i}"][:, p], out[f"b{i}"][p]
+        out[f"w{i + 1}"] = out[f"w{i + 1}"][p, :]
+    return out
+
+
+def assert_same(a: Net, b: Net, atol: float = 1e-6) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=atol, rtol=1e-5, msg=k)
+
+
+def copies(d: Net) -> Net:
+    return {k: v.clone() for k, v in d.items()}
+
+
+# --- stack / unstack / broadcast -------------------------------------------------------------------
+
+def test_stack_unstack_broadcast_round_trip():
+    nets = [make_net((5, 8, 6), s) for s in range(3)]
+    stacked = stack(nets)
+    assert stacked["w0"].shape == (3, 5, 8) and stacked["b2"].shape == (3, N_ACTIONS)
+    for a, b in zip(unstack(stacked), nets, strict=True):
+        assert_same(a, b, atol=0)
+    copies_ = broadcast(nets[0], 4)
+    assert copies_["w1"].shape == (4, 8, 6)
+    for a in unstack(copies_):
+        assert_same(a, nets[0], atol=0)
+    copies_["w0"][1] += 1.0  # each agent owns its copy
+    assert torch.equal(copies_["w0"][0], nets[0]["w0"])
+    with pytest.raises(ValueError, match="keys"):
+        stack([{"w0": torch.zeros(2, 2)}])
+
+
+# --- FedAvg ----------------------------------------------------------------------------------------
+
+def test_fedavg_of_identical_nets_is_that_net():
+    net = make_net((5, 8, 6), 3)
+    assert_same(fedavg(broadcast(net, 5)), net)
+
+
+def test_fedavg_is_the_exact_and_weighted_mean():
+    swarm = make_swarm(4)
+    before = copies(swarm)
+    nets = unstack(swarm)
+    manual = {k: sum(n[k] for n in nets) / 4 for k in swarm}
+    assert_same(fedavg(swarm), manual)
+    counts = torch.tensor([1.0, 0.0, 3.0, 4.0])
+    manual_w = {k: sum(c * n[k] for c, n in zip(counts, nets, strict=True)) / counts.sum() for k in swarm}
+    assert_same(fedavg(swarm, counts), manual_w)
+    assert not torch.allclose(fedavg(swarm, counts)["w0"], manual["w0"])  # weights matter
+    assert_same(swarm, before, atol=0)  # inputs untouched
+
+
+def test_fedavg_rejects_zero_or_bad_weights_and_keeps_dtype():
+    swarm = make_swarm(3)
+    with pytest.raises(ValueError, match="zero"):
+        fedavg(swarm, torch.zeros(3))
+    with pytest.raises(ValueError, match="expected 3"):
+        fedavg(swarm, torch.ones(2))
+    swarm64 = stack([make_net((4, 5), s, torch.float64) for s in range(2)])
+    assert all(v.dtype == torch.float64 for v in fedavg(swarm64, torch.tensor([1, 2])).values())
+
+
+# --- FedMA -----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sizes", [(5, 8), (5, 8, 6), (4, 7, 6, 5)])
+def test_fedma_recovers_permuted_copies_and_fedavg_does_not(sizes):
+    net = make_net(sizes, 7)
+    g = torch.Generator().manual_seed(1)
+    hidden = sizes[1:]
+    # agent 0 is the reference and stays unpermuted; the others are shuffled copies
+    perms = [[torch.arange(h) for h in hidden]] + [[torch.randperm(h, generator=g) for h in hidden]
+                                                     for _ in range(4)]
+    swarm = stack([permute(net, p) for p in perms])
+    before = copies(swarm)
+    x = torch.randn(32, sizes[0], generator=g)
+    matched = fedma(swarm)
+    assert_same(matched, net, atol=1e-5)
+    torch.testing.assert_close(forward(matched, x), forward(net, x), atol=1e-4, rtol=1e-4)
+    # the same copies averaged unit-by-unit lose the function: this is why FedMA exists
+    gap = (forward(fedavg(swarm), x) - forward(net, x)).abs().max()
+    assert gap > 0.1
+    assert_same(swarm, before, atol=0)
+
+
+def test_fedma_function_is_kept_when_every_agent_is_permuted_and_weighted():
+    net = make_net((5, 8, 6), 11)
+    g = torch.Generator().manual_seed(2)
+    swarm = stack([permute(net, [torch.randperm(8, generator=g), torch.randperm(6, generator=g)])
+                   for _ in range(5)])
+    x = torch.randn(16, 5, generator=g)
+    for kwargs in ({}, {"weights": torch.tensor([0.0, 1.0, 5.0, 2.0, 0.0])}, {"iterations": 3}):
+        torch.testing.assert_close(forward(fedma(swarm, **kwargs), x), forward(net, x), atol=1e-4, rtol=1e-4)
+
+
+def test_fedma_of_noisy_copies_is_close_to_the_original():
+    net = make_net((5, 8, 6), 4)
+    g = torch.Generator().manual_seed(3)
+    nets = [permute(net, [torch.randperm(8, generator=g), torch.randperm(6, generator=g)]) for _ in range(6)]
+    swarm = stack([{k: v + 0.01 * torch.randn(v.shape, generator=g) for k, v in n.items()} for n in nets])
+    x = torch.randn(16, 5, generator=g)
+    ref = forward(net, x)
+    scale = ref.abs().max()
+    ma_err = (forward(fedma(swarm, iterations=2), x) - ref).abs().max()
+    avg_err = (forward(fedavg(swarm), x) - ref).abs().max()
+    assert ma_err < 0.02 * scale and avg_err > 0.3 * scale
+
+
+# --- FedSGD ----------------------------------------------------------------------------------------
+
+# 0.07 * 100 is 7.000000000000001 in floating point: a naive ceil would pick 8
+@pytest.mark.parametrize("fraction, n_agents, expected_n", [
+    (0.3, 10, 3), (0.07, 100, 7), (0.01, 10, 1), (0.25, 10, 3), (1.0, 7, 7),
+])
+def test_fedsgd_uses_only_the_chosen_subset(fraction, n_agents, expected_n):
+    swarm, previous = make_swarm(n_agents), make_net((5, 8, 6), 99)
+    before = copies(swarm)
+    out, chosen = fedsgd(swarm, previous, fraction, torch.Generator().manual_seed(5))
+    assert len(chosen) == expected_n and torch.equal(chosen, chosen.sort().values)
+    manual = {k: previous[k] + sum(swarm[k][a] - previous[k] for a in chosen.tolist()) / expected_n
+              for k in swarm}
+    assert_same(out, manual, atol=1e-5)
+    assert_same(swarm, before, atol=0)
+    # wild values in the agents not chosen change nothing, and the same seed picks the same subset
+    wild = copies(swarm)
+    others = [a for a in range(n_agents) if a not in chosen.tolist()]
+    for v in wild.values():
+        v[others] = 1e6
+    out2, chosen2 = fedsgd(wild, previous, fraction, torch.Generator().manual_seed(5))
+    assert torch.equal(chosen2, chosen)
+    assert_same(out2, out, atol=1e-5)
+
+
+def test_fedsgd_subsets_vary_with_seed_and_full_fraction_is_fedavg():
+    swarm, previous = make_swarm(10), make_net((5, 8, 6), 99)
+    subsets = {tuple(fedsgd(swarm, previous, 0.3, torch.Generator().manual_seed(s))[1].tolist())
+               for s in range(5)}
+    assert len(subsets) > 1
+    out, chosen = fedsgd(swarm, previous, 1.0, torch.Generator().manual_seed(0))
+    assert chosen.tolist() == list(range(10))
+    assert_same(out, fedavg(swarm), atol=1e-5)
+    with pytest.raises(ValueError, match="fraction"):
+        fedsgd(swarm, previous, 0.0, torch.Generator())
+
+
+# --- config and strategies -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("field, value, message", [
+    ("k", 0, r"^k: 0 is out of range \[1, "),
+    ("name", "fedprox", r"^name: 'fedprox' is not one of"),
+    ("fraction", 0.0, r"^fraction: 0.0 is out of range \(0, 1\]"),
+    ("fraction", 1.5, r"^fraction: 1.5 is out of range"),
+    ("fedma_iterations", 0, r"^fedma_iterations: 0 is out of range"),
+    ("weighted", "yes", r"^weighted: expected bool"),
+    ("seed", -1, r"^seed: -1 is out of range"),
+])
+def test_bad_config_values_name_the_field(field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        AggregatorConfig(**{field: value})
+
+
+def test_make_aggregator_returns_reproducible_strategies():
+    assert make_aggregator(AggregatorConfig(name="none")) is None
+    swarm = make_swarm(6)
+    counts = torch.tensor([1.0, 2.0, 3.0, 0.0, 1.0, 1.0])
+    for name in ("fedavg", "fedsgd", "fedma"):
+        agg = make_aggregator(AggregatorConfig(name=name, weighted=True, fraction=1.0))
+        assert isinstance(agg, Aggregator) and agg.name == name
+        out = agg.aggregate(swarm, None, counts)
+        assert out["w0"].shape == (5, 8)
+    unweighted = make_aggregator(AggregatorConfig(weighted=False))
+    assert_same(unweighted.aggregate(swarm, None, counts), fedavg(swarm))  # counts ignored
+    a, b = (make_aggregator(AggregatorConfig(name="fedsgd", fraction=0.5, seed=3)) for _ in range(2))
+    rounds_a = [a.aggregate(swarm, None, None) for _ in range(3)]
+    rounds_b = [b.aggregate(swarm, None, None) for _ in range(3)]
+    for ra, rb in zip(rounds_a, rounds_b, strict=True):
+        assert_same(ra, rb, atol=0)

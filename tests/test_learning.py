@@ -1,0 +1,190 @@
+"""The batched learner: networks, SRMB sorter and sampler, DQN updates, per-agent independence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.common.config import ConfigError
+from services.env.observe import ObsLayout
+from services.uav import qnet
+from services.uav.dqn import BatchedDQN, DQNConfig
+from services.uav.replay import Replay, SignificanceSorter
+
+LAYOUT = ObsLayout(layers=2, window=1, summary=2)  # 375 + 9 + 4 + 3
+
+
+def test_batched_network_equals_a_loop_over_agents():
+    gen = torch.Generator().manual_seed(0)
+    params = qnet.init_params(7, [20, 16, 12, 11], gen)
+    x = torch.randn(7, 5, 20, generator=gen)
+    batched = qnet.forward(params, x)
+    for a in range(7):
+        torch.testing.assert_close(batched[a], qnet.forward_one(params, a, x[a]), rtol=1e-6, atol=1e-6)
+    assert qnet.architecture(params) == [20, 16, 12, 11]
+
+
+def _obs(n: int, obstacle_at: tuple | None = None, survivor_at: tuple | None = None, z: int = 3
+         ) -> torch.Tensor:
+    """Observations with one obstacle / survivor at cube offset (dx, dy, dz), UAV at altitude z of 0..5."""
+    obs = torch.zeros(n, LAYOUT.size)
+    parts = LAYOUT.unflatten(obs)
+    L = LAYOUT.layers
+    for at, ch in ((obstacle_at, 0), (survivor_at, 1)):
+        if at is not None:
+            dx, dy, dz = at
+            parts["cube"][:, ((dx + L) * 5 + dy + L) * 5 + dz + L, ch] = 1.0
+    parts["position"][:, 2] = z / 5
+    return obs
+
+
+@pytest.mark.parametrize("phi, layer, expected", [(0.0, 1, False), (0.5, 1, True), (0.5, 2, False),
+                                                  (1.0, 2, True), (1.0, 1, True)])
+def test_sorter_includes_what_lies_within_ceil_phi_times_l_layers(phi, layer, expected):
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=phi)
+    none = torch.zeros(3, dtype=torch.bool)
+    for kind in ("obstacle_at", "survivor_at"):
+        obs = _obs(3, **{kind: (layer, 0, 0)})
+        assert sorter.significant(obs, none).tolist() == [expected] * 3
+    assert not sorter.significant(_obs(3), none).any()
+
+
+def test_sorter_phi_zero_keeps_only_encounters_and_ignores_the_ground():
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=0.0)
+    enc = torch.tensor([True, False])
+    assert sorter.significant(_obs(2, obstacle_at=(1, 0, 0)), enc).tolist() == [True, False]
+    ground = SignificanceSorter(LAYOUT, size_z=6, phi=1.0)
+    below = _obs(2, obstacle_at=(0, 0, -1), z=1)  # the cube under a UAV at altitude 1 is the ground
+    assert not ground.significant(below, torch.zeros(2, dtype=torch.bool)).any()
+    assert ground.significant(_obs(2, obstacle_at=(0, 0, -1), z=3), torch.zeros(2, dtype=torch.bool)).all()
+
+
+def test_phi_is_raised_by_delta_up_to_phi_max():
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=0.0)
+    assert sorter.delta == pytest.approx(0.5)
+    assert [sorter.raise_phi() for _ in range(3)] == [0.5, 1.0, 1.0]
+    with pytest.raises(ValueError, match="phi"):
+        SignificanceSorter(LAYOUT, size_z=6, phi=1.5)
+
+
+def _filled(regular: int, srmb: int) -> Replay:
+    """Two agents' buffers with ``regular`` plain and ``srmb`` significant transitions (reward 1)."""
+    rep = Replay(2, 100, 100, LAYOUT.size)
+    for flag in [True] * srmb + [False] * regular:
+        s = torch.full((2,), flag)
+        rep.add(s, torch.full((2, LAYOUT.size), float(flag)), torch.zeros(2, dtype=torch.long),
+                torch.full((2,), float(flag)), torch.zeros(2, LAYOUT.size), torch.zeros(2, dtype=torch.bool))
+    return rep
+
+
+@pytest.mark.parametrize("sigma, srmb_share", [(0.0, 0.0), (1.0, 1.0), (0.5, 0.5), (0.66, 42 / 64)])
+def test_sampler_draws_b_sigma_from_the_srmb(sigma, srmb_share):
+    rep = _filled(regular=80, srmb=80)
+    assert rep.regular_size.tolist() == [80, 80] and rep.srmb_size.tolist() == [80, 80]
+    obs, _, reward, _, _, from_srmb = rep.sample(64, sigma, torch.Generator().manual_seed(0))
+    assert from_srmb.float().mean().item() == pytest.approx(srmb_share)
+    assert torch.equal(reward == 1.0, from_srmb)  # SRMB transitions carry reward 1 here
+    assert torch.equal(obs[..., 0] == 1.0, from_srmb)
+
+
+def test_sampler_falls_back_while_the_srmb_holds_too_few():
+    rep = _filled(regular=80, srmb=10)
+    *_, from_srmb = rep.sample(64, 0.66, torch.Generator().manual_seed(0))
+    assert not from_srmb.any()  # 10 < 42 SRMB slots: all from the regular buffer
+    rep = _filled(regular=3, srmb=90)
+    *_, from_srmb = rep.sample(64, 0.66, torch.Generator().manual_seed(0))
+    assert from_srmb.all()  # and the other way round
+    assert rep.ready(64).all() and not _filled(regular=20, srmb=20).ready(64).any()
+
+
+def test_ring_buffers_wrap_around():
+    rep = Replay(1, 4, 3, LAYOUT.size)
+    for i in range(10):
+        rep.add(torch.tensor([False]), torch.full((1, LAYOUT.size), float(i)), torch.tensor([i % 11]),
+                torch.tensor([float(i)]), torch.zeros(1, LAYOUT.size), torch.tensor([False]))
+    assert rep.regular_size.item() == 4
+    assert sorted(rep.reward[0, :4].tolist()) == [6.0, 7.0, 8.0, 9.0]
+
+
+def _bandit(agents: int, steps: int, cfg: DQNConfig, seed: int = 0) -> tuple[BatchedDQN, torch.Tensor]:
+    """A contextual bandit: agent a is rewarded for action (a + 3 * bit) % 11, bit = obs[0] > 0."""
+    learner = BatchedDQN(agents, LAYOUT, 6, cfg, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    goal = lambda o: (torch.arange(agents) + 3 * (o[:, 0] > 0).long()) % 11  # noqa: E731
+    for _ in range(steps):
+        obs = torch.zeros(agents, LAYOUT.size)
+        obs[:, 0] = torch.randint(0, 2, (agents,), generator=gen).float() * 2 - 1
+        action = learner.act(obs)
+        reward = (action == goal(obs)).float()
+        learner.observe(obs, action, reward, obs, torch.ones(agents, dtype=torch.bool),
+                        torch.zeros(agents, dtype=torch.bool))
+    return learner, goal
+
+
+def test_dqn_learns_a_tiny_deterministic_task_for_every_agent_separately():
+    cfg = DQNConfig(hidden=(32,), lr=3e-3, gamma=0.0, batch_size=32, train_freq=1, eps_decay_steps=600,
+                    eps_end=0.05, buffer_size=500, srmb_size=50, phi=0.0, sigma=0.0, target_update=50)
+    learner, goal = _bandit(4, 1500, cfg)
+    for bit in (-1.0, 1.0):
+        obs = torch.zeros(4, LAYOUT.size)
+        obs[:, 0] = bit
+        assert torch.equal(learner.act(obs, epsilon=0.0), goal(obs))
+    assert learner.updates > 1000
+
+
+def test_an_agents_update_depends_on_its_own_data_only():
+    cfg = DQNConfig(hidden=(16,), batch_size=8, train_freq=1, buffer_size=50, srmb_size=10, sigma=0.0)
+    a, _ = _bandit(3, 30, cfg, seed=5)
+    b = BatchedDQN(3, LAYOUT, 6, cfg, seed=5)
+    b.load_state(a.state())
+    # poison agent 2's memory in b: agents 0 and 1 must update exactly as in a
+    b.replay.reward[2] = 1e6
+    b.replay.obs[2] = 1e3
+    a.train_step()
+    b.train_step()
+    for k in a.params:
+        torch.testing.assert_close(a.params[k][:2], b.params[k][:2], rtol=0, atol=0)
+        assert not torch.equal(a.params[k][2], b.params[k][2])
+
+
+def test_double_dqn_and_target_sync():
+    cfg = DQNConfig(hidden=(8,), batch_size=4, train_freq=1, target_update=5, buffer_size=20, srmb_size=5,
+                    double=True)
+    learner, _ = _bandit(2, 9, cfg)
+    assert not all(torch.equal(learner.params[k], learner.target[k]) for k in learner.params)
+    _bandit(2, 10, cfg)  # runs the double path without error
+    learner.sync_target()
+    assert all(torch.equal(learner.params[k], learner.target[k]) for k in learner.params)
+
+
+def test_epsilon_schedule():
+    learner = BatchedDQN(1, LAYOUT, 6, DQNConfig(eps_start=1.0, eps_end=0.1, eps_decay_steps=100))
+    assert learner.epsilon == 1.0
+    learner.steps = 50
+    assert learner.epsilon == pytest.approx(0.55)
+    learner.steps = 1000
+    assert learner.epsilon == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("phi", 1.5, r"phi: 1.5 is out of range \[0.0, 1.0\]"), ("sigma", -0.1, r"sigma: -0.1 is out of range"),
+    ("lr", -1.0, r"lr: -1.0 is out of range"), ("hidden", (0,), "hidden"), ("gamma", 2.0, "gamma"),
+    ("eps_end", 1.0, "eps_end"),
+])
+def test_bad_hyperparameters_name_the_parameter(field, value, message):
+    kw = {field: value}
+    if field == "eps_end":
+        kw["eps_start"] = 0.5
+    with pytest.raises(ConfigError, match=message):
+        DQNConfig(**kw)
+
+
+def test_seeded_learners_are_identical():
+    cfg = DQNConfig(hidden=(16,), batch_size=8, train_freq=2, buffer_size=50, srmb_size=10)
+    a, _ = _bandit(3, 40, cfg, seed=9)
+    b, _ = _bandit(3, 40, cfg, seed=9)
+    c, _ = _bandit(3, 40, cfg, seed=10)
+    assert all(torch.equal(a.params[k], b.params[k]) for k in a.params)
+    assert not all(torch.equal(a.params[k], c.params[k]) for k in a.params)
+    assert np.isfinite(a.epsilon)

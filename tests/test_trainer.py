@@ -1,0 +1,118 @@
+"""The in-process trainer: reproducible, resumable exactly, aggregating on schedule; its CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from services.aggregator.federated import AggregatorConfig
+from services.train.trainer import TrainConfig, Trainer
+from services.uav.dqn import DQNConfig
+
+SMALL_DQN = DQNConfig(hidden=(32, 32), batch_size=16, buffer_size=400, srmb_size=200, eps_decay_steps=200)
+
+
+def config(episodes: int, aggregator: str = "fedsgd", k: int = 2, **kw) -> TrainConfig:
+    return TrainConfig(scenario="tiny", episodes=episodes, seed=3, checkpoint_every=2, dqn=SMALL_DQN,
+                       aggregator=AggregatorConfig(name=aggregator, k=k, fraction=0.5, seed=3), **kw)
+
+
+def rows_of(path: Path) -> list[dict]:
+    rows = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+    for r in rows:
+        r.pop("agent_steps_per_s")
+    return rows
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
+    whole = Trainer(config(4), tmp_path / "whole")
+    whole.run()
+    part = Trainer(config(2), tmp_path / "part")
+    part.run()
+    resumed = Trainer.resume(tmp_path / "part" / "resume.pt", episodes=4)
+    assert resumed.episode == 2
+    resumed.run()
+    for k, v in whole.learner.params.items():
+        torch.testing.assert_close(resumed.learner.params[k], v, rtol=0, atol=0)
+    assert rows_of(tmp_path / "whole") == rows_of(tmp_path / "part")
+    assert resumed.rounds == whole.rounds == 2
+
+
+def test_same_seed_same_run_and_aggregation_every_k(tmp_path):
+    for name in ("a", "b"):
+        Trainer(config(3, aggregator="fedavg", k=3), tmp_path / name).run()
+    a, b = rows_of(tmp_path / "a"), rows_of(tmp_path / "b")
+    assert a == b
+    assert [r.get("round") for r in a] == [None, None, 1]
+    model = torch.load(tmp_path / "a" / "model.pt", weights_only=True)
+    assert "global" in model and model["episode"] == 3
+
+
+def test_after_fedavg_every_uav_flies_the_global_model(tmp_path):
+    t = Trainer(config(1, aggregator="fedavg", k=1), tmp_path / "r")
+    t.run()
+    for v in t.learner.params.values():
+        assert torch.equal(v[0], v[1]) and torch.equal(v[1], v[2])
+
+
+def test_without_aggregation_the_uavs_stay_independent(tmp_path):
+    t = Trainer(config(2, aggregator="none"), tmp_path / "r")
+    t.run()
+    w = t.learner.params["w0"]
+    assert not torch.equal(w[0], w[1])
+    assert "stacked" in torch.load(tmp_path / "r" / "model.pt", weights_only=True)
+
+
+def dreus(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.mark.parametrize("flag, value, needle", [
+    ("--phi", "1.5", "phi: 1.5 is out of range"), ("--sigma", "-0.1", "sigma: -0.1 is out of range"),
+    ("--k", "0", "k: 0 is out of range"), ("--lr", "-1", "lr: -1.0 is out of range"),
+    ("--fraction", "0", "fraction"), ("--uavs", "0", "uavs: 0 is out of range"),
+])
+def test_bad_hyperparameters_exit_2_naming_the_parameter(tmp_path, flag, value, needle):
+    result = dreus("train", "--scenario", "tiny", "--episodes", "1", "--out", str(tmp_path / "r"),
+                   flag, value)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_train_then_evaluate_the_checkpoint_beside_the_baselines(tmp_path):
+    out = tmp_path / "run"
+    result = dreus("train", "--scenario", "tiny", "--episodes", "2", "--k", "1", "--buffer-size", "300",
+                   "--srmb-size", "100", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert (out / "model.pt").exists() and (out / "config.json").exists()
+    ev = dreus("evaluate", "--checkpoint", str(out / "model.pt"), "--scenario", "tiny", "--episodes", "1",
+               "--out", str(tmp_path / "ev"))
+    assert ev.returncode == 0, ev.stderr
+    for name in ("dqn", "random", "greedy", "lawnmower"):
+        assert name in ev.stdout
+    doc = json.loads((tmp_path / "ev" / "evaluation.json").read_text())
+    assert doc["policy"] == "dqn" and doc["episodes"] == 1
+    again = dreus("train", "--scenario", "tiny", "--episodes", "3", "--out", str(out))
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+
+
+def test_a_checkpoint_from_another_scenario_says_what_differs(tmp_path):
+    out = tmp_path / "run"
+    assert dreus("train", "--scenario", "tiny", "--episodes", "1", "--buffer-size", "100",
+                 "--srmb-size", "50", "--out", str(out)).returncode == 0
+    ev = dreus("evaluate", "--checkpoint", str(out / "model.pt"), "--scenario", "small", "--episodes", "1")
+    assert ev.returncode == 2
+    line = ev.stderr.strip()
+    assert "does not fit scenario small" in line and "summary_cells: 3 then, 4 now" in line
+    bogus = tmp_path / "bogus.pt"
+    bogus.write_bytes(b"not a checkpoint")
+    ev = dreus("evaluate", "--checkpoint", str(bogus), "--scenario", "tiny")
+    assert ev.returncode == 2 and "not a DREUS checkpoint" in ev.stderr
