@@ -25,6 +25,7 @@ test: install
 
 bench: install
 	$(BIN)/python -m bench.env_bench --out bench/results/env.json
+	$(BIN)/python -m bench.train_bench --out bench/results/train.json
 
 lint: install
 	$(BIN)/ruff check services tests bench

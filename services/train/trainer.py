@@ -26,6 +26,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 from services.aggregator.federated import AggregatorConfig, broadcast, make_aggregator
 from services.common.config import ConfigError, check, rng_field
+from services.common.memory import keep_freed_memory
 from services.env.config import WorldConfig, load_scenario
 from services.env.world import World
 from services.train import checkpoint as ckpt
@@ -75,6 +76,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, out: Path) -> None:
         self.cfg, self.out = cfg, Path(out)
         torch.set_num_threads(cfg.threads)
+        keep_freed_memory()
         self.world_cfg = cfg.world_config()
         self.world = World(self.world_cfg)
         self.learner = BatchedDQN(self.world.n_agents, self.world.layout, self.world_cfg.size_z, cfg.dqn,

@@ -157,8 +157,8 @@ class BatchedDQN:
 
     def _clip_per_agent(self, max_norm: float) -> None:
         grads = [p.grad for p in self.params.values()]
-        sq = sum(g.pow(2).flatten(1).sum(dim=1) for g in grads)
-        scale = (max_norm / (sq.sqrt() + 1e-6)).clamp(max=1.0)
+        norms = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads])
+        scale = (max_norm / (torch.linalg.vector_norm(norms, dim=0) + 1e-6)).clamp(max=1.0)
         for g in grads:
             g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
 

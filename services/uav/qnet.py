@@ -41,7 +41,7 @@ def forward(params: Params, x: Tensor) -> Tensor:
     for l in range(last + 1):
         x = torch.baddbmm(params[f"b{l}"].unsqueeze(1), x, params[f"w{l}"])
         if l < last:
-            x = torch.relu(x)
+            x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
     return x
 
 
