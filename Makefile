@@ -16,9 +16,10 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-## run: evaluate the greedy baseline swarm on the small preset; writes a picture and a metrics table
+## run: evaluate the shipped trained swarm on the small preset beside the baselines; picture + metrics
 run: install
-	$(BIN)/dreus evaluate --policy greedy --scenario small --episodes 3 --seed 0 --out $(OUT) --picture
+	$(BIN)/dreus evaluate --checkpoint deploy/models/small-fedavg.pt --scenario small --episodes 3 --seed 0 \
+		--out $(OUT) --picture
 
 test: install
 	$(BIN)/python -m pytest -q -n 2 --durations=10

@@ -30,7 +30,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from services.train.evaluate import compare_table, evaluate, metrics_table, write_results
 
     cfg = _scenario(args)
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 120)
     policy = "dqn" if args.checkpoint else args.policy
     results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint)
     out = Path(args.out or f"runs/evaluate-{policy}-{cfg.name}-s{args.seed}")

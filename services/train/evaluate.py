@@ -86,7 +86,7 @@ def compare_table(summaries: dict[str, dict[str, dict[str, float]]], title: str)
     for name in summaries:
         table.add_column(name, justify="right")
     for key in TABLE_KEYS:
-        table.add_row(key, *(f"{s[key]['mean']:.2f} +- {s[key]['std']:.2f}" for s in summaries.values()))
+        table.add_row(key, *(f"{s[key]['mean']:.1f} ± {s[key]['std']:.1f}" for s in summaries.values()))
     return table
 
 
