@@ -35,6 +35,7 @@ from services.env.geometry import Geometry
 from services.env.metrics import EpisodeStats
 from services.env.mobility import SurvivorMobility, load_mobility_params
 from services.env.observe import BOUNDARY, BUILDING, DEBRIS, SURVIVOR, UAV, ObsLayout, build_observations
+from services.env.views import WorldView
 
 NEVER = np.float32(1e12)  # stamp of cells that are not free ground: their value is hugely negative
 # collision kind (index into COLLISION_KINDS) of a refused move, from the bits of the cube it entered
@@ -394,48 +395,3 @@ class World:
 
     def all_metrics(self) -> list[dict]:
         return [self.metrics(e) for e in range(self.n_envs)]
-
-
-class WorldView:
-    """One world of a batch, seen as a lone world: local UAVs, debris, survivors and buildings."""
-
-    def __init__(self, world: World, e: int) -> None:
-        self.world, self.e = world, e
-        self.cfg, self.radius_by_z, self.n_agents = world.cfg, world.radius_by_z, world.uavs_per_env
-        self.buildings = world.env_buildings[e]
-        self._agents = slice(e * world.uavs_per_env, (e + 1) * world.uavs_per_env)
-
-    @property
-    def t(self) -> int:
-        return self.world.t
-
-    @property
-    def pos(self) -> np.ndarray:
-        return self.world.pos[self._agents]
-
-    @property
-    def debris_positions(self) -> np.ndarray:
-        w = self.world
-        v = w._debris_v[w._debris_env == self.e] - self.e * w.geo.vol_size
-        return np.stack(np.unravel_index(v, w.geo.vol_shape), axis=1) - w.geo.vol_pad
-
-    @property
-    def survivor_cells(self) -> np.ndarray:
-        return self.world.mobility.cells[self.world.survivor_env == self.e].copy()
-
-    @property
-    def detected(self) -> np.ndarray:
-        return self.world.detected[self.world.survivor_env == self.e]
-
-    @property
-    def assessed(self) -> np.ndarray:
-        return self.world.assessed[self.world.building_env == self.e]
-
-    def reward_map(self) -> np.ndarray:
-        return self.world.reward_map(self.e)
-
-    def covered_map(self) -> np.ndarray:
-        return self.world.covered_map(self.e)
-
-    def metrics(self) -> dict:
-        return self.world.metrics(self.e)
