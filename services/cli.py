@@ -119,6 +119,12 @@ def cmd_mobility_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    from services.common import router
+
+    return router.main(router.router_config(Path(args.config), args.listen, args.connect))
+
+
 def cmd_scenario(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -192,6 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("csv")
     fit.add_argument("--out", required=True)
     fit.set_defaults(func=cmd_mobility_fit)
+
+    ro = sub.add_parser("router", help="run the bus's Zenoh router (prints its endpoints as JSON)")
+    ro.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" /
+                                            "router.json5"))
+    ro.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (port 0: any)")
+    ro.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="other routers to chain to")
+    ro.set_defaults(func=cmd_router)
 
     sc = sub.add_parser("scenario", help="print a scenario's validated configuration")
     scenario_args(sc)

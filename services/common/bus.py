@@ -1,0 +1,205 @@
+"""A service's Zenoh session: configuration, typed and counted pub/sub, liveliness, shutdown.
+
+Every DREUS process is a Zenoh *client* of a router with an explicit endpoint (multicast and gossip
+scouting off: the topology is configured, not discovered, so a partition is a partition). This
+module is the only place that touches the Zenoh API:
+
+- ``BusConfig`` (from CLI flags or ``DREUS_ROUTER`` / ``DREUS_MISSION``) and ``zenoh_config``;
+- ``Bus.open()`` waits for an unreachable router with a visible message, then fails clearly;
+- ``publish`` encodes a protobuf message (the Zenoh encoding names its type) and goes through the
+  seeded link shaper when one is set (fault injection);
+- ``subscribe`` decodes and validates every sample; one that does not parse is dropped, counted and
+  logged (rate-limited) and never reaches the handler; a handler that raises is counted and logged;
+  the service keeps running either way;
+- a liveliness token ``dreus/{m}/alive/{role}/{id}`` for as long as the session is open;
+- services end on ``process.shutdown_event()`` (SIGTERM / SIGINT); their ``with Bus`` closes the
+  session (a Zenoh process that does not close its session never exits).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from services.common import codec
+from services.common.config import ConfigError, check, rng_field
+from services.common.keys import Keys, check_name
+from services.common.logs import event, get_logger
+from services.common.process import DEFAULT_ENDPOINT, check_endpoint
+from services.common.shaper import LinkShaper
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    mission: str = "m1"
+    connect: tuple = (DEFAULT_ENDPOINT,)
+    mode: str = rng_field("client", choices=("client", "peer", "router"))
+    listen: tuple = ()
+    wait_s: float = rng_field(30.0, 0.0, 86_400.0, doc="how long to wait for the router at start")
+    lease_ms: int = rng_field(3000, 100, 600_000, doc="a silent link is declared dead after this")
+
+    def __post_init__(self) -> None:
+        check(self)
+        check_name("mission", self.mission)
+        for ep in (*self.connect, *self.listen):
+            check_endpoint(ep)
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("connect: a client needs at least one router endpoint")
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.mission)
+
+    @classmethod
+    def from_env(cls, **overrides: Any) -> BusConfig:
+        """``DREUS_ROUTER`` (comma-separated endpoints) and ``DREUS_MISSION``, then overrides."""
+        env: dict[str, Any] = {}
+        if os.environ.get("DREUS_ROUTER"):
+            env["connect"] = tuple(e.strip() for e in os.environ["DREUS_ROUTER"].split(",") if e.strip())
+        if os.environ.get("DREUS_MISSION"):
+            env["mission"] = os.environ["DREUS_MISSION"]
+        env.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**env)
+
+
+def zenoh_config(cfg: BusConfig, connect_timeout_ms: int = 1000) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        conf.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", str(cfg.lease_ms))
+    conf.insert_json5("adminspace/enabled", "true")
+    return conf
+
+
+class Bus:
+    """One service's session on the bus, as role/ident (e.g. ``uav``/``3``, ``env``/``0``)."""
+
+    def __init__(self, cfg: BusConfig, role: str, ident: int | str = 0, shaper: LinkShaper | None = None,
+                 log: logging.Logger | None = None) -> None:
+        self.cfg, self.keys = cfg, cfg.keys
+        self.role, self.ident = check_name("role", role), check_name("id", ident)
+        self.shaper = shaper
+        self.log = log or get_logger(f"{role}.{ident}")
+        self.counts: Counter[str] = Counter()
+        self._last_warn: dict[str, float] = {}
+        self._publishers: dict[str, Any] = {}
+        self._declared: list[Any] = []
+        self.session: zenoh.Session | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> Bus:
+        """Connect, waiting up to ``wait_s`` for the router with a visible message."""
+        deadline = time.monotonic() + self.cfg.wait_s
+        warned = False
+        while True:
+            try:
+                self.session = zenoh.open(zenoh_config(self.cfg))
+                break
+            except zenoh.ZError as exc:
+                if time.monotonic() >= deadline:
+                    raise ConfigError(f"router: {', '.join(self.cfg.connect)} unreachable after "
+                                      f"{self.cfg.wait_s:g} s ({str(exc).split(' at ')[0]})") from None
+                if not warned:
+                    event(self.log, "waiting for the router", level=logging.WARNING,
+                          router=list(self.cfg.connect), wait_s=self.cfg.wait_s)
+                    warned = True
+                time.sleep(0.2)
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role, self.ident)))
+        event(self.log, "on the bus", mission=self.cfg.mission, router=list(self.cfg.connect))
+        return self
+
+    def close(self) -> None:
+        if self.session is None:
+            return
+        for entity in reversed(self._declared):
+            with contextlib.suppress(Exception):  # already gone with the session
+                entity.undeclare()
+        self.session.close()
+        self.session = None
+
+    def __enter__(self) -> Bus:
+        return self.open() if self.session is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ pub/sub
+    def publish(self, key: str, msg: Any) -> str:
+        """Encode and put ``msg`` on ``key`` (through the link shaper if there is one)."""
+        payload, encoding = codec.encode(msg), codec.encoding_of(msg)
+        self.counts["published"] += 1
+        if self.shaper is None:
+            self._put(key, payload, encoding)
+            return "sent"
+        self.shaper.flush()
+        return self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding))
+
+    def _put(self, key: str, payload: bytes, encoding: str) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key, encoding=encoding)
+            self._declared.append(pub)
+        pub.put(payload)
+
+    def subscribe(self, key: str, msg_type: type, handler: Callable[[str, Any], None]) -> None:
+        """Call ``handler(key, message)`` for every valid ``msg_type`` sample on ``key``."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), msg_type, str(sample.encoding))
+            except codec.DecodeError as exc:
+                self.counts[f"dropped:{key}"] += 1
+                self.counts["dropped"] += 1
+                self._warn(key, "dropped a malformed message", key=k, reason=str(exc))
+                return
+            self.counts["received"] += 1
+            try:
+                handler(k, msg)
+            except Exception as exc:  # noqa: BLE001 - a handler bug must not kill the service
+                self.counts["handler_errors"] += 1
+                self._warn(f"handler:{key}", "handler failed", key=k, error=f"{type(exc).__name__}: {exc}")
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def _warn(self, topic: str, msg: str, **fields: object) -> None:
+        now = time.monotonic()
+        if now - self._last_warn.get(topic, -1e9) >= 1.0:  # at most one line a second per topic
+            self._last_warn[topic] = now
+            event(self.log, msg, level=logging.WARNING, count=self.counts["dropped"], **fields)
+
+    # ------------------------------------------------------------------ liveliness
+    def alive(self, role: str) -> set[str]:
+        """Ids of the ``role`` processes whose liveliness token is visible now."""
+        replies = self.session.liveliness().get(self.keys.alive(role), timeout=1.0)
+        return {self.keys.last_chunk(r.ok.key_expr) for r in replies if r.ok is not None}
+
+    def watch_alive(self, role: str, callback: Callable[[str, bool], None]) -> None:
+        """``callback(id, is_alive)`` whenever a ``role`` process appears or disappears."""
+
+        def on_token(sample: zenoh.Sample) -> None:
+            callback(self.keys.last_chunk(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            self.keys.alive(role), on_token, history=True))
+
+    def stats(self) -> dict[str, int]:
+        out = dict(self.counts)
+        if self.shaper is not None:
+            out["shaper"] = self.shaper.stats()
+        return out

@@ -1,0 +1,423 @@
+"""Encode and decode the protobuf payloads of the bus, and refuse the ones a service must not act on.
+
+Every payload is one message of package ``dreus.v1`` (schemas in ``proto/``) whose first field is
+``uint32 schema = 1``. A service never trusts bytes off the bus: ``decode`` checks, in this order,
+that the Zenoh encoding names the expected type, that the bytes parse, that the schema version is one
+this code understands, and that the content passes the type's validation hook. Anything else raises
+:class:`DecodeError` with a ``kind`` (one of :data:`DECODE_ERROR_KINDS`, a bounded label to count by)
+and a short reason to log, so that a bad payload is dropped, counted and logged, never a crash.
+
+Why the checks beyond parsing: proto3 parses almost any bytes of a wire-compatible type, and an
+all-default message (schema 0) is what a foreign or empty payload turns into; the schema field and
+the encoding's type name are what tell them apart. The validation hooks encode the invariants that
+the consumers index with (observation length, action range, tensor sizes), so a consumer can use a
+decoded message without re-checking.
+
+``torch`` is imported only by the tensor helpers, so services without learning (db, perception)
+do not pay for it.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
+from google.protobuf import message as _pb_message
+
+from services.common.pb.dreus.v1 import db_pb2, fl_pb2, perception_pb2, world_pb2
+from services.env.actions import N_ACTIONS
+
+if TYPE_CHECKING:
+    import torch
+
+Message = _pb_message.Message
+M = TypeVar("M", bound=Message)
+
+#: The schema version this code writes and the newest it reads.
+SCHEMA_VERSION = 1
+#: Zenoh encoding of every payload; the message's full name follows after ``;``.
+ENCODING_PREFIX = "application/protobuf"
+#: The ``kind`` of a :class:`DecodeError`.
+DECODE_ERROR_KINDS = ("encoding", "parse", "schema", "invalid")
+#: Emotion labels, in the order of ``Sighting.emotion_scores``.
+EMOTIONS = ("angry", "disgust", "fear", "happy", "neutral", "sad", "surprise")
+#: Length of ``Sighting.encoding`` (a face embedding).
+FACE_ENCODING_DIM = 128
+#: ``Tensor.dtype`` names (torch's, without ``torch.``) and their item sizes in bytes.
+DTYPE_SIZES: dict[str, int] = {
+    "float64": 8, "float32": 4, "float16": 2, "bfloat16": 2,
+    "int64": 8, "int32": 4, "int16": 2, "int8": 1, "uint8": 1, "bool": 1,
+}
+
+# Re-exported so callers need one import: ``from services.common.codec import Tick, encode``.
+Tick = world_pb2.Tick
+Observation = world_pb2.Observation
+Action = world_pb2.Action
+UavState = world_pb2.UavState
+CameraFrame = world_pb2.CameraFrame
+PersonBoxes = perception_pb2.PersonBoxes
+FaceCrops = perception_pb2.FaceCrops
+Sighting = db_pb2.Sighting
+CoveredCells = db_pb2.CoveredCells
+DamageAssessment = db_pb2.DamageAssessment
+Ack = db_pb2.Ack
+Tensor = fl_pb2.Tensor
+LocalModel = fl_pb2.LocalModel
+GlobalModel = fl_pb2.GlobalModel
+
+_MODULES = (world_pb2, perception_pb2, db_pb2, fl_pb2)
+_JPEG_SOI = b"\xff\xd8\xff"
+_BIG_ENDIAN = sys.byteorder == "big"
+
+
+def _payload_types() -> dict[str, type[Message]]:
+    """Every top-level message with a ``schema`` field, by full name: derived, so none is forgotten."""
+    found: dict[str, type[Message]] = {}
+    for module in _MODULES:
+        for desc in module.DESCRIPTOR.message_types_by_name.values():
+            if "schema" in desc.fields_by_name:
+                found[desc.full_name] = getattr(module, desc.name)
+    return found
+
+
+#: Full name (``dreus.v1.Tick``) -> class, for every payload message.
+MESSAGES: dict[str, type[Message]] = _payload_types()
+_PAYLOAD_CLASSES = frozenset(MESSAGES.values())
+
+
+class DecodeError(ValueError):
+    """A payload a service must drop. ``kind`` is a bounded label to count by, ``reason`` a log line."""
+
+    def __init__(self, kind: str, reason: str) -> None:
+        super().__init__(reason)
+        self.kind = kind
+        self.reason = reason
+
+
+class ValidationError(ValueError):
+    """A message whose content breaks its type's invariants (raised by ``validate`` and ``encode``)."""
+
+
+def _full_name(msg_or_type: Message | type[Message]) -> str:
+    name = msg_or_type.DESCRIPTOR.full_name
+    if name not in MESSAGES:
+        raise TypeError(f"{name} is not a bus payload (no schema field)")
+    return name
+
+
+def encoding_of(msg_or_type: Message | type[Message]) -> str:
+    """The Zenoh encoding string of a payload type, e.g. ``application/protobuf;dreus.v1.Tick``.
+
+    Publishers set it so that a subscriber (or a recorder, or a human with ``z_sub``) knows the type
+    without guessing from the key.
+    """
+    return f"{ENCODING_PREFIX};{_full_name(msg_or_type)}"
+
+
+def _named_type(encoding: object) -> str | None:
+    """The message name in an encoding string, None for a bare ``application/protobuf``.
+
+    Accepts anything whose ``str`` is the encoding (a ``zenoh.Encoding`` works as it is).
+    """
+    text = str(encoding).strip()
+    base, _, schema = text.partition(";")
+    if base.strip() != ENCODING_PREFIX:
+        raise DecodeError("encoding", f"encoding {text!r} is not {ENCODING_PREFIX}")
+    return schema.strip() or None
+
+
+# --------------------------------------------------------------------------- validation hooks
+
+_Validator = Callable[[Any], str | None]
+_VALIDATORS: dict[type[Message], _Validator] = {}
+
+
+def validator(cls: type[Message]) -> Callable[[_Validator], _Validator]:
+    """Register a hook for ``cls``: it returns None when the message is fine, else a short reason."""
+
+    def register(fn: _Validator) -> _Validator:
+        _VALIDATORS[cls] = fn
+        return fn
+
+    return register
+
+
+def problem(msg: Message) -> str | None:
+    """Why ``msg`` is invalid, or None. The hooks of :func:`validator`; types without one are fine."""
+    hook = _VALIDATORS.get(type(msg))
+    return hook(msg) if hook is not None else None
+
+
+def validate(msg: Message) -> None:
+    """Raise :class:`ValidationError` (with the reason) when ``msg`` breaks its type's invariants."""
+    reason = problem(msg)
+    if reason is not None:
+        raise ValidationError(f"{msg.DESCRIPTOR.name}: {reason}")
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _box_problem(x0: float, y0: float, x1: float, y1: float) -> str | None:
+    if not _finite(x0, y0, x1, y1):
+        return "box has a non-finite corner"
+    if x0 > x1 or y0 > y1:
+        return f"box corners out of order ({x0}, {y0}, {x1}, {y1})"
+    return None
+
+
+def _tensor_problem(t: Any) -> str | None:
+    if not t.name:
+        return "tensor without a name"
+    size = DTYPE_SIZES.get(t.dtype)
+    if size is None:
+        return f"tensor {t.name!r}: unknown dtype {t.dtype!r}"
+    expected = math.prod(t.shape) * size
+    if len(t.data) != expected:
+        return f"tensor {t.name!r}: {len(t.data)} bytes, shape {list(t.shape)} x {t.dtype} needs {expected}"
+    return None
+
+
+def _tensors_problem(tensors: Iterable[Any]) -> str | None:
+    names: set[str] = set()
+    for t in tensors:
+        reason = _tensor_problem(t)
+        if reason is not None:
+            return reason
+        if t.name in names:
+            return f"tensor {t.name!r} appears twice"
+        names.add(t.name)
+    return None
+
+
+@validator(Tick)
+def _tick(m: Any) -> str | None:
+    if not m.mission:
+        return "mission is empty"
+    if not (math.isfinite(m.world_time_s) and m.world_time_s >= 0):
+        return f"world_time_s {m.world_time_s} is not a finite time"
+    return None
+
+
+@validator(Observation)
+def _observation(m: Any) -> str | None:
+    if m.dim == 0:
+        return "dim is 0"
+    if len(m.values) != 4 * m.dim:
+        return f"{len(m.values)} value bytes for dim {m.dim} (needs {4 * m.dim})"
+    return None
+
+
+@validator(Action)
+def _action(m: Any) -> str | None:
+    return None if m.action < N_ACTIONS else f"action {m.action} out of range 0..{N_ACTIONS - 1}"
+
+
+@validator(UavState)
+def _uav_state(m: Any) -> str | None:
+    if m.status == UavState.STATUS_UNSPECIFIED:
+        return "status unspecified"
+    return None if _finite(m.reward) else "reward is not finite"
+
+
+@validator(CameraFrame)
+def _camera_frame(m: Any) -> str | None:
+    if not m.jpeg.startswith(_JPEG_SOI):
+        return "jpeg is not a JPEG image"
+    if m.width == 0 or m.height == 0:
+        return f"frame size {m.width}x{m.height}"
+    if not (math.isfinite(m.cell_m) and m.cell_m > 0):
+        return f"cell_m {m.cell_m} is not a positive size"
+    return None if _finite(m.x, m.y, m.z) else "pose is not finite"
+
+
+@validator(PersonBoxes)
+def _person_boxes(m: Any) -> str | None:
+    for p in m.persons:
+        reason = _box_problem(p.x0, p.y0, p.x1, p.y1)
+        if reason is not None:
+            return f"track {p.track_id}: {reason}"
+        if not 0.0 <= p.confidence <= 1.0:
+            return f"track {p.track_id}: confidence {p.confidence} outside [0, 1]"
+        if len(p.keypoints) % 3:
+            return f"track {p.track_id}: {len(p.keypoints)} keypoint values, not (x, y, score) triples"
+    return None
+
+
+@validator(FaceCrops)
+def _face_crops(m: Any) -> str | None:
+    for f in m.faces:
+        if not f.jpeg.startswith(_JPEG_SOI):
+            return f"track {f.track_id}: jpeg is not a JPEG image"
+        reason = _box_problem(f.x0, f.y0, f.x1, f.y1)
+        if reason is not None:
+            return f"track {f.track_id}: {reason}"
+        if not _finite(f.ground_x, f.ground_y):
+            return f"track {f.track_id}: ground position is not finite"
+    return None
+
+
+@validator(Sighting)
+def _sighting(m: Any) -> str | None:
+    if not m.write_id:
+        return "write_id is empty"
+    if len(m.emotion_scores) not in (0, len(EMOTIONS)):
+        return f"{len(m.emotion_scores)} emotion scores (needs 0 or {len(EMOTIONS)})"
+    if len(m.encoding) not in (0, FACE_ENCODING_DIM):
+        return f"encoding of length {len(m.encoding)} (needs 0 or {FACE_ENCODING_DIM})"
+    if not _finite(m.x, m.y, m.time_s, *m.emotion_scores, *m.encoding):
+        return "a non-finite number"
+    return None if 0.0 <= m.confidence <= 1.0 else f"confidence {m.confidence} outside [0, 1]"
+
+
+@validator(CoveredCells)
+def _covered_cells(m: Any) -> str | None:
+    return None if m.write_id else "write_id is empty"
+
+
+@validator(DamageAssessment)
+def _damage(m: Any) -> str | None:
+    if not m.write_id:
+        return "write_id is empty"
+    return None if m.severity != DamageAssessment.SEVERITY_UNSPECIFIED else "severity unspecified"
+
+
+@validator(Ack)
+def _ack(m: Any) -> str | None:
+    return None if all(m.write_ids) else "an empty write_id"
+
+
+@validator(LocalModel)
+def _local_model(m: Any) -> str | None:
+    if not (math.isfinite(m.experience) and m.experience >= 0):
+        return f"experience {m.experience} is not a finite weight >= 0"
+    return _tensors_problem(m.tensors)
+
+
+@validator(GlobalModel)
+def _global_model(m: Any) -> str | None:
+    return _tensors_problem(m.tensors)
+
+
+# --------------------------------------------------------------------------- encode / decode
+
+
+def encode(msg: Message, *, check: bool = True) -> bytes:
+    """Serialize a payload, stamping ``schema = SCHEMA_VERSION`` when unset (it mutates ``msg``).
+
+    Validates first (``check``) so that a producer bug raises :class:`ValidationError` at its source
+    instead of being dropped silently by every consumer.
+    """
+    _full_name(msg)
+    if msg.schema == 0:
+        msg.schema = SCHEMA_VERSION
+    if check:
+        validate(msg)
+    return msg.SerializeToString()
+
+
+def decode(payload: bytes | bytearray | memoryview, expected: type[M], encoding: str | None = None) -> M:
+    """Parse and check one payload of type ``expected``; raise :class:`DecodeError` when it must be dropped.
+
+    ``encoding`` is the sample's encoding (a string, or a ``zenoh.Encoding``); None or empty skips
+    that check (e.g. for bytes read from a file). A bare ``application/protobuf`` is accepted.
+    """
+    name = _full_name(expected)
+    if encoding:
+        named = _named_type(encoding)
+        if named is not None and named != name:
+            raise DecodeError("encoding", f"encoding names {named}, expected {name}")
+    msg = expected()
+    try:
+        msg.ParseFromString(payload if isinstance(payload, bytes) else bytes(payload))
+    except (_pb_message.DecodeError, ValueError) as err:
+        raise DecodeError("parse", f"{name}: {len(payload)} bytes do not parse ({err})") from None
+    if msg.schema == 0:
+        raise DecodeError("schema", f"{name}: schema version missing")
+    if msg.schema > SCHEMA_VERSION:
+        raise DecodeError("schema", f"{name}: schema version {msg.schema} is newer than {SCHEMA_VERSION}")
+    reason = problem(msg)
+    if reason is not None:
+        raise DecodeError("invalid", f"{name}: {reason}")
+    return msg
+
+
+def decode_any(payload: bytes | bytearray | memoryview, encoding: str) -> Message:
+    """Decode a payload whose type is named only by its encoding (recorders, debugging tools)."""
+    named = _named_type(encoding)
+    if named is None or named not in MESSAGES:
+        raise DecodeError("encoding", f"encoding {str(encoding)!r} names no known message")
+    return decode(payload, MESSAGES[named], encoding)
+
+
+# --------------------------------------------------------------------------- array helpers
+
+
+def obs_to_msg(tick: int, episode: int, uav_id: int, values: np.ndarray) -> Observation:
+    """An :class:`Observation` of ``values`` flattened to float32 little-endian (bit-exact for float32)."""
+    flat = np.ascontiguousarray(values, dtype="<f4").reshape(-1)
+    return Observation(schema=SCHEMA_VERSION, tick=tick, episode=episode, uav_id=uav_id, dim=flat.size,
+                       values=flat.tobytes())
+
+
+def msg_to_obs(msg: Observation) -> np.ndarray:
+    """The observation vector of an :class:`Observation`: a new, writable float32 array of ``dim``."""
+    reason = _observation(msg)
+    if reason is not None:
+        raise ValidationError(f"Observation: {reason}")
+    return np.frombuffer(msg.values, dtype="<f4").astype(np.float32)
+
+
+def _byteswap(raw: bytes, itemsize: int) -> bytes:
+    """Reverse the byte order of each ``itemsize``-byte element (only big-endian hosts need it)."""
+    if itemsize == 1 or not raw:
+        return raw
+    return np.frombuffer(raw, dtype=np.uint8).reshape(-1, itemsize)[:, ::-1].tobytes()
+
+
+def _torch_dtypes() -> dict[str, torch.dtype]:
+    import torch
+
+    return {name: getattr(torch, name) for name in DTYPE_SIZES}
+
+
+def tensors_to_msgs(tensors: Mapping[str, torch.Tensor]) -> list[Tensor]:
+    """:class:`Tensor` messages of a state dict, raw bytes (exact bits, any device, one copy each)."""
+    import torch
+
+    names = {dtype: name for name, dtype in _torch_dtypes().items()}
+    out = []
+    for name, t in tensors.items():
+        dtype = names.get(t.dtype)
+        if dtype is None:
+            raise ValueError(f"tensor {name!r}: dtype {t.dtype} cannot go on the bus")
+        flat = t.detach().to("cpu").contiguous().reshape(-1)
+        raw = flat.view(torch.uint8).numpy().tobytes() if flat.numel() else b""
+        if _BIG_ENDIAN:
+            raw = _byteswap(raw, DTYPE_SIZES[dtype])
+        out.append(Tensor(name=name, shape=list(t.shape), dtype=dtype, data=raw))
+    return out
+
+
+def msgs_to_tensors(msgs: Iterable[Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict of :class:`Tensor` messages: new CPU tensors, bit-exact; invalid ones raise."""
+    import torch
+
+    dtypes = _torch_dtypes()
+    msgs = list(msgs)
+    reason = _tensors_problem(msgs)
+    if reason is not None:
+        raise ValidationError(reason)
+    out: dict[str, torch.Tensor] = {}
+    for m in msgs:
+        raw = m.data if not _BIG_ENDIAN else _byteswap(m.data, DTYPE_SIZES[m.dtype])
+        if not raw:  # torch cannot view an empty byte tensor as a wider dtype
+            out[m.name] = torch.empty(tuple(m.shape), dtype=dtypes[m.dtype])
+            continue
+        flat = torch.from_numpy(np.frombuffer(raw, dtype=np.uint8).copy())
+        out[m.name] = flat.view(dtypes[m.dtype]).reshape(tuple(m.shape))
+    return out

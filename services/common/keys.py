@@ -1,0 +1,108 @@
+"""Every key expression on the bus, in one place, under a mission id.
+
+```
+dreus/{m}/world/tick                env -> all        tick number, world time
+dreus/{m}/uav/{id}/obs              env -> uav        observation for one UAV
+dreus/{m}/uav/{id}/action           uav -> env        chosen action (a late or missing action = hover)
+dreus/{m}/uav/{id}/state            env -> db, any    position, collisions, status
+dreus/{m}/uav/{id}/camera           env -> detector   JPEG frame + pose
+dreus/{m}/perception/persons        detector -> face  person boxes with track ids
+dreus/{m}/perception/faces          face -> emotion   face crops
+dreus/{m}/sightings                 emotion -> db     survivor sighting
+dreus/{m}/cells                     env/uav -> db     covered cells
+dreus/{m}/damage                    env -> db         damage assessments
+dreus/{m}/acks/{role}/{id}          db -> sender      write ids applied (outbox acks)
+dreus/{m}/fl/local/{id}             uav -> aggregator local Q-network
+dreus/{m}/fl/global                 aggregator -> uav global Q-network
+dreus/{m}/alive/{role}/{id}         liveliness tokens: who is up
+```
+A mission id, role or id is 1-64 characters of letters, digits, '_' or '-': nothing that could
+widen a key expression (no '*', '$', '/').
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from services.common.config import ConfigError
+
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_name(what: str, value: object) -> str:
+    """``value`` as a key chunk, or a ConfigError naming ``what``."""
+    text = str(value)
+    if not _NAME.match(text):
+        raise ConfigError(f"{what}: {text!r} must be 1-64 letters, digits, '_' or '-'")
+    return text
+
+
+@dataclass(frozen=True)
+class Keys:
+    mission: str
+
+    def __post_init__(self) -> None:
+        check_name("mission", self.mission)
+
+    @property
+    def root(self) -> str:
+        return f"dreus/{self.mission}"
+
+    @property
+    def tick(self) -> str:
+        return f"{self.root}/world/tick"
+
+    def uav(self, uav_id: int | str, channel: str) -> str:
+        """``obs``, ``action``, ``state`` or ``camera`` of one UAV; ``uav_id='*'`` for all of them."""
+        if channel not in ("obs", "action", "state", "camera"):
+            raise ValueError(f"channel: {channel!r} is not a UAV channel")
+        chunk = "*" if uav_id == "*" else check_name("uav id", uav_id)
+        return f"{self.root}/uav/{chunk}/{channel}"
+
+    @property
+    def persons(self) -> str:
+        return f"{self.root}/perception/persons"
+
+    @property
+    def faces(self) -> str:
+        return f"{self.root}/perception/faces"
+
+    @property
+    def sightings(self) -> str:
+        return f"{self.root}/sightings"
+
+    @property
+    def cells(self) -> str:
+        return f"{self.root}/cells"
+
+    @property
+    def damage(self) -> str:
+        return f"{self.root}/damage"
+
+    def acks(self, role: str = "*", sender: int | str = "*") -> str:
+        r = "*" if role == "*" else check_name("role", role)
+        s = "*" if sender == "*" else check_name("id", sender)
+        return f"{self.root}/acks/{r}/{s}"
+
+    def fl_local(self, uav_id: int | str = "*") -> str:
+        chunk = "*" if uav_id == "*" else check_name("uav id", uav_id)
+        return f"{self.root}/fl/local/{chunk}"
+
+    @property
+    def fl_global(self) -> str:
+        return f"{self.root}/fl/global"
+
+    def alive(self, role: str = "*", ident: int | str = "*") -> str:
+        r = "*" if role == "*" else check_name("role", role)
+        i = "*" if ident == "*" else check_name("id", ident)
+        return f"{self.root}/alive/{r}/{i}"
+
+    def last_chunk(self, key: str) -> str:
+        """The last chunk of a concrete key (the id in ``.../alive/uav/7``)."""
+        return str(key).rsplit("/", 1)[-1]
+
+    def uav_of(self, key: str) -> int:
+        """The UAV id in ``dreus/{m}/uav/{id}/...``."""
+        parts = str(key).split("/")
+        return int(parts[3])

@@ -1,0 +1,43 @@
+"""Structured logs: one JSON object per line on stderr, with the service's role and id.
+
+A swarm is many processes; one line per event with fixed fields (time, level, service, message,
+then any extra fields) is what lets an operator grep, or a harness parse, all of them together.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+
+
+class JsonFormatter(logging.Formatter):
+    def __init__(self, service: str) -> None:
+        super().__init__()
+        self.service = service
+
+    def format(self, record: logging.LogRecord) -> str:
+        doc = {"t": round(time.time(), 3), "level": record.levelname.lower(), "service": self.service,
+               "msg": record.getMessage()}
+        doc.update(getattr(record, "fields", {}))
+        if record.exc_info:
+            doc["error"] = self.formatException(record.exc_info).splitlines()[-1]
+        return json.dumps(doc, default=str)
+
+
+def get_logger(service: str, level: int = logging.INFO) -> logging.Logger:
+    """The logger of one service process (idempotent)."""
+    log = logging.getLogger(f"dreus.{service}")
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(JsonFormatter(service))
+        log.addHandler(handler)
+        log.setLevel(level)
+        log.propagate = False
+    return log
+
+
+def event(log: logging.Logger, msg: str, level: int = logging.INFO, **fields: object) -> None:
+    """Log ``msg`` with extra structured fields."""
+    log.log(level, msg, extra={"fields": fields})

@@ -1,0 +1,108 @@
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Tick(_message.Message):
+    __slots__ = ("schema", "mission", "tick", "episode", "world_time_s", "deadline_ms")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    MISSION_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    WORLD_TIME_S_FIELD_NUMBER: _ClassVar[int]
+    DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    mission: str
+    tick: int
+    episode: int
+    world_time_s: float
+    deadline_ms: int
+    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., world_time_s: _Optional[float] = ..., deadline_ms: _Optional[int] = ...) -> None: ...
+
+class Observation(_message.Message):
+    __slots__ = ("schema", "tick", "episode", "uav_id", "dim", "values")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    UAV_ID_FIELD_NUMBER: _ClassVar[int]
+    DIM_FIELD_NUMBER: _ClassVar[int]
+    VALUES_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    tick: int
+    episode: int
+    uav_id: int
+    dim: int
+    values: bytes
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., dim: _Optional[int] = ..., values: _Optional[bytes] = ...) -> None: ...
+
+class Action(_message.Message):
+    __slots__ = ("schema", "tick", "uav_id", "action")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    UAV_ID_FIELD_NUMBER: _ClassVar[int]
+    ACTION_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    tick: int
+    uav_id: int
+    action: int
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., action: _Optional[int] = ...) -> None: ...
+
+class UavState(_message.Message):
+    __slots__ = ("schema", "tick", "episode", "uav_id", "x", "y", "z", "collisions", "reward", "status")
+    class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        STATUS_UNSPECIFIED: _ClassVar[UavState.Status]
+        FLYING: _ClassVar[UavState.Status]
+        HOVERING: _ClassVar[UavState.Status]
+        LOST: _ClassVar[UavState.Status]
+    STATUS_UNSPECIFIED: UavState.Status
+    FLYING: UavState.Status
+    HOVERING: UavState.Status
+    LOST: UavState.Status
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    UAV_ID_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    COLLISIONS_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    tick: int
+    episode: int
+    uav_id: int
+    x: int
+    y: int
+    z: int
+    collisions: int
+    reward: float
+    status: UavState.Status
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., x: _Optional[int] = ..., y: _Optional[int] = ..., z: _Optional[int] = ..., collisions: _Optional[int] = ..., reward: _Optional[float] = ..., status: _Optional[_Union[UavState.Status, str]] = ...) -> None: ...
+
+class CameraFrame(_message.Message):
+    __slots__ = ("schema", "tick", "uav_id", "jpeg", "x", "y", "z", "width", "height", "cell_m")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    UAV_ID_FIELD_NUMBER: _ClassVar[int]
+    JPEG_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    CELL_M_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    tick: int
+    uav_id: int
+    jpeg: bytes
+    x: float
+    y: float
+    z: float
+    width: int
+    height: int
+    cell_m: float
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., jpeg: _Optional[bytes] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., cell_m: _Optional[float] = ...) -> None: ...

@@ -1,0 +1,54 @@
+"""The bus's router process (``dreus router``): a Zenoh router in Python.
+
+There is no zenohd binary on any registry these machines reach, so the router is zenoh-python in
+``mode: router``, configured from ``deploy/zenoh/router.json5``. Several routers can be chained
+(``--connect`` to another router) for multi-host or multi-hop topologies.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+from pathlib import Path
+
+import zenoh
+
+from services.common.config import ConfigError
+from services.common.process import check_endpoint, shutdown_event
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "router.json5"
+
+
+def router_config(path: Path = DEFAULT_CONFIG, listen: list[str] | None = None,
+                  connect: list[str] | None = None) -> zenoh.Config:
+    try:
+        conf = zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh raises its own error type for a bad file
+        raise ConfigError(f"config: {path}: {str(exc).split(' at ')[0]}") from None
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
+    return conf
+
+
+def locators(session: zenoh.Session) -> list[str]:
+    """The endpoints the router really listens on (port 0 resolved), from its admin space."""
+    for reply in session.get(f"@/{session.info.zid()}/router"):
+        if reply.ok is not None:
+            return list(json.loads(reply.ok.payload.to_bytes()).get("locators", []))
+    return []
+
+
+def main(conf: zenoh.Config, stop: threading.Event | None = None) -> int:
+    """Run a router until ``stop`` is set; prints its endpoints as one JSON line first."""
+    stop = stop or shutdown_event()
+    with zenoh.open(conf) as session:
+        print(json.dumps({"router": str(session.info.zid()), "endpoints": locators(session)}), flush=True)
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(router_config()))

@@ -1,0 +1,160 @@
+"""The bus layer against a real Zenoh router process on a random loopback port."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig, zenoh_config
+from services.common.config import ConfigError
+from services.common.shaper import LinkRule, LinkShaper
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        endpoint = json.loads(line)["endpoints"][0]
+        yield endpoint
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        proc.wait(timeout=10)
+        assert time.monotonic() - start < 5.0, "the router must exit within 5 s of SIGTERM"
+        assert proc.returncode == 0
+
+
+def bus(endpoint: str, role: str, ident: int | str = 0, **kw) -> Bus:
+    return Bus(BusConfig(mission="t1", connect=(endpoint,), wait_s=5.0), role, ident, **kw)
+
+
+def test_typed_messages_cross_the_router(router):
+    got = []
+    with bus(router, "env") as env, bus(router, "uav", 1) as uav:
+        env.subscribe(env.keys.uav("*", "action"), codec.Action, lambda k, m: got.append((k, m.action)))
+        time.sleep(0.3)
+        for a in (3, 7, 10):
+            uav.publish(uav.keys.uav(1, "action"), codec.Action(tick=1, uav_id=1, action=a))
+        assert wait_for(lambda: len(got) == 3)
+    assert got == [("dreus/t1/uav/1/action", 3), ("dreus/t1/uav/1/action", 7), ("dreus/t1/uav/1/action", 10)]
+    assert env.counts["received"] == 3 and env.counts["dropped"] == 0
+
+
+def test_malformed_payloads_are_dropped_counted_and_the_service_keeps_running(router):
+    got = []
+    key = "dreus/t1/uav/2/action"
+    raw_config = zenoh_config(BusConfig(mission="t1", connect=(router,)))
+    with bus(router, "env") as env, zenoh.open(raw_config) as raw:
+        env.subscribe(key, codec.Action, lambda k, m: got.append(m.action))
+        time.sleep(0.3)
+        invalid = codec.Action(schema=1, tick=1, uav_id=2, action=99).SerializeToString()
+        raw.put(key, b"\xff\x00garbage")                                        # does not parse
+        raw.put(key, codec.encode(codec.Tick(mission="t1", tick=1)),
+                encoding=codec.encoding_of(codec.Tick))                          # another message type
+        raw.put(key, invalid, encoding=codec.encoding_of(codec.Action))          # parses, fails validation
+        raw.put(key, codec.Action(tick=1, uav_id=2, action=1).SerializeToString(),
+                encoding=codec.encoding_of(codec.Action))                        # schema 0: unversioned
+        raw.put(key, codec.encode(codec.Action(tick=2, uav_id=2, action=4)),
+                encoding=codec.encoding_of(codec.Action))                        # valid
+        assert wait_for(lambda: got == [4] and env.counts["dropped"] == 4)
+
+
+def test_a_failing_handler_is_counted_and_the_subscription_lives_on(router):
+    seen = []
+
+    def handler(key, msg):
+        seen.append(msg.action)
+        if msg.action == 0:
+            raise RuntimeError("boom")
+
+    with bus(router, "env") as env, bus(router, "uav", 3) as uav:
+        env.subscribe(env.keys.uav(3, "action"), codec.Action, handler)
+        time.sleep(0.3)
+        for a in (0, 5):
+            uav.publish(uav.keys.uav(3, "action"), codec.Action(tick=1, uav_id=3, action=a))
+        assert wait_for(lambda: seen == [0, 5])
+        assert env.counts["handler_errors"] == 1
+
+
+def test_liveliness_shows_who_is_up_and_a_killed_process_disappears(router):
+    script = textwrap.dedent(f"""
+        import time
+        from services.common.bus import Bus, BusConfig
+        b = Bus(BusConfig(mission="t1", connect=("{router}",)), "uav", 9).open()
+        print("up", flush=True)
+        time.sleep(60)
+    """)
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    events = []
+    try:
+        with bus(router, "env") as env:
+            env.watch_alive("uav", lambda ident, up: events.append((ident, up)))
+            assert child.stdout.readline().strip() == "up"
+            assert wait_for(lambda: "9" in env.alive("uav"))
+            os.kill(child.pid, signal.SIGKILL)
+            child.wait(5)
+            assert wait_for(lambda: "9" not in env.alive("uav"), timeout=8.0)
+            assert wait_for(lambda: ("9", False) in events)
+            assert ("9", True) in events
+    finally:
+        if child.poll() is None:
+            child.kill()
+
+
+def test_the_link_shaper_sits_in_the_publish_path(router):
+    got = []
+    key = "dreus/t1/uav/4/action"
+    shaper = LinkShaper([LinkRule(pattern="dreus/t1/uav/4/*", drop=1.0)], seed=0)
+    with bus(router, "env") as env, bus(router, "uav", 4, shaper=shaper) as uav:
+        env.subscribe(key, codec.Action, lambda k, m: got.append(m.action))
+        time.sleep(0.3)
+        assert uav.publish(key, codec.Action(tick=1, uav_id=4, action=2)) == "dropped"
+        shaper.set_rules([])
+        assert uav.publish(key, codec.Action(tick=2, uav_id=4, action=6)) == "sent"
+        assert wait_for(lambda: got == [6])
+    assert uav.stats()["shaper"]["dreus/t1/uav/4/*"]["dropped"] == 1
+
+
+def test_an_unreachable_router_is_a_clear_error_after_the_wait():
+    start = time.monotonic()
+    b = Bus(BusConfig(mission="t1", connect=("tcp/127.0.0.1:9",), wait_s=1.0), "uav", 0)
+    with pytest.raises(ConfigError, match=r"router: tcp/127.0.0.1:9 unreachable after 1 s"):
+        b.open()
+    assert time.monotonic() - start < 6.0
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"mission": "a/b"}, "mission: 'a/b' must be"), ({"connect": ("nowhere",)}, "endpoint: 'nowhere'"),
+    ({"connect": ()}, "connect: a client needs"), ({"mode": "server"}, "mode: 'server' is not one of"),
+])
+def test_bad_bus_configuration_names_the_field(kw, needle):
+    with pytest.raises(ConfigError, match=needle):
+        BusConfig(**kw)
+
+
+def test_bus_config_from_the_environment(monkeypatch):
+    monkeypatch.setenv("DREUS_ROUTER", "tcp/127.0.0.2:7447, tcp/127.0.0.3:7447")
+    monkeypatch.setenv("DREUS_MISSION", "quake-7")
+    cfg = BusConfig.from_env()
+    assert cfg.connect == ("tcp/127.0.0.2:7447", "tcp/127.0.0.3:7447") and cfg.keys.root == "dreus/quake-7"

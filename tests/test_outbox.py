@@ -1,0 +1,258 @@
+"""Outbox + idempotent receiver: effectively-once delivery over a lossy, duplicating link."""
+
+from __future__ import annotations
+
+import queue
+import random
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from services.common.outbox import IdempotentReceiver, Outbox, RetryPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class FakeClock:
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_exactly_once_across_receiver_restart(tmp_path: Path) -> None:
+    rng = random.Random(7)
+    clock = FakeClock()
+    rx_path = tmp_path / "rx.db"
+    rx = IdempotentReceiver(rx_path)
+    applied: list[str] = []
+    acks: list[str] = []
+    link = Counter()
+
+    def deliver(wid: str, key: str, payload: bytes) -> None:
+        if rx is None:  # receiver down: the message is lost on the way
+            return
+        rx.apply(wid, lambda: applied.append(wid))  # True (new) or False (seen): ack either way
+        if rng.random() >= 0.3:  # acks are lost too
+            acks.append(wid)
+
+    def send(wid: str, key: str, payload: bytes) -> None:
+        r = rng.random()
+        if r < 0.3:
+            link["dropped"] += 1
+            return
+        deliver(wid, key, payload)
+        if r > 0.85:  # duplicated on the way
+            link["duplicated"] += 1
+            deliver(wid, key, payload)
+
+    out = Outbox(tmp_path / "out.db", send, clock=clock, base_delay=0.2, max_delay=2.0, jitter_seed=1)
+    put_ids: set[str] = set()
+    for step in range(2000):
+        if step < 60:  # the producer keeps writing while the link misbehaves
+            for i in range(2):
+                put_ids.add(out.put("dreus/m1/sightings", f"s{step}-{i}".encode()))
+        if step == 20:  # receiver crashes (closed mid-stream) ...
+            rx.close()
+            rx = None
+        if step == 30:  # ... and comes back on the same file
+            rx = IdempotentReceiver(rx_path)
+        out.pump()
+        out.ack(acks)
+        acks.clear()
+        clock.t += 0.25
+        if step > 60 and out.pending() == 0:
+            break
+    assert out.pending() == 0
+    assert link["dropped"] > 0 and link["duplicated"] > 0
+    counts = Counter(applied)
+    assert set(counts) == put_ids
+    assert all(n == 1 for n in counts.values())
+    assert rx.count() == len(put_ids)
+    s = out.stats()
+    assert s["put"] == len(put_ids) and s["acked"] == len(put_ids) and s["pending"] == 0
+    assert s["sent"] > len(put_ids)  # resends happened
+    rx.close()
+    out.close()
+
+
+def test_reopen_after_close_without_ack_resends_everything(tmp_path: Path) -> None:
+    clock = FakeClock()
+    sent: list[tuple[str, str, bytes]] = []
+    with Outbox(tmp_path / "o.db", lambda *m: sent.append(m), clock=clock) as out:
+        ids = [out.put(f"k/{i}", bytes([i]) * 3) for i in range(10)]
+        assert out.pump() == 10
+        assert out.pump() == 0  # backing off now
+    sent.clear()
+    clock.t = 0.0  # a reboot: the monotonic clock starts over, stored next_try are in its "future"
+    with Outbox(tmp_path / "o.db", lambda *m: sent.append(m), clock=clock) as out:
+        assert out.pending() == 10
+        assert out.pump() == 10
+        assert sent == [(w, f"k/{i}", bytes([i]) * 3) for i, w in enumerate(ids)]
+        assert out.ack(ids) == 10 and out.pending() == 0
+
+
+def test_survives_a_hard_crash(tmp_path: Path) -> None:
+    """A process that dies right after put (no close, no WAL checkpoint) loses nothing."""
+    db = tmp_path / "crash.db"
+    code = (
+        "import os, sys\n"
+        "from services.common.outbox import Outbox\n"
+        "o = Outbox(sys.argv[1], lambda *m: None)\n"
+        "for i in range(5): o.put('dreus/m1/cells', b'c%d' % i, write_id='w%d' % i)\n"
+        "os._exit(0)\n"
+    )
+    subprocess.run([sys.executable, "-c", code, str(db)], cwd=ROOT, check=True, timeout=30)
+    sent: list[str] = []
+    with Outbox(db, lambda w, k, p: sent.append(w)) as out:
+        assert out.pending() == 5
+        out.pump()
+    assert sent == [f"w{i}" for i in range(5)]
+
+
+def test_backoff_grows_and_caps() -> None:
+    pol = RetryPolicy(base_delay=0.2, max_delay=2.0, jitter=0.0)
+    assert [pol.delay(a) for a in range(7)] == pytest.approx([0.2, 0.4, 0.8, 1.6, 2.0, 2.0, 2.0])
+    assert RetryPolicy(0.2, 2.0).delay(10_000) == pytest.approx(2.0)  # no overflow
+    jit = RetryPolicy(base_delay=0.2, max_delay=2.0, jitter=0.5)
+    assert jit.delay(3, 0.999) == pytest.approx(0.8, abs=1e-3) and jit.delay(20, 0.0) == 2.0
+    for bad in (dict(base_delay=0), dict(max_delay=0.1), dict(jitter=1.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RetryPolicy(**bad)
+
+
+def test_outbox_schedule_uses_backoff(tmp_path: Path) -> None:
+    clock = FakeClock(0.0)  # binary-exact steps and delays, so the schedule compares exactly
+    times: list[float] = []
+    out = Outbox(tmp_path / "b.db", lambda *m: times.append(clock.t), clock=clock,
+                 base_delay=0.25, max_delay=3.0, jitter=0.0)
+    out.put("k", b"x")
+    while clock.t < 20.0:
+        out.pump()
+        clock.t += 0.125
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+    assert gaps[:7] == [0.25, 0.5, 1.0, 2.0, 3.0, 3.0, 3.0]
+    assert max(gaps) == 3.0
+    out.close()
+
+
+def test_jitter_is_seeded_and_bounded(tmp_path: Path) -> None:
+    def schedule(seed: int, name: str) -> list[float]:
+        clock = FakeClock(0.0)
+        out = Outbox(tmp_path / name, lambda *m: None, clock=clock, jitter_seed=seed, jitter=0.2,
+                     base_delay=1.0, max_delay=4.0)
+        out.put("k", b"x")
+        nexts = []
+        for _ in range(6):
+            clock.t = out.next_due()
+            out.pump()
+            nexts.append(out.next_due() - clock.t)
+        out.close()
+        return nexts
+
+    a, b, c = schedule(3, "a.db"), schedule(3, "b.db"), schedule(4, "c.db")
+    assert a == b and a != c
+    for n, d in enumerate(a):
+        nominal = min(4.0, 2.0**n)
+        assert 0.8 * nominal - 1e-9 <= d <= nominal + 1e-9
+
+
+def test_send_exceptions_are_counted_not_raised(tmp_path: Path) -> None:
+    clock = FakeClock()
+
+    def broken(*_: object) -> None:
+        raise ConnectionError("router gone")
+
+    with Outbox(tmp_path / "e.db", broken, clock=clock) as out:
+        out.put("a", b"1")
+        out.put("b", b"2")
+        assert out.pump() == 0
+        assert out.stats()["send_errors"] == 2 and out.pending() == 2
+        assert out.pump() == 0 and out.stats()["send_errors"] == 2  # backed off, not a hot loop
+        clock.t += 1.0
+        out.pump()
+        assert out.stats()["send_errors"] == 4
+
+
+def test_ack_is_idempotent_and_put_dedups(tmp_path: Path) -> None:
+    with Outbox(tmp_path / "a.db", lambda *m: None) as out:
+        w = out.put("k", b"x", write_id="fixed")
+        assert out.put("k", b"other", write_id="fixed") == "fixed" and out.pending() == 1
+        assert out.ack(["nope"]) == 0
+        assert out.ack("fixed") == 1  # a bare string is one id, not its characters
+        assert out.ack([w, w]) == 0 and out.pending() == 0
+        assert out.stats()["put"] == 1 and out.stats()["acked"] == 1
+        with pytest.raises(ValueError, match="key"):
+            out.put("", b"x")
+
+
+def test_receiver_does_not_record_a_failed_apply(tmp_path: Path) -> None:
+    with IdempotentReceiver(tmp_path / "r.db") as rx:
+        with pytest.raises(RuntimeError):
+            rx.apply("w1", lambda: (_ for _ in ()).throw(RuntimeError("db full")))
+        assert not rx.seen("w1")
+        calls: list[int] = []
+        assert rx.apply("w1", lambda: calls.append(1)) is True
+        assert rx.apply("w1", lambda: calls.append(2)) is False
+        assert calls == [1] and rx.seen("w1")
+
+        def write_row() -> None:  # effect in the same transaction as the id
+            rx.connection.execute("CREATE TABLE IF NOT EXISTS cells (id TEXT)")
+            rx.connection.execute("INSERT INTO cells VALUES ('w2')")
+            raise ValueError("fails after writing")
+
+        with pytest.raises(ValueError):
+            rx.apply("w2", write_row)
+        assert not rx.seen("w2")
+    with IdempotentReceiver(tmp_path / "r.db") as rx:  # durable across reopen
+        assert rx.seen("w1") and rx.count() == 1
+        tables = rx.connection.execute("SELECT name FROM sqlite_master WHERE name='cells'").fetchall()
+        assert tables == []  # rolled back with the id
+
+
+def test_acks_from_another_thread_while_pumping(tmp_path: Path) -> None:
+    inbox: queue.Queue[str | None] = queue.Queue()
+    out = Outbox(tmp_path / "t.db", lambda w, k, p: inbox.put(w), base_delay=0.05, max_delay=0.2)
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def acker() -> None:
+        while True:
+            w = inbox.get()
+            if w is None:
+                return
+            try:
+                out.ack([w])
+            except BaseException as exc:  # noqa: BLE001 - surfaced by the assert below
+                errors.append(exc)
+
+    def pumper() -> None:
+        while not stop.is_set():
+            try:
+                out.pump()
+            except BaseException as exc:  # noqa: BLE001
+                errors.append(exc)
+            time.sleep(0.001)
+
+    threads = [threading.Thread(target=acker), threading.Thread(target=pumper)]
+    for t in threads:
+        t.start()
+    ids = {out.put("k", str(i).encode()) for i in range(300)}
+    deadline = time.monotonic() + 20
+    while out.pending() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    inbox.put(None)
+    for t in threads:
+        t.join(timeout=10)
+    assert not errors
+    assert out.pending() == 0
+    s = out.stats()
+    assert s["acked"] == len(ids) and s["send_errors"] == 0
+    out.close()
