@@ -69,7 +69,10 @@ def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict
         passes = 1 + 1 + int(dqn.double) + 2  # online fwd, target fwd, (double: online fwd), backward ~ 2x
         flops_update, flops_act = A * B * fps * passes, A * fps
         runs = []
-        for i in range(episodes + 1):
+        for i in range(2 * episodes + 1):
+            full = i > episodes
+            if i == episodes + 1:
+                _fill_replay(learner.replay)  # what every episode of a long run meets
             timing.update(seconds=0.0, updates=0)
             steps0 = learner.steps
             s = time.perf_counter()
@@ -78,25 +81,32 @@ def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict
             steps = learner.steps - steps0
             train_flops = timing["updates"] * flops_update
             total_flops = train_flops + steps * flops_act
-            runs.append({"episode": row["episode"], "warmup": i == 0, "steps": steps, "wall_s": wall,
+            runs.append({"episode": row["episode"], "warmup": i == 0, "full_replay": full, "steps": steps,
+                         "wall_s": wall,
                          "agent_steps_per_s": row["agent_steps_per_s"], "updates": timing["updates"],
                          "train_step_s": timing["seconds"], "train_share": timing["seconds"] / wall,
                          "train_gflops": train_flops / timing["seconds"] / 1e9 if timing["seconds"] else 0.0,
                          "overall_gflops": total_flops / wall / 1e9, "loadavg_1m": os.getloadavg()[0]})
-            log.log(f"{scenario} episode {i}{' (warm-up)' if i == 0 else ''}: "
+            tag = " (warm-up)" if i == 0 else " (full replay)" if full else ""
+            log.log(f"{scenario} episode {i}{tag}: "
                     f"{row['agent_steps_per_s']:,.0f} agent-steps/s, {timing['updates']} updates, "
                     f"train_step {timing['seconds']:.2f} of {wall:.2f} s, "
                     f"{runs[-1]['train_gflops']:.1f} GFLOP/s")
         tensors = [v for v in vars(learner.replay).values() if isinstance(v, torch.Tensor)]
         replay_bytes = sum(t.numel() * t.element_size() for t in tensors)
         rss = {"rss_mb": _vm_kb("VmRSS") / 1024, "peak_rss_mb": _vm_kb("VmHWM") / 1024}
-    measured = [r for r in runs if not r["warmup"]]
+    measured = [r for r in runs if not r["warmup"] and not r["full_replay"]]
     med = lambda key: float(statistics.median(r[key] for r in measured))  # noqa: E731
+    full_runs = [r for r in runs if r["full_replay"]]
+    full = {k: float(statistics.median(r[k] for r in full_runs))
+            for k in ("agent_steps_per_s", "train_gflops")}
     return {"config": {"scenario": scenario, "uavs": A, "episodes_measured": episodes, "warmup_episodes": 1,
                        "threads": THREADS, "hidden": list(dqn.hidden), "batch_size": B,
                        "train_freq": dqn.train_freq, "double": dqn.double, "layer_sizes": sizes,
                        "aggregator": "fedavg, k 6", "includes": "acting, env steps, replay, gradient steps"},
             "agent_steps_per_s": med("agent_steps_per_s"), "episodes": runs, "build_s": build_s,
+            "full_replay": {**full, "note": "after filling every agent's two rings to capacity: random "
+                                           "rows of a full 2.3 GB store cost more to gather"},
             "flops": {"per_sample_forward": fps, "per_gradient_step": flops_update,
                       "per_acting_step": flops_act,
                       "passes_per_gradient_step": passes,
@@ -108,6 +118,17 @@ def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict
                        "tensors": {k: list(v.shape) for k, v in vars(learner.replay).items()
                                    if isinstance(v, torch.Tensor) and v.dim() > 1}},
             "process": rss}
+
+
+def _fill_replay(replay) -> None:
+    """Fill both rings of every agent to capacity with random transitions (no new allocation)."""
+    g = torch.Generator().manual_seed(0)
+    for t in (replay.obs, replay.next_obs):
+        for a in range(t.shape[0]):
+            t[a].uniform_(-1.0, 1.0, generator=g)
+    replay.action.random_(0, 11, generator=g)
+    replay.regular_size.fill_(replay.regular_capacity)
+    replay.srmb_size.fill_(replay.srmb_capacity)
 
 
 def _best_gflops(fn, flops: float, repeats: int, inner: int) -> float:
@@ -218,6 +239,8 @@ def summary(report: dict) -> Table:
     c = h["config"]
     table.add_row(f"agent-steps/s, {c['scenario']}, {c['uavs']} UAVs", f"{h['agent_steps_per_s']:,.0f}",
                   f"median of {c['episodes_measured']} after 1 warm-up; learning included")
+    table.add_row("  same, replay full", f"{h['full_replay']['agent_steps_per_s']:,.0f}",
+                  f"{h['full_replay']['train_gflops']:.1f} GFLOP/s in train_step; what a long run sees")
     sb3 = report["peer"].get("result")
     if sb3:
         table.add_row("SB3 DQN, 1 agent, stub env", f"{sb3['agent_steps_per_s']:,.0f}",
@@ -278,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     ratio = report["peer"].get("ratio")
     report["targets"] = {
         "agent_steps_per_s >= 25,000": h["agent_steps_per_s"] >= 25_000,
+        "agent_steps_per_s >= 25,000 with a full replay": h["full_replay"]["agent_steps_per_s"] >= 25_000,
         "train_step GFLOP/s >= half of peak": report["gflops_ratio"] >= 0.5,
         "replay < 4 GB": h["replay"]["bytes"] < 4e9,
         "projected paper run < 1 h": seconds < 3600,

@@ -21,6 +21,7 @@ import math
 import torch
 from torch import Tensor
 
+from services.common.memory import advise_huge_pages
 from services.env.observe import ObsLayout
 
 
@@ -37,8 +38,8 @@ class Replay:
                  dtype: torch.dtype = torch.float32) -> None:
         self.n_agents, self.regular_capacity, self.srmb_capacity = n_agents, regular, srmb
         slots = regular + srmb
-        self.obs = torch.zeros(n_agents, slots, obs_dim, dtype=dtype)
-        self.next_obs = torch.zeros(n_agents, slots, obs_dim, dtype=dtype)
+        self.obs = _store(n_agents, slots, obs_dim, dtype)
+        self.next_obs = _store(n_agents, slots, obs_dim, dtype)
         self.action = torch.zeros(n_agents, slots, dtype=torch.int64)
         self.reward = torch.zeros(n_agents, slots)
         self.done = torch.zeros(n_agents, slots, dtype=torch.bool)
@@ -77,9 +78,13 @@ class Replay:
         flat = flat.view(-1)
         A, D = self.n_agents, self.obs.shape[-1]
         take = lambda t: t.view(-1, *t.shape[2:]).index_select(0, flat)  # noqa: E731
-        return (take(self.obs).view(A, batch, D).float(), take(self.action).view(A, batch),
-                take(self.reward).view(A, batch), take(self.next_obs).view(A, batch, D).float(),
-                take(self.done).view(A, batch), from_srmb)
+        # (gathering obs and next_obs on two threads halves this in isolation, but in the training
+        # loop the extra thread fights torch's own two for the two cores: 15k against 24k
+        # agent-steps/s on the paper preset, so it is not done)
+        obs = take(self.obs).view(A, batch, D).float()
+        next_obs = take(self.next_obs).view(A, batch, D).float()
+        return (obs, take(self.action).view(A, batch),
+                take(self.reward).view(A, batch), next_obs, take(self.done).view(A, batch), from_srmb)
 
     def state(self) -> dict[str, Tensor]:
         return {k: v for k, v in self.__dict__.items() if isinstance(v, Tensor)}
@@ -87,6 +92,15 @@ class Replay:
     def load_state(self, state: dict[str, Tensor]) -> None:
         for k, v in state.items():
             setattr(self, k, v.clone())
+
+
+
+
+def _store(n_agents: int, slots: int, obs_dim: int, dtype: torch.dtype) -> Tensor:
+    """A zeroed [A, slots, D] tensor, backed by huge pages where the kernel allows."""
+    t = torch.empty(n_agents, slots, obs_dim, dtype=dtype)
+    advise_huge_pages(t)
+    return t.zero_()
 
 
 class SignificanceSorter:
