@@ -134,11 +134,25 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# service processes: their modules (and their arguments) load only when that command runs
+SERVICES = {"env": ("services.env.service", "run the world as a service on the bus (lockstep ticks)"),
+            "uav": ("services.uav.service", "fly UAV agents (own DQN + SRMB each) as a service on the bus"),
+            "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus")}
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    import importlib
+
     from services.uav.policies import POLICIES
 
     p = _Parser(prog="dreus", description="DREUS: a deep-RL UAV swarm for disaster response")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    chosen = (argv if argv is not None else sys.argv[1:])[:1]
+    for name, (module, text) in SERVICES.items():
+        if chosen == [name]:
+            importlib.import_module(module).add_cli(sub)
+        else:
+            sub.add_parser(name, help=text)
 
     def scenario_args(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
@@ -223,7 +237,7 @@ def _positive(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as exc:

@@ -184,6 +184,10 @@ class Bus:
             event(self.log, msg, level=logging.WARNING, count=self.counts["dropped"], **fields)
 
     # ------------------------------------------------------------------ liveliness
+    def declare_alive(self, role: str, ident: int | str) -> None:
+        """One more liveliness token for this session (a UAV process announces each UAV it flies)."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(role, ident)))
+
     def alive(self, role: str) -> set[str]:
         """Ids of the ``role`` processes whose liveliness token is visible now."""
         replies = self.session.liveliness().get(self.keys.alive(role), timeout=1.0)

@@ -46,6 +46,12 @@ for _bits in range(1, 32):
 _DEBRIS_DELTAS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """The world seed of episode ``episode`` of a run seeded ``seed``: a pure function of both, so
+    a resumed run, or the env service, meets exactly the worlds an uninterrupted run would."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
 class World:
     """``n_envs`` independent disaster areas, each with ``config.uavs`` UAVs, stepped as one batch.
 

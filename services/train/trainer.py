@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -28,7 +27,7 @@ from services.aggregator.federated import AggregatorConfig, broadcast, make_aggr
 from services.common.config import ConfigError, check, rng_field
 from services.common.memory import keep_freed_memory
 from services.env.config import WorldConfig, load_scenario
-from services.env.world import World
+from services.env.world import World, episode_seed
 from services.train import checkpoint as ckpt
 from services.uav.dqn import BatchedDQN, DQNConfig
 
@@ -62,12 +61,6 @@ class TrainConfig:
         dqn["hidden"] = tuple(dqn["hidden"])
         aggregator = AggregatorConfig(**d.pop("aggregator"))
         return cls(**d, dqn=DQNConfig(**dqn), aggregator=aggregator)
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    """The world seed of an episode: a pure function of (run seed, episode), so a resumed run
-    meets exactly the worlds an uninterrupted one would."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
 class Trainer:

@@ -6,36 +6,40 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Tick(_message.Message):
-    __slots__ = ("schema", "mission", "tick", "episode", "world_time_s", "deadline_ms")
+    __slots__ = ("schema", "mission", "tick", "episode", "world_time_s", "deadline_ms", "mission_over")
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     MISSION_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     WORLD_TIME_S_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
+    MISSION_OVER_FIELD_NUMBER: _ClassVar[int]
     schema: int
     mission: str
     tick: int
     episode: int
     world_time_s: float
     deadline_ms: int
-    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., world_time_s: _Optional[float] = ..., deadline_ms: _Optional[int] = ...) -> None: ...
+    mission_over: bool
+    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., world_time_s: _Optional[float] = ..., deadline_ms: _Optional[int] = ..., mission_over: _Optional[bool] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("schema", "tick", "episode", "uav_id", "dim", "values")
+    __slots__ = ("schema", "tick", "episode", "uav_id", "dim", "values", "last")
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     EPISODE_FIELD_NUMBER: _ClassVar[int]
     UAV_ID_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
     VALUES_FIELD_NUMBER: _ClassVar[int]
+    LAST_FIELD_NUMBER: _ClassVar[int]
     schema: int
     tick: int
     episode: int
     uav_id: int
     dim: int
     values: bytes
-    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., dim: _Optional[int] = ..., values: _Optional[bytes] = ...) -> None: ...
+    last: bool
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., dim: _Optional[int] = ..., values: _Optional[bytes] = ..., last: _Optional[bool] = ...) -> None: ...
 
 class Action(_message.Message):
     __slots__ = ("schema", "tick", "uav_id", "action")
@@ -50,7 +54,7 @@ class Action(_message.Message):
     def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., action: _Optional[int] = ...) -> None: ...
 
 class UavState(_message.Message):
-    __slots__ = ("schema", "tick", "episode", "uav_id", "x", "y", "z", "collisions", "reward", "status")
+    __slots__ = ("schema", "tick", "episode", "uav_id", "x", "y", "z", "collisions", "reward", "status", "encounter")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATUS_UNSPECIFIED: _ClassVar[UavState.Status]
@@ -71,6 +75,7 @@ class UavState(_message.Message):
     COLLISIONS_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
+    ENCOUNTER_FIELD_NUMBER: _ClassVar[int]
     schema: int
     tick: int
     episode: int
@@ -81,7 +86,8 @@ class UavState(_message.Message):
     collisions: int
     reward: float
     status: UavState.Status
-    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., x: _Optional[int] = ..., y: _Optional[int] = ..., z: _Optional[int] = ..., collisions: _Optional[int] = ..., reward: _Optional[float] = ..., status: _Optional[_Union[UavState.Status, str]] = ...) -> None: ...
+    encounter: bool
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., x: _Optional[int] = ..., y: _Optional[int] = ..., z: _Optional[int] = ..., collisions: _Optional[int] = ..., reward: _Optional[float] = ..., status: _Optional[_Union[UavState.Status, str]] = ..., encounter: _Optional[bool] = ...) -> None: ...
 
 class CameraFrame(_message.Message):
     __slots__ = ("schema", "tick", "uav_id", "jpeg", "x", "y", "z", "width", "height", "cell_m")

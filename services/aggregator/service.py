@@ -1,0 +1,274 @@
+"""The federated aggregator as a bus service (``dreus aggregator``): rounds of local models in, globals out.
+
+Each UAV publishes ``LocalModel{round, uav_id, experience, tensors}`` on ``dreus/{m}/fl/local/{id}``
+for the round it contributes to (1, 2, ...). A round is aggregated, as in Flower's server loop, once
+``quorum`` UAVs have sent one (the latest per UAV wins), or ``deadline_s`` after its first model, with
+whatever has arrived: a swarm in a collapsed network must not wait forever for a lost UAV. The result
+goes out as ``GlobalModel`` on ``dreus/{m}/fl/global`` and is republished every ``republish_s``, so a
+UAV that (re)joins adopts it without asking. A model for an already aggregated round is stale and
+ignored. The round counter and the last global persist (written atomically *before* publishing, so
+a global any UAV has seen survives a crash): a restarted aggregator resumes where it was.
+
+Bus callbacks run on Zenoh's threads and only file models under a lock; aggregating (FedMA can take a
+while), the liveliness query of ``quorum 0`` and publishing happen in the ``run`` loop's thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from services.aggregator.federated import NAMES, AggregatorConfig, Model, make_aggregator, n_layers, stack
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError, check, rng_field
+from services.common.logs import event, get_logger
+from services.common.process import shutdown_event
+
+STATE_FORMAT, STATE_VERSION = "dreus-aggregator", 1
+POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class AggregatorServiceConfig:
+    aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
+    quorum: int = rng_field(0, 0, 100_000, doc="local models per round; 0 = the UAVs alive at its start")
+    deadline_s: float = rng_field(30.0, 0.0, 86_400.0, doc="aggregate what arrived this long after the first")
+    republish_s: float = rng_field(5.0, 0.0, 86_400.0, doc="republish the latest global this often")
+    state_path: str = rng_field("", doc="round counter + latest global (torch file); '' keeps it in memory")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not isinstance(self.aggregator, AggregatorConfig):
+            raise ConfigError(f"aggregator: expected an AggregatorConfig, got {self.aggregator!r}")
+        if self.aggregator.name == "none":
+            raise ConfigError("aggregator: 'none' needs no aggregator service")
+        for name in ("deadline_s", "republish_s"):  # 0 would mean aggregating or publishing in a busy loop
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name}: {getattr(self, name)!r} must be > 0")
+
+
+@dataclass
+class _Round:
+    first: float                                   # monotonic time of its first local model
+    need: int | None                               # None: quorum 0, not yet resolved from liveliness
+    models: dict[int, tuple[float, Model]] = field(default_factory=dict)  # uav id -> (experience, model)
+
+    def full(self) -> bool:
+        return self.need is not None and len(self.models) >= self.need
+
+
+def _layout(model: Model) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    return {k: (tuple(v.shape), v.dtype) for k, v in model.items()}
+
+
+def load_state(path: str) -> dict[str, Any]:
+    """The persisted state, or a fresh one when there is no file; a foreign file is a ConfigError."""
+    if not path or not os.path.exists(path):
+        return {"round": 0, "model": None, "generator": None}
+    try:
+        obj = torch.load(path, weights_only=True)
+    except Exception as exc:  # torch raises several types for a damaged file
+        raise ConfigError(f"state_path: {path} is not readable ({type(exc).__name__})") from None
+    if not isinstance(obj, dict) or obj.get("format") != STATE_FORMAT or obj.get("version") != STATE_VERSION:
+        raise ConfigError(f"state_path: {path} is not an aggregator state of version {STATE_VERSION}")
+    return obj
+
+
+def save_state(path: str, obj: dict[str, Any]) -> None:
+    """Temp file + ``os.replace``: a crash mid-write leaves the previous state intact."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = f"{path}.tmp"
+    torch.save({"format": STATE_FORMAT, "version": STATE_VERSION, **obj}, tmp)
+    os.replace(tmp, path)
+
+
+class AggregatorService:
+    """Collects local models per round, aggregates in ``run``'s thread, publishes and persists globals."""
+
+    def __init__(self, cfg: AggregatorServiceConfig, log: logging.Logger | None = None) -> None:
+        self.cfg = cfg
+        self.log = log or get_logger("aggregator.0")
+        self.strategy = make_aggregator(cfg.aggregator)
+        state = load_state(cfg.state_path)
+        self.last_round: int = int(state["round"])
+        self.global_model: Model | None = state["model"]
+        if state.get("generator") is not None and hasattr(self.strategy, "generator"):
+            self.strategy.generator.set_state(state["generator"])  # FedSGD's draws continue, not restart
+        self._lock = threading.Lock()
+        self._rounds: dict[int, _Round] = {}
+        self._counts = {"rounds": 0, "received": 0, "stale": 0, "rejected": 0}
+        self._ref = None if self.global_model is None else _layout(self.global_model)
+        self._published = float("-inf")
+        self.bus: Bus | None = None
+
+    # ------------------------------------------------------------------ bus side (Zenoh threads)
+    def attach(self, bus: Bus) -> None:
+        """Subscribe to the local models and republish a restored global at once."""
+        self.bus = bus
+        bus.subscribe(bus.keys.fl_local("*"), codec.LocalModel, self.on_local)
+        if self.global_model is not None:
+            self._publish()
+
+    def on_local(self, key: str, msg: Any) -> None:
+        """File one local model (a Zenoh callback: no blocking work here)."""
+        tensors = codec.msgs_to_tensors(msg.tensors)
+        with self._lock:
+            self._counts["received"] += 1
+            if msg.round <= self.last_round:
+                self._counts["stale"] += 1
+                return
+            rnd = self._rounds.get(msg.round)
+            ref = self._ref  # the last global's layout, else the round's first model's
+            if ref is None and rnd is not None:
+                ref = _layout(next(iter(rnd.models.values()))[1])
+            try:
+                n_layers(tensors)
+                if ref is not None and _layout(tensors) != ref:
+                    raise ValueError(f"layout {_layout(tensors)} differs from {ref}")
+            except ValueError as exc:
+                self._counts["rejected"] += 1
+                event(self.log, "rejected a local model", level=logging.WARNING, uav=msg.uav_id,
+                      round=msg.round, reason=str(exc)[:200])
+                return
+            if rnd is None:
+                rnd = self._rounds[msg.round] = _Round(time.monotonic(), self.cfg.quorum or None)
+            rnd.models[msg.uav_id] = (msg.experience, tensors)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, stop: threading.Event) -> None:
+        """Poll deadlines, quorums and the republish timer until ``stop`` is set."""
+        while not stop.is_set():
+            self.step()
+            stop.wait(POLL_S)
+
+    def step(self) -> None:
+        """One poll: resolve liveliness quorums, aggregate every ready round, republish when due."""
+        with self._lock:
+            unresolved = [r for r, rnd in self._rounds.items() if rnd.need is None]
+        if unresolved and self.bus is not None:
+            alive = 2  # a blocking query: never in a callback
+            with self._lock:
+                for r in unresolved:
+                    if r in self._rounds:
+                        self._rounds[r].need = alive
+        now = time.monotonic()
+        todo = None
+        with self._lock:
+            ready = {r: "quorum" if rnd.full() else "deadline" for r, rnd in self._rounds.items()
+                     if rnd.full() or now - rnd.first >= self.cfg.deadline_s}
+            if ready:
+                r = max(ready)  # the newest ready round; older pending ones are superseded by it
+                todo = (r, self._rounds[r], ready[r])
+                for old in [k for k in self._rounds if k < r]:
+                    self._counts["stale"] += len(self._rounds.pop(old).models)
+                del self._rounds[r]
+                self.last_round = r  # from now on models for r are stale, even while it aggregates
+        if todo is not None:
+            self._aggregate(*todo)
+        if self.global_model is not None and now - self._published >= self.cfg.republish_s:
+            self._publish()
+
+    def _aggregate(self, r: int, rnd: _Round, trigger: str) -> None:
+        """Aggregate, persist, then publish: a global any UAV has seen is already on disk."""
+        start = time.monotonic()
+        ids = sorted(rnd.models)
+        stacked = stack([rnd.models[i][1] for i in ids])
+        weights = None
+        if self.cfg.aggregator.weighted:
+            w = torch.tensor([rnd.models[i][0] for i in ids], dtype=torch.float64)
+            weights = w if float(w.sum()) > 0 else None  # no experience at all: count every UAV alike
+        model = self.strategy.aggregate(stacked, self.global_model, weights)
+        generator = getattr(self.strategy, "generator", None)
+        if self.cfg.state_path:  # persisted before anyone can see it
+            save_state(self.cfg.state_path, {"round": r, "aggregator": self.strategy.name, "model": model,
+                                             "generator": None if generator is None else generator.get_state()})
+        with self._lock:
+            self.global_model, self._ref = model, _layout(model)
+            self._counts["rounds"] += 1
+        self._publish()
+        chosen = getattr(self.strategy, "last_chosen", None)
+        event(self.log, "round aggregated", round=r, n=len(ids), uavs=ids, trigger=trigger,
+              seconds=round(start - rnd.first, 3), compute_s=round(time.monotonic() - start, 3),
+              **({} if chosen is None else {"chosen": [ids[i] for i in chosen.tolist()]}))
+
+    def _publish(self) -> None:
+        if self.bus is None or self.global_model is None:
+            return
+        self.bus.publish(self.bus.keys.fl_global, codec.GlobalModel(
+            round=self.last_round, aggregator=self.strategy.name,
+            tensors=codec.tensors_to_msgs(self.global_model)))
+        self._published = time.monotonic()
+
+    def stats(self) -> dict[str, int]:
+        with self._lock:
+            return {**self._counts, "last_round": self.last_round}
+
+
+def main(bus_cfg: BusConfig, cfg: AggregatorServiceConfig, stop: threading.Event | None = None) -> int:
+    """Serve until ``stop`` (default: SIGTERM / SIGINT); prints one JSON line once subscribed."""
+    stop = stop or shutdown_event()
+    svc = AggregatorService(cfg)  # a bad state file fails before waiting for the router
+    with Bus(bus_cfg, "aggregator", 0) as bus:
+        svc.attach(bus)
+        print(json.dumps({"aggregator": svc.strategy.name, "round": svc.last_round}), flush=True)
+        svc.run(stop)
+        event(svc.log, "stopped", **svc.stats())
+    return 0
+
+
+# ---------------------------------------------------------------------- CLI
+def _cmd(args: argparse.Namespace) -> int:
+    agg = AggregatorConfig(name=args.aggregator, fraction=args.fraction, weighted=args.weighted, seed=args.seed)
+    cfg = AggregatorServiceConfig(aggregator=agg, quorum=args.quorum, deadline_s=args.deadline,
+                                  republish_s=args.republish, state_path=args.state)
+    bus_cfg = BusConfig.from_env(mission=args.mission, connect=tuple(args.router) if args.router else None)
+    return main(bus_cfg, cfg)
+
+
+def add_cli(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``dreus aggregator`` on ``subparsers``; values are checked by the configs (exit 2)."""
+    ap = subparsers.add_parser("aggregator", help="run the federated aggregator service on the bus")
+    ap.add_argument("--mission", help="mission id (default $DREUS_MISSION or m1)")
+    ap.add_argument("--router", nargs="+", metavar="EP", help="router endpoints (default $DREUS_ROUTER)")
+    ap.add_argument("--aggregator", choices=NAMES, default="fedavg")
+    ap.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
+    ap.add_argument("--weighted", action="store_true", help="weight UAVs by their experience counts")
+    ap.add_argument("--quorum", type=int, default=0, help="models per round (0: the UAVs alive)")
+    ap.add_argument("--deadline", type=float, default=30.0, help="seconds after a round's first model")
+    ap.add_argument("--republish", type=float, default=5.0, help="seconds between republishing the global")
+    ap.add_argument("--state", default="", metavar="PATH", help="persist round + global model here")
+    ap.add_argument("--seed", type=int, default=0, help="seeds FedSGD's subset draws")
+    ap.set_defaults(func=_cmd)
+    return ap
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # as services.cli: one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _entry(argv: list[str] | None = None) -> int:
+    """``python -m services.aggregator.service ARGS`` = ``dreus aggregator ARGS``."""
+    parser = _OneLineParser(prog="dreus")
+    add_cli(parser.add_subparsers(dest="command", required=True, parser_class=_OneLineParser))
+    args = parser.parse_args(["aggregator", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"dreus: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_entry())

@@ -1,0 +1,165 @@
+"""The env service: owns the world and runs it in lockstep ticks over the bus.
+
+Each tick: publish the Tick, each live UAV's Observation, then wait for their Actions until the
+deadline (a late or missing action is hover), step the world, publish every UAV's state (with its
+reward and whether the step was an encounter, which the UAV learners need). After an episode's
+last step each UAV gets one more Observation marked ``last`` that completes its final transition.
+UAVs are known by their liveliness tokens ``dreus/{m}/alive/uav/{id}``: they may join and leave at
+any time, and a UAV without a token hovers. One JSON line per episode goes to stdout (the
+launcher's progress).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import check, rng_field
+from services.common.logs import event
+from services.common.process import shutdown_event
+from services.env.actions import HOVER
+from services.env.config import load_scenario
+from services.env.world import World, episode_seed
+
+
+@dataclass(frozen=True)
+class EnvServiceConfig:
+    scenario: str = "small"
+    overrides: dict = field(default_factory=dict)
+    episodes: int = rng_field(1, 1, 10_000_000)
+    seed: int = rng_field(0, 0, 2**32 - 1)
+    deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions")
+    wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+class EnvService:
+    def __init__(self, cfg: EnvServiceConfig) -> None:
+        """Everything that can fail on bad configuration happens here, before the bus is opened."""
+        self.cfg = cfg
+        self.world_cfg = load_scenario(cfg.scenario, **cfg.overrides)
+        self.world = World(self.world_cfg)
+        self._cond = threading.Condition()
+        self._actions: dict[int, tuple[int, int]] = {}  # uav id -> (tick, action)
+        self._alive: set[int] = set()
+        self.tick = 0
+
+    def _on_action(self, key: str, msg: codec.Action) -> None:
+        with self._cond:
+            self._actions[msg.uav_id] = (msg.tick, msg.action)
+            self._cond.notify_all()
+
+    def _on_alive(self, ident: str, up: bool) -> None:
+        if not ident.isdigit() or int(ident) >= self.world.n_agents:
+            return
+        with self._cond:
+            (self._alive.add if up else self._alive.discard)(int(ident))
+            self._cond.notify_all()
+
+    def _wait(self, ready, timeout: float, stop: threading.Event) -> bool:
+        end = time.monotonic() + timeout
+        with self._cond:
+            while not ready() and not stop.is_set():
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return True
+
+    def run(self, bus: Bus, stop: threading.Event) -> list[dict]:
+        self.bus = bus
+        keys, A = bus.keys, self.world.n_agents
+        self.bus.subscribe(keys.uav("*", "action"), codec.Action, self._on_action)
+        self.bus.watch_alive("uav", self._on_alive)
+        if not self._wait(lambda: len(self._alive) == A, self.cfg.wait_uavs_s, stop):
+            event(self.bus.log, "starting without every UAV", alive=sorted(self._alive), expected=A)
+        results, late_before = [], 0
+        for episode in range(self.cfg.episodes):
+            if stop.is_set():
+                break
+            obs, _ = self.world.reset(episode_seed(self.cfg.seed, episode))
+            done = False
+            while not done and not stop.is_set():
+                obs, done = self._step(obs, episode)
+            self._send_obs(obs, episode, last=True)
+            metrics = self.world.metrics()
+            row = {"episode": episode, "tick": self.tick, **{k: metrics[k] for k in (
+                "coverage_pct", "survivors_found_pct", "collisions", "reward")},
+                "late_actions": self.bus.counts["late_actions"] - late_before, "uavs_alive": len(self._alive)}
+            late_before = self.bus.counts["late_actions"]
+            print(json.dumps(row), flush=True)
+            results.append(row)
+        self.bus.publish(keys.tick, codec.Tick(mission=self.bus.cfg.mission, tick=self.tick + 1,
+                                               mission_over=True, world_time_s=self.tick * self.world_cfg.step_s))
+        return results
+
+    def _send_obs(self, obs: np.ndarray, episode: int, last: bool = False) -> list[int]:
+        self.tick += 1
+        with self._cond:
+            expected = sorted(self._alive)
+        for i in expected:
+            msg = codec.obs_to_msg(self.tick, episode, i, obs[i])
+            msg.last = last
+            self.bus.publish(self.bus.keys.uav(i, "obs"), msg)
+        return expected
+
+    def _step(self, obs: np.ndarray, episode: int) -> tuple[np.ndarray, bool]:
+        keys, cfg = self.bus.keys, self.cfg
+        self.bus.publish(keys.tick, codec.Tick(mission=self.bus.cfg.mission, tick=self.tick + 1,
+                                               episode=episode, deadline_ms=cfg.deadline_ms,
+                                               world_time_s=(self.tick + 1) * self.world_cfg.step_s))
+        expected = self._send_obs(obs, episode)
+        tick = self.tick
+        self._wait(lambda: all(self._actions.get(i, (0, 0))[0] == tick for i in expected),
+                   cfg.deadline_ms / 1000, threading.Event())
+        actions = np.full(self.world.n_agents, HOVER, dtype=np.intp)
+        with self._cond:
+            for i, (t, a) in self._actions.items():
+                if t == tick and i < len(actions):
+                    actions[i] = a
+        late = [i for i in expected if self._actions.get(i, (0, 0))[0] != tick]
+        if late:
+            self.bus.counts["late_actions"] += len(late)
+        obs, rewards, _, truncated, info = self.world.step(actions)
+        encounter = (info["collisions"] > 0) | (info["strikes"] > 0)
+        encounter[info["detections"]["uav"][info["detections"]["paid"]]] = True
+        status = np.where(actions == HOVER, codec.UavState.HOVERING, codec.UavState.FLYING)
+        for i in range(self.world.n_agents):
+            x, y, z = (int(v) for v in self.world.pos[i])
+            self.bus.publish(keys.uav(i, "state"), codec.UavState(
+                tick=tick, episode=episode, uav_id=i, x=x, y=y, z=z, reward=float(rewards[i]),
+                collisions=int(info["collisions"][i] > 0), status=int(status[i]), encounter=bool(encounter[i])))
+        return obs, bool(truncated.all())
+
+
+def main(bus_cfg: BusConfig, cfg: EnvServiceConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or shutdown_event()
+    service = EnvService(cfg)
+    with Bus(bus_cfg, "env", 0) as bus:
+        service.run(bus, stop)
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("env", help="run the world as a service on the bus (lockstep ticks)")
+    p.add_argument("--mission", default=None)
+    p.add_argument("--router", nargs="+", metavar="ENDPOINT")
+    p.add_argument("--scenario", default="small")
+    p.add_argument("--uavs", type=int)
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--deadline-ms", type=int, default=200)
+    p.add_argument("--wait-uavs", type=float, default=30.0)
+    p.set_defaults(func=lambda a: main(
+        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
+        EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
+                         episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs)))

@@ -1,0 +1,225 @@
+"""The UAV service: hosts 1..n UAV agents in one process, each flying with its own DQN + SRMB.
+
+For every tick the env sends each UAV its observation; once this process holds the observations
+of all its UAVs for a tick, it completes their previous transitions (the reward comes with the
+UAV's state of that tick), lets the batched learner train, then publishes one action per UAV. An
+observation marked ``last`` ends an episode: the learner's end-of-episode pass runs, and every K
+episodes each UAV submits its local model (``fl/local/{id}``, round = episodes / K). A global model
+with a newer round is adopted between two ticks; stale rounds are ignored; while no aggregator
+answers, the UAVs keep flying and learning with their local models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from services.aggregator.federated import broadcast
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError, check, rng_field
+from services.common.logs import event
+from services.common.process import shutdown_event
+from services.env.config import load_scenario
+from services.env.observe import ObsLayout
+from services.train.checkpoint import load_policy_params
+from services.uav.dqn import BatchedDQN, DQNConfig
+
+
+def parse_ids(text: str) -> tuple[int, ...]:
+    """'0-9' or '0,2,5-7' -> sorted distinct UAV ids; a ConfigError naming the bad part otherwise."""
+    ids: set[int] = set()
+    for part in str(text).split(","):
+        lo, _, hi = part.strip().partition("-")
+        if not lo.isdigit() or (hi and not hi.isdigit()) or (hi and int(hi) < int(lo)):
+            raise ConfigError(f"ids: {part.strip()!r} is not an id or a range like 0-9")
+        ids.update(range(int(lo), int(hi or lo) + 1))
+    return tuple(sorted(ids))
+
+
+@dataclass(frozen=True)
+class UavServiceConfig:
+    ids: tuple = (0,)
+    scenario: str = "small"
+    overrides: dict = field(default_factory=dict)
+    dqn: DQNConfig = field(default_factory=DQNConfig)
+    k: int = rng_field(6, 0, 1_000_000, doc="submit local models every K episodes (0: never)")
+    checkpoint: str = ""
+    seed: int = rng_field(0, 0, 2**32 - 1)
+    learn: bool = True
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not self.ids:
+            raise ConfigError("ids: at least one UAV id")
+
+
+class UavService:
+    def __init__(self, cfg: UavServiceConfig) -> None:
+        """Everything that can fail on bad configuration happens here, before the bus is opened."""
+        self.cfg = cfg
+        world_cfg = load_scenario(cfg.scenario, **cfg.overrides)
+        if max(cfg.ids) >= world_cfg.uavs:
+            raise ConfigError(f"ids: {max(cfg.ids)} is not a UAV of scenario {world_cfg.name} "
+                              f"(0..{world_cfg.uavs - 1})")
+        self.ids = list(cfg.ids)
+        self.row = {u: r for r, u in enumerate(self.ids)}
+        self.learner = BatchedDQN(len(self.ids), ObsLayout.of(world_cfg), world_cfg.size_z, cfg.dqn,
+                                  seed=cfg.seed + self.ids[0])
+        if cfg.checkpoint:
+            full = load_policy_params(cfg.checkpoint, world_cfg)
+            self.learner.load_params({k: v[self.ids] for k, v in full.items()})
+            self.learner.sync_target()
+        self._cond = threading.Condition()
+        self._obs: dict[int, dict[int, codec.Observation]] = {}  # tick -> row -> message
+        self._state: dict[int, dict[int, codec.UavState]] = {}
+        self._global: codec.GlobalModel | None = None
+        self.round = 0
+        self.episodes = 0
+        self.over = False
+
+    # ------------------------------------------------------------------ callbacks (Zenoh threads)
+    def _on_obs(self, key: str, msg: codec.Observation) -> None:
+        with self._cond:
+            if msg.uav_id in self.row:
+                self._obs.setdefault(msg.tick, {})[self.row[msg.uav_id]] = msg
+                self._cond.notify_all()
+
+    def _on_state(self, key: str, msg: codec.UavState) -> None:
+        with self._cond:
+            if msg.uav_id in self.row:
+                self._state.setdefault(msg.tick, {})[self.row[msg.uav_id]] = msg
+
+    def _on_tick(self, key: str, msg: codec.Tick) -> None:
+        if msg.mission_over:
+            with self._cond:
+                self.over = True
+                self._cond.notify_all()
+
+    def _on_global(self, key: str, msg: codec.GlobalModel) -> None:
+        with self._cond:
+            if msg.round > self.round:
+                self._global = msg
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, bus: Bus, stop: threading.Event) -> None:
+        self.bus = bus
+        keys = bus.keys
+        for u in self.ids:
+            self.bus.subscribe(keys.uav(u, "obs"), codec.Observation, self._on_obs)
+            self.bus.subscribe(keys.uav(u, "state"), codec.UavState, self._on_state)
+        self.bus.subscribe(keys.tick, codec.Tick, self._on_tick)
+        self.bus.subscribe(keys.fl_global, codec.GlobalModel, self._on_global)
+        for u in self.ids:
+            self.bus.declare_alive("uav", u)
+        previous: tuple[int, torch.Tensor, torch.Tensor] | None = None
+        while not stop.is_set():
+            tick, msgs = self._next_tick(stop)
+            if tick is None:
+                if self.over:
+                    break
+                continue
+            obs = torch.from_numpy(np.stack([codec.msg_to_obs(msgs[r]) for r in range(len(self.ids))]))
+            if previous is not None and self.cfg.learn:
+                self._learn(previous, obs)
+            self._adopt_global()
+            if msgs[0].last:
+                self._end_episode(msgs[0].episode)
+                previous = None
+                continue
+            actions = self.learner.act(obs)
+            for r, u in enumerate(self.ids):
+                self.bus.publish(keys.uav(u, "action"), codec.Action(tick=tick, uav_id=u, action=int(actions[r])))
+            previous = (tick, obs, actions)
+
+    def _next_tick(self, stop: threading.Event) -> tuple[int | None, dict]:
+        """The oldest tick for which every hosted UAV's observation has arrived (older partial ones
+        are dropped: the env has moved on and those UAVs hovered)."""
+        n = len(self.ids)
+        with self._cond:
+            end = time.monotonic() + 0.5
+            while not stop.is_set() and not self.over:
+                complete = [t for t, m in self._obs.items() if len(m) == n]
+                if complete:
+                    tick = min(complete)
+                    for t in [t for t in self._obs if t <= tick]:
+                        msgs = self._obs.pop(t)
+                    return tick, msgs
+                if time.monotonic() > end:
+                    break
+                self._cond.wait(0.05)
+        return None, {}
+
+    def _learn(self, previous: tuple[int, torch.Tensor, torch.Tensor], obs: torch.Tensor) -> None:
+        tick, prev_obs, actions = previous
+        deadline = time.monotonic() + 0.5  # the state of a tick is published before the next observations
+        with self._cond:
+            while len(self._state.get(tick, {})) < len(self.ids) and time.monotonic() < deadline:
+                self._cond.wait(0.01)
+            states = self._state.pop(tick, {})
+            for t in [t for t in self._state if t < tick]:
+                del self._state[t]
+        if len(states) < len(self.ids):
+            self.bus.counts["missing_states"] += 1
+            return
+        reward = torch.tensor([states[r].reward for r in range(len(self.ids))])
+        encounter = torch.tensor([states[r].encounter for r in range(len(self.ids))])
+        done = torch.zeros(len(self.ids), dtype=torch.bool)
+        self.learner.observe(prev_obs, actions, reward, obs, done, encounter)
+
+    def _end_episode(self, episode: int) -> None:
+        if self.cfg.learn:
+            self.learner.end_episode(episode)
+        self.episodes += 1
+        if self.cfg.k and self.episodes % self.cfg.k == 0:
+            contribution = self.episodes // self.cfg.k
+            for r, u in enumerate(self.ids):
+                local = {k: v[r].detach() for k, v in self.learner.params.items()}
+                self.bus.publish(self.bus.keys.fl_local(u), codec.LocalModel(
+                    round=contribution, uav_id=u, experience=float(self.learner.experience[r]),
+                    tensors=codec.tensors_to_msgs(local)))
+            event(self.bus.log, "local models submitted", round=contribution, uavs=self.ids)
+
+    def _adopt_global(self) -> None:
+        with self._cond:
+            msg, self._global = self._global, None
+        if msg is None or msg.round <= self.round:
+            return
+        model = codec.msgs_to_tensors(msg.tensors)
+        self.learner.load_params(broadcast(model, len(self.ids)))
+        self.round = msg.round
+        event(self.bus.log, "global model adopted", round=msg.round, aggregator=msg.aggregator)
+
+
+def main(bus_cfg: BusConfig, cfg: UavServiceConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or shutdown_event()
+    ident = f"{cfg.ids[0]}-{cfg.ids[-1]}"
+    service = UavService(cfg)
+    with Bus(bus_cfg, "uavproc", ident) as bus:
+        service.run(bus, stop)
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("uav", help="fly UAV agents (own DQN + SRMB each) as a service on the bus")
+    p.add_argument("--ids", required=True, help="UAV ids, e.g. 0-9 or 0,2,5-7")
+    p.add_argument("--mission", default=None)
+    p.add_argument("--router", nargs="+", metavar="ENDPOINT")
+    p.add_argument("--scenario", default="small")
+    p.add_argument("--uavs", type=int)
+    p.add_argument("--k", type=int, default=6)
+    p.add_argument("--checkpoint", default="", help="start from a model checkpoint (model.pt)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-learn", action="store_true", help="fly the policy without training it")
+    p.add_argument("--buffer-size", type=int, default=5000)
+    p.add_argument("--srmb-size", type=int, default=2000)
+    p.set_defaults(func=lambda a: main(
+        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
+        UavServiceConfig(ids=parse_ids(a.ids), scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
+                         k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn,
+                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size))))

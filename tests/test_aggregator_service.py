@@ -1,0 +1,219 @@
+"""The aggregator service as a real process on a real router: quorum, deadline, restart, shutdown."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+
+import pytest
+import torch
+
+from services.aggregator import federated
+from services.aggregator.federated import AggregatorConfig
+from services.aggregator.service import AggregatorServiceConfig
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError
+
+D, H = 12, 8
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield json.loads(proc.stdout.readline())["endpoints"][0]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
+def bus(endpoint: str, mission: str, role: str, ident: int | str = 0) -> Bus:
+    return Bus(BusConfig(mission=mission, connect=(endpoint,), wait_s=5.0), role, ident)
+
+
+def model(seed: int) -> dict[str, torch.Tensor]:
+    """A small Q-network in the real layout: D inputs, one hidden layer of H, 11 actions."""
+    g = torch.Generator().manual_seed(seed)
+    shapes = {"w0": (D, H), "b0": (H,), "w1": (H, 11), "b1": (11,)}
+    return {k: torch.randn(s, generator=g) for k, s in shapes.items()}
+
+
+def send(uav: Bus, rnd: int, uav_id: int, m: dict[str, torch.Tensor], experience: float = 1.0) -> None:
+    uav.publish(uav.keys.fl_local(uav_id), codec.LocalModel(
+        round=rnd, uav_id=uav_id, experience=experience, tensors=codec.tensors_to_msgs(m)))
+
+
+def close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.allclose(a[k], b[k]) for k in a)
+
+
+class Aggregator:
+    """``python -m services.aggregator.service`` as a child process, waited for until subscribed."""
+
+    def __init__(self, endpoint: str, mission: str, *args: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.aggregator.service", "--router", endpoint, "--mission", mission,
+             *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.ready = json.loads(self.proc.stdout.readline())
+        time.sleep(0.3)  # let the subscription reach the router
+
+    def terminate(self) -> list[dict]:
+        """SIGTERM; asserts a clean exit within 5 s and returns the structured log lines."""
+        self.proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, err = self.proc.communicate(timeout=10)
+        assert time.monotonic() - start < 5.0, "the aggregator must exit within 5 s of SIGTERM"
+        assert self.proc.returncode == 0, err
+        return [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.communicate(timeout=10)
+
+
+class Globals:
+    """Every GlobalModel seen on the mission, by arrival."""
+
+    def __init__(self, b: Bus) -> None:
+        self.got: list[tuple[float, int, dict[str, torch.Tensor]]] = []
+        self._lock = threading.Lock()
+        b.subscribe(b.keys.fl_global, codec.GlobalModel, self._on)
+
+    def _on(self, key: str, msg: codec.GlobalModel) -> None:
+        with self._lock:
+            self.got.append((time.monotonic(), msg.round, codec.msgs_to_tensors(msg.tensors)))
+
+    def of_round(self, r: int) -> list[tuple[float, dict[str, torch.Tensor]]]:
+        with self._lock:
+            return [(t, m) for t, rr, m in self.got if rr == r]
+
+    def rounds(self) -> set[int]:
+        with self._lock:
+            return {r for _, r, _ in self.got}
+
+    def clear(self) -> None:
+        with self._lock:
+            self.got.clear()
+
+
+def test_a_round_of_three_uavs_gives_their_fedavg_at_quorum(router):
+    with ExitStack() as stack:
+        uavs = [stack.enter_context(bus(router, "agg1", "uav", i)) for i in range(3)]
+        glob = Globals(stack.enter_context(bus(router, "agg1", "watch")))
+        agg = Aggregator(router, "agg1", "--quorum", "0", "--deadline", "20")  # quorum = UAVs alive
+        stack.callback(agg.kill)
+        locals_ = [model(i) for i in range(3)]
+        sent = time.monotonic()
+        for i, u in enumerate(uavs):
+            send(u, 1, i, locals_[i])
+            time.sleep(0.25)  # spread out, so that a round closed too early shows
+        assert wait_for(lambda: glob.of_round(1), timeout=5.0), "no global model well before the deadline"
+        t, g = glob.of_round(1)[0]
+        assert t - sent < 5.0
+        assert close(g, federated.fedavg(federated.stack(locals_)))
+        done = [e for e in agg.terminate() if e["msg"] == "round aggregated"]
+        assert [(e["round"], e["uavs"], e["trigger"]) for e in done] == [(1, [0, 1, 2], "quorum")]
+
+
+def test_the_deadline_aggregates_what_arrived(router):
+    with ExitStack() as stack:
+        uavs = [stack.enter_context(bus(router, "agg2", "uav", i)) for i in range(2)]
+        glob = Globals(stack.enter_context(bus(router, "agg2", "watch")))
+        agg = Aggregator(router, "agg2", "--quorum", "3", "--deadline", "1")
+        stack.callback(agg.kill)
+        locals_ = [model(10 + i) for i in range(2)]
+        sent = time.monotonic()
+        for i, u in enumerate(uavs):
+            send(u, 1, i, locals_[i])
+        assert wait_for(lambda: glob.of_round(1), timeout=5.0)
+        t, g = glob.of_round(1)[0]
+        assert 0.9 <= t - sent < 3.0, "aggregated at the deadline, not before (quorum 3) nor much after"
+        assert close(g, federated.fedavg(federated.stack(locals_)))
+        done = [e for e in agg.terminate() if e["msg"] == "round aggregated"]
+        assert [(e["n"], e["trigger"]) for e in done] == [(2, "deadline")]
+
+
+def test_a_restarted_aggregator_resumes_its_round_and_global(router, tmp_path):
+    state = str(tmp_path / "agg" / "state.pt")
+    args = ("--quorum", "2", "--deadline", "20", "--republish", "0.5", "--state", state)
+    with ExitStack() as stack:
+        uavs = [stack.enter_context(bus(router, "agg3", "uav", i)) for i in range(2)]
+        glob = Globals(stack.enter_context(bus(router, "agg3", "watch")))
+        first = Aggregator(router, "agg3", *args)
+        stack.callback(first.kill)
+        assert first.ready["round"] == 0
+        r1 = [model(20 + i) for i in range(2)]
+        for i, u in enumerate(uavs):
+            send(u, 1, i, r1[i])
+        assert wait_for(lambda: glob.of_round(1))
+        g1 = glob.of_round(1)[0][1]
+        first.kill()  # SIGKILL: nothing is flushed on the way out
+
+        glob.clear()
+        second = Aggregator(router, "agg3", *args)
+        stack.callback(second.kill)
+        assert second.ready["round"] == 1
+        assert wait_for(lambda: glob.of_round(1)), "the restored global is republished"
+        assert all(torch.equal(g1[k], glob.of_round(1)[0][1][k]) for k in g1)
+
+        for i, u in enumerate(uavs):  # a full quorum, but round 1 is done: stale, even for the new process
+            send(u, 1, i, model(90 + i))
+        time.sleep(0.8)
+        assert glob.rounds() == {1}
+        assert all(close(g, g1) for _, g in glob.of_round(1)), "round 1 was not aggregated again"
+        r2 = [model(30 + i) for i in range(2)]
+        for i, u in enumerate(uavs):
+            send(u, 2, i, r2[i])
+        assert wait_for(lambda: glob.of_round(2))
+        assert close(glob.of_round(2)[0][1], federated.fedavg(federated.stack(r2)))
+        stopped = [e for e in second.terminate() if e["msg"] == "stopped"][0]
+        assert (stopped["stale"], stopped["rounds"], stopped["last_round"]) == (2, 1, 2)
+
+
+def test_sigterm_ends_the_process_cleanly(router):
+    agg = Aggregator(router, "agg4")
+    try:
+        assert agg.ready == {"aggregator": "fedavg", "round": 0}
+        assert [e["msg"] for e in agg.terminate()][-1] == "stopped"
+    finally:
+        agg.kill()
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"quorum": -1}, r"^quorum: -1 is out of range"),
+    ({"deadline_s": 0.0}, r"^deadline_s: 0.0 must be > 0"),
+    ({"republish_s": -1.0}, r"^republish_s: "),
+    ({"aggregator": AggregatorConfig(name="none")}, r"^aggregator: 'none' needs no aggregator service"),
+])
+def test_bad_configuration_names_the_field(kw, needle):
+    with pytest.raises(ConfigError, match=needle):
+        AggregatorServiceConfig(**kw)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--quorum", "-1"], "quorum: -1"), (["--aggregator", "none"], "aggregator: 'none'"),
+])
+def test_the_cli_refuses_bad_values_in_one_line(args, needle):
+    out = subprocess.run([sys.executable, "-m", "services.aggregator.service", "--router", "tcp/127.0.0.1:9",
+                          *args], capture_output=True, text=True, timeout=30)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1, out.stderr
+    assert lines[0].startswith("dreus: error: ") and needle in lines[0]

@@ -1,0 +1,117 @@
+"""The swarm as separate processes: real router, env and UAV processes, random loopback ports."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+import pytest
+
+PY = [sys.executable, "-m", "services.cli"]
+SMALL_REPLAY = ["--buffer-size", "200", "--srmb-size", "100"]
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    proc = subprocess.Popen([*PY, "router", "--listen", "tcp/127.0.0.1:0"], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        yield json.loads(proc.stdout.readline())["endpoints"][0]
+    finally:
+        stop(proc)
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> float:
+    """Signal a process we started and return how long it took to exit."""
+    if proc.poll() is not None:
+        return 0.0
+    start = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        return 99.0
+    return time.monotonic() - start
+
+
+def uav(router: str, ids: str, mission: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*PY, "uav", "--ids", ids, "--scenario", "tiny", "--router", router, "--mission", mission,
+                             *SMALL_REPLAY, *extra], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def env(router: str, mission: str, episodes: int, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*PY, "env", "--scenario", "tiny", "--episodes", str(episodes), "--router", router,
+                             "--mission", mission, "--wait-uavs", "30", *extra], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_a_tiny_mission_runs_across_processes(router):
+    uavs = [uav(router, "0-1", "m1", "--k", "1"), uav(router, "2", "m1", "--k", "1")]
+    world = env(router, "m1", 2, "--deadline-ms", "1000")
+    try:
+        out, err = world.communicate(timeout=120)
+        assert world.returncode == 0, err
+        rows = [json.loads(line) for line in out.splitlines()]
+        assert [r["episode"] for r in rows] == [0, 1]
+        assert all(r["uavs_alive"] == 3 for r in rows)
+        assert sum(r["late_actions"] for r in rows) <= 4  # every UAV acted on (nearly) every tick
+        for p in uavs:  # the mission's end lets the UAV processes exit by themselves
+            p.wait(timeout=15)
+            assert p.returncode == 0
+            assert "local models submitted" in p.stderr.read()
+    finally:
+        for p in [*uavs, world]:
+            stop(p)
+
+
+def test_a_killed_uav_process_hovers_then_rejoins(router):
+    first, second = uav(router, "0-1", "m2", "--k", "0"), uav(router, "2", "m2", "--k", "0")
+    world = env(router, "m2", 8, "--deadline-ms", "300")
+    procs = [first, second, world]
+    try:
+        rows = [json.loads(world.stdout.readline())]
+        os.kill(second.pid, signal.SIGKILL)  # mid-mission
+        second.wait(5)
+        rows.append(json.loads(world.stdout.readline()))
+        rows.append(json.loads(world.stdout.readline()))
+        # UAV 2 hovers and the env stops waiting for it: (nearly) no late actions from the others
+        assert rows[-1]["uavs_alive"] == 2 and rows[-1]["late_actions"] <= 8
+        second = uav(router, "2", "m2", "--k", "0")
+        procs.append(second)
+        rest = [json.loads(line) for line in world.communicate(timeout=120)[0].splitlines()]
+        assert world.returncode == 0
+        assert len(rows) + len(rest) == 8  # the env kept ticking through it all
+        assert rest[-1]["uavs_alive"] == 3  # and UAV 2 is back
+    finally:
+        for p in procs:
+            stop(p)
+
+
+def test_sigterm_stops_every_service_within_5_s(router):
+    procs = [uav(router, "0-2", "m3"), env(router, "m3", 1000, "--deadline-ms", "100")]
+    time.sleep(4)
+    for p in procs:
+        assert p.poll() is None
+        assert stop(p) < 5.0
+        assert p.returncode == 0
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["uav", "--ids", "0-x"], "ids: '0-x' is not an id"),
+    (["uav", "--ids", "7", "--scenario", "tiny"], "ids: 7 is not a UAV of scenario tiny"),
+    (["env", "--mission", "a/b"], "mission: 'a/b' must be"),
+    (["env", "--router", "nowhere"], "endpoint: 'nowhere'"),
+    (["router", "--listen", "tcp/127.0.0.1:99999"], "endpoint: 'tcp/127.0.0.1:99999'"),
+])
+def test_bad_service_arguments_exit_2_with_one_line(args, needle):
+    result = subprocess.run([*PY, *args], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], result.stderr
