@@ -137,7 +137,8 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 # service processes: their modules (and their arguments) load only when that command runs
 SERVICES = {"env": ("services.env.service", "run the world as a service on the bus (lockstep ticks)"),
             "uav": ("services.uav.service", "fly UAV agents (own DQN + SRMB each) as a service on the bus"),
-            "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus")}
+            "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus"),
+            "up": ("services.launch", "start the whole swarm as separate processes and follow the mission")}
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:

@@ -16,7 +16,7 @@ import torch
 
 from services.aggregator import federated
 from services.aggregator.federated import AggregatorConfig
-from services.aggregator.service import AggregatorServiceConfig
+from services.aggregator.service import AggregatorService, AggregatorServiceConfig
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError
@@ -217,3 +217,44 @@ def test_the_cli_refuses_bad_values_in_one_line(args, needle):
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1, out.stderr
     assert lines[0].startswith("dreus: error: ") and needle in lines[0]
+
+
+def local_msg(rnd: int, uav_id: int, m: dict[str, torch.Tensor], experience: float = 1.0) -> codec.LocalModel:
+    return codec.LocalModel(round=rnd, uav_id=uav_id, experience=experience, tensors=codec.tensors_to_msgs(m))
+
+
+def test_weights_layouts_and_state_in_process(tmp_path):
+    """Without a bus: experience weights, a misshapen model refused, FedSGD's draws resumed from the state."""
+    state = str(tmp_path / "s.pt")
+    cfg = AggregatorServiceConfig(aggregator=AggregatorConfig(name="fedavg", weighted=True), quorum=2,
+                                  state_path=state)
+    svc = AggregatorService(cfg)
+    a, b = model(1), model(2)
+    svc.on_local("k", local_msg(1, 0, a, experience=3.0))
+    svc.on_local("k", local_msg(1, 1, {**b, "b1": torch.zeros(12)}))  # wrong shape: refused
+    svc.step()
+    assert svc.stats()["last_round"] == 0 and svc.stats()["rejected"] == 1
+    svc.on_local("k", local_msg(1, 1, b, experience=1.0))
+    svc.step()
+    assert close(svc.global_model, federated.fedavg(federated.stack([a, b]), torch.tensor([3.0, 1.0])))
+    svc.on_local("k", local_msg(1, 0, a))
+    assert svc.stats() == {"rounds": 1, "received": 4, "stale": 1, "rejected": 1, "failed": 0, "last_round": 1}
+
+    def rounds(svc: AggregatorService, rs: range) -> list[list[int]]:
+        chosen = []
+        for r in rs:
+            for i in range(8):
+                svc.on_local("k", local_msg(r, i, model(10 * r + i)))
+            svc.step()
+            chosen.append(svc.strategy.last_chosen.tolist())
+        return chosen
+
+    def sgd(path: str) -> AggregatorService:
+        agg = AggregatorConfig(name="fedsgd", fraction=0.25, seed=7)
+        return AggregatorService(AggregatorServiceConfig(aggregator=agg, quorum=8, state_path=path))
+
+    straight = rounds(sgd(str(tmp_path / "a.pt")), range(1, 5))
+    assert rounds(sgd(str(tmp_path / "b.pt")), range(1, 3)) == straight[:2]
+    resumed = sgd(str(tmp_path / "b.pt"))
+    assert resumed.last_round == 2 and resumed.global_round == 2
+    assert rounds(resumed, range(3, 5)) == straight[2:], "FedSGD's draws continue after a restart"

@@ -37,15 +37,20 @@ def _tensor(name: str = "w", shape: tuple[int, ...] = (2, 3)) -> fl_pb2.Tensor:
     return codec.tensors_to_msgs({name: torch.arange(float(np.prod(shape))).reshape(shape)})[0]
 
 
+def _last(msg: Message) -> Message:
+    msg.last = True
+    return msg
+
+
 # One fully populated, valid message of every payload type (every field set to a non-default value).
 SAMPLES: dict[str, Callable[[], Message]] = {
     "dreus.v1.Tick": lambda: world_pb2.Tick(
-        schema=1, mission="m1", tick=2**40 + 7, episode=3, world_time_s=12.5, deadline_ms=250),
-    "dreus.v1.Observation": lambda: codec.obs_to_msg(9, 2, 4, np.linspace(-1, 1, 27, dtype=np.float32)),
+        schema=1, mission="m1", tick=2**40 + 7, episode=3, world_time_s=12.5, deadline_ms=250, mission_over=True),
+    "dreus.v1.Observation": lambda: _last(codec.obs_to_msg(9, 2, 4, np.linspace(-1, 1, 27, dtype=np.float32))),
     "dreus.v1.Action": lambda: world_pb2.Action(schema=1, tick=9, uav_id=4, action=10),
     "dreus.v1.UavState": lambda: world_pb2.UavState(
         schema=1, tick=9, episode=2, uav_id=4, x=-1, y=5, z=3, collisions=2, reward=-0.5,
-        status=world_pb2.UavState.HOVERING),
+        status=world_pb2.UavState.HOVERING, encounter=True),
     "dreus.v1.CameraFrame": lambda: world_pb2.CameraFrame(
         schema=1, tick=9, uav_id=4, jpeg=JPEG, x=1.5, y=2.5, z=3.0, width=64, height=48, cell_m=2.0),
     "dreus.v1.PersonBoxes": lambda: perception_pb2.PersonBoxes(
@@ -384,7 +389,7 @@ def test_check_detects_a_proto_changed_without_regenerating(tmp_path: Path,
     proto = _proto_copy(tmp_path)
     v1 = proto / "dreus" / "v1"
     text = (v1 / "world.proto").read_text()
-    (v1 / "world.proto").write_text(text.replace("deadline_ms = 6;", "deadline_ms = 6;\n  bool late = 7;"))
+    (v1 / "world.proto").write_text(text.replace("deadline_ms = 6;", "deadline_ms = 6;\n  bool late = 99;"))
     (v1 / "fl.proto").unlink()
     (v1 / "extra.proto").write_text('syntax = "proto3";\npackage dreus.v1;\nmessage E {}\n')
     problems = protogen.check(protogen.PB_DIR, proto)

@@ -73,7 +73,7 @@ def test_a_tiny_mission_runs_across_processes(router):
 
 def test_a_killed_uav_process_hovers_then_rejoins(router):
     first, second = uav(router, "0-1", "m2", "--k", "0"), uav(router, "2", "m2", "--k", "0")
-    world = env(router, "m2", 8, "--deadline-ms", "300")
+    world = env(router, "m2", 500, "--deadline-ms", "300")
     procs = [first, second, world]
     try:
         rows = [json.loads(world.stdout.readline())]
@@ -85,10 +85,11 @@ def test_a_killed_uav_process_hovers_then_rejoins(router):
         assert rows[-1]["uavs_alive"] == 2 and rows[-1]["late_actions"] <= 8
         second = uav(router, "2", "m2", "--k", "0")
         procs.append(second)
-        rest = [json.loads(line) for line in world.communicate(timeout=120)[0].splitlines()]
-        assert world.returncode == 0
-        assert len(rows) + len(rest) == 8  # the env kept ticking through it all
-        assert rest[-1]["uavs_alive"] == 3  # and UAV 2 is back
+        deadline = time.monotonic() + 90
+        while rows[-1]["uavs_alive"] < 3 and time.monotonic() < deadline:  # the env kept ticking all along
+            rows.append(json.loads(world.stdout.readline()))
+        assert rows[-1]["uavs_alive"] == 3  # and UAV 2 is back
+        assert [r["episode"] for r in rows] == list(range(len(rows)))
     finally:
         for p in procs:
             stop(p)
@@ -115,3 +116,20 @@ def test_bad_service_arguments_exit_2_with_one_line(args, needle):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], result.stderr
+
+
+def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
+    out = tmp_path / "up"
+    result = subprocess.run([*PY, "up", "--scenario", "tiny", "--episodes", "2", "--per-process", "2", "--k", "1",
+                             "--deadline-ms", "1000", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "mission m1 complete: 2 episodes" in result.stdout
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [0, 1] and rows[-1]["uavs_alive"] == 3
+    assert '"round aggregated"' in (out / "aggregator.log").read_text()
+    assert "global model adopted" in (out / "uav-0-1.log").read_text()
+
+
+def test_dreus_up_refuses_bad_arguments():
+    result = subprocess.run([*PY, "up", "--episodes", "0"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "episodes: 0 must be at least 1" in result.stderr

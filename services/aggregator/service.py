@@ -36,7 +36,7 @@ from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 
 STATE_FORMAT, STATE_VERSION = "dreus-aggregator", 1
-POLL_S = 0.05
+POLL_S = 0.05  # deadlines and republishing are seconds apart: 50 ms is ample and costs nothing
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,6 @@ class AggregatorServiceConfig:
 
     def __post_init__(self) -> None:
         check(self)
-        if not isinstance(self.aggregator, AggregatorConfig):
-            raise ConfigError(f"aggregator: expected an AggregatorConfig, got {self.aggregator!r}")
         if self.aggregator.name == "none":
             raise ConfigError("aggregator: 'none' needs no aggregator service")
         for name in ("deadline_s", "republish_s"):  # 0 would mean aggregating or publishing in a busy loop
@@ -101,13 +99,13 @@ class AggregatorService:
         self.log = log or get_logger("aggregator.0")
         self.strategy = make_aggregator(cfg.aggregator)
         state = load_state(cfg.state_path)
-        self.last_round: int = int(state["round"])
-        self.global_model: Model | None = state["model"]
+        self.last_round: int = int(state["round"])  # the newest round closed (models for it are stale)
+        self.global_round, self.global_model = self.last_round, state["model"]  # the newest published
         if state.get("generator") is not None and hasattr(self.strategy, "generator"):
             self.strategy.generator.set_state(state["generator"])  # FedSGD's draws continue, not restart
         self._lock = threading.Lock()
         self._rounds: dict[int, _Round] = {}
-        self._counts = {"rounds": 0, "received": 0, "stale": 0, "rejected": 0}
+        self._counts = {"rounds": 0, "received": 0, "stale": 0, "rejected": 0, "failed": 0}
         self._ref = None if self.global_model is None else _layout(self.global_model)
         self._published = float("-inf")
         self.bus: Bus | None = None
@@ -157,7 +155,7 @@ class AggregatorService:
         with self._lock:
             unresolved = [r for r, rnd in self._rounds.items() if rnd.need is None]
         if unresolved and self.bus is not None:
-            alive = 2  # a blocking query: never in a callback
+            alive = max(1, len(self.bus.alive("uav")))  # a blocking query: never in a callback
             with self._lock:
                 for r in unresolved:
                     if r in self._rounds:
@@ -175,7 +173,12 @@ class AggregatorService:
                 del self._rounds[r]
                 self.last_round = r  # from now on models for r are stale, even while it aggregates
         if todo is not None:
-            self._aggregate(*todo)
+            try:
+                self._aggregate(*todo)
+            except Exception as exc:  # noqa: BLE001 - one bad round must not end the service
+                with self._lock:
+                    self._counts["failed"] += 1
+                event(self.log, "round failed", level=logging.ERROR, round=todo[0], error=repr(exc)[:200])
         if self.global_model is not None and now - self._published >= self.cfg.republish_s:
             self._publish()
 
@@ -194,7 +197,7 @@ class AggregatorService:
             save_state(self.cfg.state_path, {"round": r, "aggregator": self.strategy.name, "model": model,
                                              "generator": None if generator is None else generator.get_state()})
         with self._lock:
-            self.global_model, self._ref = model, _layout(model)
+            self.global_round, self.global_model, self._ref = r, model, _layout(model)
             self._counts["rounds"] += 1
         self._publish()
         chosen = getattr(self.strategy, "last_chosen", None)
@@ -206,7 +209,7 @@ class AggregatorService:
         if self.bus is None or self.global_model is None:
             return
         self.bus.publish(self.bus.keys.fl_global, codec.GlobalModel(
-            round=self.last_round, aggregator=self.strategy.name,
+            round=self.global_round, aggregator=self.strategy.name,
             tensors=codec.tensors_to_msgs(self.global_model)))
         self._published = time.monotonic()
 
@@ -239,7 +242,7 @@ def _cmd(args: argparse.Namespace) -> int:
 def add_cli(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``dreus aggregator`` on ``subparsers``; values are checked by the configs (exit 2)."""
     ap = subparsers.add_parser("aggregator", help="run the federated aggregator service on the bus")
-    ap.add_argument("--mission", help="mission id (default $DREUS_MISSION or m1)")
+    ap.add_argument("--mission", help="default $DREUS_MISSION or m1")
     ap.add_argument("--router", nargs="+", metavar="EP", help="router endpoints (default $DREUS_ROUTER)")
     ap.add_argument("--aggregator", choices=NAMES, default="fedavg")
     ap.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")

@@ -1,0 +1,173 @@
+"""``dreus up``: the whole swarm as separate OS processes on this machine.
+
+Starts a router (unless one is given), the aggregator, the UAV processes (``--per-process`` UAVs
+each) and the env, then follows the mission: a progress bar fed by the env's one-line-per-episode
+output, a UAV or aggregator process that dies is restarted (up to ``--restarts`` times each), and
+at the mission's end every process is stopped with SIGTERM. Exits 0 when the mission completed,
+1 naming the service that died and could not be restarted, 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+CLI = [sys.executable, "-m", "services.cli"]
+
+
+@dataclass
+class Service:
+    name: str
+    argv: list[str]
+    restartable: bool
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    log: Path | None = None
+
+    def start(self, stdout: int | None = None) -> None:
+        err = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 - lives with the process
+        self.proc = subprocess.Popen(self.argv, stdout=stdout if stdout is not None else subprocess.DEVNULL,
+                                     stderr=err, text=stdout is not None)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@dataclass
+class Mission:
+    scenario: str = "small"
+    uavs: int | None = None
+    episodes: int = 3
+    per_process: int = 5
+    aggregator: str = "fedavg"
+    k: int = 1
+    mission: str = "m1"
+    seed: int = 0
+    deadline_ms: int = 500
+    checkpoint: str = ""
+    router: str = ""
+    restarts: int = 2
+    out: Path = field(default_factory=lambda: Path("runs/up"))
+
+
+def start_router(logs: Path) -> tuple[Service, str]:
+    svc = Service("router", [*CLI, "router", "--listen", "tcp/127.0.0.1:0"], restartable=False, log=logs / "router.log")
+    svc.start(stdout=subprocess.PIPE)
+    line = svc.proc.stdout.readline()
+    if not line:
+        raise RuntimeError("router: did not start (see its log)")
+    return svc, json.loads(line)["endpoints"][0]
+
+
+def up(m: Mission, console: Console | None = None) -> int:
+    from services.common.config import ConfigError
+    from services.common.keys import check_name
+    from services.common.process import check_endpoint
+    from services.env.config import load_scenario
+
+    check_name("mission", m.mission)
+    if m.router:
+        check_endpoint(m.router)
+    for name in ("episodes", "per_process"):
+        if getattr(m, name) < 1:
+            raise ConfigError(f"{name}: {getattr(m, name)} must be at least 1")
+    console = console or Console()
+    world = load_scenario(m.scenario, **({"uavs": m.uavs} if m.uavs else {}))
+    m.out.mkdir(parents=True, exist_ok=True)
+    services: list[Service] = []
+    router_svc = None
+    if not m.router:
+        router_svc, m.router = start_router(m.out)
+        services.append(router_svc)
+    bus = ["--router", m.router, "--mission", m.mission]
+    scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
+    if m.aggregator != "none":
+        services.append(Service("aggregator", [*CLI, "aggregator", *bus, "--aggregator", m.aggregator,
+                                               "--state", str(m.out / "aggregator.pt")], True,
+                                log=m.out / "aggregator.log"))
+    for lo in range(0, world.uavs, m.per_process):
+        ids = f"{lo}-{min(lo + m.per_process, world.uavs) - 1}"
+        extra = ["--checkpoint", m.checkpoint] if m.checkpoint else []
+        services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
+                                               "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log"))
+    env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
+                          "--deadline-ms", str(m.deadline_ms)], False, log=m.out / "env.log")
+    for s in services[1 if router_svc else 0:]:
+        s.start()
+    env.start(stdout=subprocess.PIPE)
+    services.append(env)
+    rows: list[dict] = []
+    reader = threading.Thread(target=lambda: rows.extend(json.loads(line) for line in env.proc.stdout), daemon=True)
+    reader.start()
+    failed = None
+    try:
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console) as progress:
+            task = progress.add_task(f"mission {m.mission}: {world.uavs} UAVs on {world.name}", total=m.episodes,
+                                     last="starting")
+            while env.proc.poll() is None and failed is None:
+                time.sleep(0.2)
+                if rows:
+                    r = rows[-1]
+                    progress.update(task, completed=len(rows), last=(
+                        f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"
+                        f"  UAVs up {r['uavs_alive']}"))
+                for s in services[:-1]:
+                    if s.proc.poll() is not None:
+                        if s.restartable and s.restarts < m.restarts:
+                            s.restarts += 1
+                            s.start()
+                        else:
+                            failed = f"{s.name} died (exit code {s.proc.returncode})"
+            reader.join(timeout=2)
+            progress.update(task, completed=len(rows))
+    except KeyboardInterrupt:
+        failed = "interrupted"
+    finally:
+        for s in reversed(services):
+            s.stop()
+    (m.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    if failed == "interrupted":
+        return 130
+    if failed or env.proc.returncode != 0 or len(rows) < m.episodes:
+        console.print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out})")
+        return 1
+    console.print(f"mission {m.mission} complete: {len(rows)} episodes; last coverage {rows[-1]['coverage_pct']:.1f}%,"
+                  f" found {rows[-1]['survivors_found_pct']:.1f}% (logs and episodes.jsonl in {m.out})")
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start the whole swarm as separate processes and follow the mission")
+    p.add_argument("--scenario", default="small")
+    p.add_argument("--uavs", type=int)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--per-process", type=int, default=5, help="UAVs hosted by one UAV process")
+    p.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg")
+    p.add_argument("--k", type=int, default=1)
+    p.add_argument("--mission", default="m1")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--deadline-ms", type=int, default=500)
+    p.add_argument("--checkpoint", default="")
+    p.add_argument("--router", default="", help="use this router instead of starting one")
+    p.add_argument("--out", default="runs/up")
+    p.set_defaults(func=lambda a: up(Mission(
+        scenario=a.scenario, uavs=a.uavs, episodes=a.episodes, per_process=a.per_process, aggregator=a.aggregator,
+        k=a.k, mission=a.mission, seed=a.seed, deadline_ms=a.deadline_ms, checkpoint=a.checkpoint, router=a.router,
+        out=Path(a.out))))
