@@ -339,13 +339,18 @@ def main(argv: list[str] | None = None) -> int:
     }
     report["targets_note"] = ("memory_mb = the larger of tracemalloc current and RSS delta; the 1e6 and "
                               "200 MB targets come from the issue; the other thresholds are this bench's own")
+    return finish(report, a.out, "env_scaling.png", plot, summary, t_start)
+
+
+def finish(report: dict, out: Path, png_name: str, plot_fn, table_fn, t_start: float) -> int:
+    """Write a bench's JSON and PNG side by side and print its summary table (shared by the benches)."""
     report["bench_seconds"] = time.perf_counter() - t_start
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(report, indent=2) + "\n")
-    png = a.out.with_name("env_scaling.png")
-    plot(report, png)
-    Console(width=None if sys.stdout.isatty() else 120).print(summary(report))
-    log.log(f"wrote {a.out} and {png} in {report['bench_seconds']:.0f} s")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    png = out.with_name(png_name)
+    plot_fn(report, png)
+    Console(width=None if sys.stdout.isatty() else 120).print(table_fn(report))
+    log.log(f"wrote {out} and {png} in {report['bench_seconds']:.0f} s")
     return 0
 
 

@@ -28,7 +28,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from bench.env_bench import _vm_kb, machine, shared_dir
+from bench.env_bench import _vm_kb, finish, machine, shared_dir
 from services.aggregator.federated import AggregatorConfig
 from services.train.trainer import TrainConfig, Trainer
 from services.uav import qnet
@@ -309,14 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     report["targets_note"] = ("targets from the issue; in --quick mode they are judged on the small preset "
                               "and mean little")
-    report["bench_seconds"] = time.perf_counter() - t_start
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(report, indent=2) + "\n")
-    png = a.out.with_name("train.png")
-    plot(report, png)
-    Console(width=None if sys.stdout.isatty() else 120).print(summary(report))
-    log.log(f"wrote {a.out} and {png} in {report['bench_seconds']:.0f} s")
-    return 0
+    return finish(report, a.out, "train.png", plot, summary, t_start)
 
 
 if __name__ == "__main__":
