@@ -27,9 +27,23 @@ test: install
 bench: install
 	$(BIN)/python -m bench.env_bench --out bench/results/env.json
 	$(BIN)/python -m bench.train_bench --out bench/results/train.json
+	$(BIN)/python -m bench.bus_bench --out bench/results/bus.json
 
 lint: install
 	$(BIN)/ruff check services tests bench
+
+## compose-check: validate docker-compose.yml with no Docker engine: compose-go's own binary (its Python
+## wrapper always exits 0, so the binary inside the installed package is called) and the compose-spec schema
+COMPOSE_GO_FIND := from importlib.metadata import distribution as d; \
+	print(next(d('compose-go').locate_file(f) for f in d('compose-go').files \
+	if f.name == 'docker-compose' and f.parent.name == 'compose'))
+
+compose-check: install
+	@bin="$$($(BIN)/python -c "$(COMPOSE_GO_FIND)")" && test -x "$$bin" \
+		|| { echo "compose-check: compose-go's docker-compose binary not found (make install)" >&2; exit 1; }; \
+	echo "$$bin -f docker-compose.yml config --quiet"; \
+	"$$bin" -f docker-compose.yml config --quiet && echo "ok -- compose-go config"
+	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -1,10 +1,131 @@
-# The full swarm (router, db, aggregator, env, N uav, detector, face, emotion) arrives with the
-# services issue. Until then this file runs the one thing that exists: a baseline evaluation.
-# No Docker engine runs on the project's build machines; this file is validated, not run, there.
+# DREUS: the swarm as containers, one process per service, all talking over the Zenoh router.
+#
+#   docker compose up --build --abort-on-container-exit --exit-code-from env
+#
+# runs one mission (the env service exits when its episodes are done; the flags stop the rest then).
+# DREUS_MISSION (default m1) names the mission: `DREUS_MISSION=m2 docker compose up ...`.
+#
+# No Docker engine runs on the project's build machines: there this file is validated, not run
+# (`make compose-check`: compose-go's `config --quiet` and check-jsonschema's compose-spec schema;
+# tests/test_compose.py also checks every command against the real `dreus` argument parser).
+# The database (swarm database + REST API) and perception (detector, face, emotion) services
+# arrive with their issues.
+#
+# UAVs: the small preset flies 10 UAVs, split over two processes, uav-a (ids 0-4) and uav-b (ids
+# 5-9). Every UAV process needs its own id range, so they are separate services, not replicas of one
+# (do not `--scale` them: two replicas would fly the same ids). To fly more UAVs, copy a uav
+# service as uav-c with `--ids 10-14` (and its healthcheck's `uav 10-14`), add `--uavs 15` to the env
+# and to every uav command, and add uav-c to env's depends_on.
+
+name: dreus
+
+# Shared by the client services (everything but the router).
+x-client-env: &client-env
+  DREUS_ROUTER: tcp/router:7447
+  DREUS_MISSION: ${DREUS_MISSION:-m1}
+
+# Healthcheck probe: opens a bus session through the router (DREUS_ROUTER; the router's own
+# container has none set and so probes tcp/127.0.0.1:7447) and, given ROLE IDS (e.g. `uav 0-4`),
+# succeeds only when every such liveliness token dreus/{mission}/alive/ROLE/ID is on the bus.
+x-probe: &probe |-
+  import sys
+  from services.common.bus import Bus, BusConfig
+  role, ids = (sys.argv[1:] + ["router", "0"])[:2]
+  lo, _, hi = ids.partition("-")
+  need = {str(i) for i in range(int(lo), int(hi or lo) + 1)}
+  with Bus(BusConfig.from_env(wait_s=0), "probe", role) as bus:
+      sys.exit(0 if role == "router" or need <= bus.alive(role) else 1)
+
+# What every service has: the one image, built from deploy/Dockerfile.
+x-dreus: &dreus
+  image: dreus:${DREUS_TAG:-local}
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+  init: true
+  stop_grace_period: 20s
+
+# A UAV process: waits for the router and the aggregator (whose global model it starts rounds from).
+x-uav: &uav
+  <<: *dreus
+  environment: *client-env
+  restart: on-failure
+  depends_on:
+    router:
+      condition: service_healthy
+    aggregator:
+      condition: service_healthy
+
 services:
-  evaluate:
-    image: python:3.11-slim
-    working_dir: /app
+  router:
+    <<: *dreus
+    command: ["router", "--config", "deploy/zenoh/router.json5", "--listen", "tcp/0.0.0.0:7447"]
+    ports:
+      - "7447:7447"
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "python", "-c", *probe]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 20s
+
+  aggregator:
+    <<: *dreus
+    command: ["aggregator", "--aggregator", "fedavg", "--state", "/data/aggregator.pt"]
+    environment: *client-env
     volumes:
-      - .:/app
-    command: ["bash", "-c", "make run"]
+      - dreus-data:/data
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", *probe, "aggregator", "0"]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 30s
+
+  uav-a:
+    <<: *uav
+    command: ["uav", "--ids", "0-4", "--scenario", "small", "--k", "6",
+              "--checkpoint", "deploy/models/small-fedavg.pt"]
+    healthcheck:
+      test: ["CMD", "python", "-c", *probe, "uav", "0-4"]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 60s
+
+  uav-b:
+    <<: *uav
+    command: ["uav", "--ids", "5-9", "--scenario", "small", "--k", "6",
+              "--checkpoint", "deploy/models/small-fedavg.pt"]
+    healthcheck:
+      test: ["CMD", "python", "-c", *probe, "uav", "5-9"]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 60s
+
+  # The world: starts its episodes once every UAV is on the bus, exits 0 when they are done.
+  env:
+    <<: *dreus
+    command: ["env", "--scenario", "small", "--episodes", "12", "--deadline-ms", "500",
+              "--wait-uavs", "120"]
+    environment: *client-env
+    restart: "no"
+    depends_on:
+      router:
+        condition: service_healthy
+      aggregator:
+        condition: service_healthy
+      uav-a:
+        condition: service_healthy
+      uav-b:
+        condition: service_healthy
+
+volumes:
+  # Runs volume: the aggregator's state (/data/aggregator.pt) and, with its issue, the database file.
+  dreus-data:

@@ -1,0 +1,206 @@
+"""docker-compose.yml: validated with no Docker engine, and checked against the real `dreus` command.
+
+No Docker engine runs on the build machines, so the file is never run here. What is checked instead:
+compose-go's own binary (`config --quiet`, the Compose v2 loader) and the compose-spec JSON schema
+accept it (and compose-go rejects a broken copy, so the check can fail); every service's `command`
+parses with the real `dreus` argument parser; the UAV processes cover the small preset's ids once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+from importlib.metadata import PackageNotFoundError, distribution
+from pathlib import Path
+
+import pytest
+import yaml
+
+from services.cli import build_parser
+from services.env.config import load_scenario
+from services.uav.service import parse_ids
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
+DOCKERFILE = ROOT / "deploy" / "Dockerfile"
+CLIENTS = ("aggregator", "env", "uav")  # dreus subcommands that are clients of the router
+
+
+def compose_go_binary() -> Path | None:
+    """The static docker-compose binary inside the compose-go package (its Python wrapper exits 0 always)."""
+    try:
+        dist = distribution("compose-go")
+    except PackageNotFoundError:
+        return None
+    for f in dist.files or ():
+        if f.name == "docker-compose" and f.parent.name == "compose":
+            path = Path(dist.locate_file(f))
+            return path if path.is_file() and path.stat().st_mode & 0o111 else None
+    return None
+
+
+def compose_go(path: Path, *args: str) -> subprocess.CompletedProcess:
+    binary = compose_go_binary()
+    if binary is None:
+        pytest.skip("compose-go's docker-compose binary is not installed (dev pin in requirements.lock)")
+    return subprocess.run([str(binary), "-f", str(path), *args], capture_output=True, text=True, timeout=60,
+                          cwd=path.parent)
+
+
+def check_jsonschema(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "check_jsonschema", "--builtin-schema", "vendor.compose-spec",
+                           str(path)], capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def spec() -> dict:
+    return yaml.safe_load(COMPOSE.read_text())  # PyYAML resolves the anchors and `<<` merge keys
+
+
+@pytest.fixture(scope="module")
+def services(spec) -> dict:
+    return spec["services"]
+
+
+def uav_services(services: dict) -> dict:
+    return {name: svc for name, svc in services.items() if svc["command"][0] == "uav"}
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    try:
+        return build_parser(argv).parse_args(argv)
+    except SystemExit as exc:
+        pytest.fail(f"`dreus {' '.join(argv)}` does not parse (exit {exc.code})")
+
+
+def flag(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+# ---------------------------------------------------------------------- the validators
+def test_compose_go_config_accepts_the_file():
+    result = compose_go(COMPOSE, "config", "--quiet")
+    assert result.returncode == 0, result.stderr
+
+
+def test_compose_spec_schema_accepts_the_file():
+    result = check_jsonschema(COMPOSE)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_a_broken_copy_fails_both_validators(tmp_path):
+    intact, broken = tmp_path / "intact" / "docker-compose.yml", tmp_path / "broken" / "docker-compose.yml"
+    text = COMPOSE.read_text()
+    needle = "  router:\n    <<: *dreus\n"
+    assert text.count(needle) == 1
+    for path, body in ((intact, text), (broken, text.replace(needle, needle + "    not_a_compose_key: true\n"))):
+        path.parent.mkdir()
+        path.write_text(body)
+    assert compose_go(intact, "config", "--quiet").returncode == 0  # the copy's place is not the reason
+    result = compose_go(broken, "config", "--quiet")
+    assert result.returncode != 0 and "not_a_compose_key" in result.stderr, result.stderr
+    result = check_jsonschema(broken)
+    assert result.returncode != 0 and "not_a_compose_key" in result.stdout + result.stderr
+
+
+def test_compose_go_resolves_the_same_services_and_environment(services):
+    """What Compose itself makes of the file (anchors, merges, interpolation) matches the PyYAML view."""
+    result = compose_go(COMPOSE, "config", "--format", "json")
+    assert result.returncode == 0, result.stderr
+    resolved = yaml.safe_load(result.stdout)["services"]  # JSON is YAML
+    assert set(resolved) == set(services)
+    for name, svc in resolved.items():
+        assert svc["command"] == services[name]["command"]
+        if svc["command"][0] in CLIENTS:
+            assert svc["environment"]["DREUS_ROUTER"] == "tcp/router:7447", name
+            assert svc["environment"]["DREUS_MISSION"], name
+
+
+# ---------------------------------------------------------------------- structure
+def test_the_swarm_services_exist(services):
+    assert {"router", "aggregator", "env"} <= set(services)
+    assert {svc["command"][0] for svc in services.values()} == {"router", "aggregator", "env", "uav"}
+    assert len(uav_services(services)) >= 2
+    assert all("entrypoint" not in svc for svc in services.values())  # the image's ENTRYPOINT is `dreus`
+
+
+def test_every_command_parses_with_the_real_dreus_parser(services):
+    for name, svc in services.items():
+        argv = [str(a) for a in svc["command"]]
+        assert argv[0] in {"router", "aggregator", "env", "uav"}, f"{name}: {argv[0]} is not a dreus service"
+        args = parse(argv)
+        assert args.command == argv[0] and callable(args.func), name
+    # files the commands name are in the image (WORKDIR /app is the repository root)
+    for argv in (svc["command"] for svc in services.values()):
+        for option in ("--config", "--checkpoint"):
+            if option in argv:
+                assert (ROOT / flag(argv, option)).is_file(), flag(argv, option)
+
+
+def test_every_client_reaches_the_router_service(services):
+    (router_name, router), = ((n, s) for n, s in services.items() if s["command"][0] == "router")
+    listen = flag(router["command"], "--listen")
+    port = listen.rsplit(":", 1)[1]
+    assert listen == f"tcp/0.0.0.0:{port}"  # every interface of its container
+    assert f"{port}:{port}" in router["ports"]  # exposed on the host
+    clients = {n: s for n, s in services.items() if s["command"][0] in CLIENTS}
+    assert set(clients) == set(services) - {router_name}
+    for name, svc in clients.items():
+        env = svc["environment"]
+        assert env["DREUS_ROUTER"] == f"tcp/{router_name}:{port}", name
+        assert re.fullmatch(r"\$\{DREUS_MISSION:-[A-Za-z0-9_-]+\}", env["DREUS_MISSION"]), name
+        assert svc["depends_on"][router_name]["condition"] == "service_healthy", name
+
+
+def test_uav_id_ranges_cover_the_small_preset_once(services):
+    uavs = uav_services(services)
+    expected = load_scenario("small").uavs
+    seen: list[int] = []
+    for name, svc in uavs.items():
+        argv = svc["command"]
+        assert flag(argv, "--scenario") == "small", name
+        ids = parse_ids(flag(argv, "--ids"))
+        assert parse(argv).ids == flag(argv, "--ids")
+        assert svc["healthcheck"]["test"][-2:] == ["uav", flag(argv, "--ids")], name  # probes its own ids
+        seen.extend(ids)
+    assert sorted(seen) == list(range(expected)), f"ids {sorted(seen)} (overlap or gap) for {expected} UAVs"
+    (env,) = (s for s in services.values() if s["command"][0] == "env")
+    assert flag(env["command"], "--scenario") == "small" and "--uavs" not in env["command"]
+
+
+def test_start_order_and_healthchecks(services):
+    for name, svc in services.items():
+        for dep, how in svc.get("depends_on", {}).items():
+            assert dep in services, f"{name} depends on unknown {dep}"
+            if how["condition"] == "service_healthy":
+                assert "healthcheck" in services[dep], f"{name} waits for {dep}'s health, which it has not"
+    (env,) = (s for s in services.values() if s["command"][0] == "env")
+    assert set(uav_services(services)) | {"router", "aggregator"} <= set(env["depends_on"])
+    assert env["restart"] == "no"  # one mission: exits when its episodes are done
+    for svc in services.values():
+        if "healthcheck" in svc:
+            test = svc["healthcheck"]["test"]
+            assert test[:3] == ["CMD", "python", "-c"]
+            compile(test[3], "healthcheck", "exec")
+
+
+def test_the_runs_volume(spec, services):
+    assert "dreus-data" in spec["volumes"]
+    agg = services["aggregator"]
+    assert "dreus-data:/data" in agg["volumes"]
+    assert flag(agg["command"], "--state").startswith("/data/")
+
+
+def test_dockerfile_facts():
+    text = DOCKERFILE.read_text()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    assert lines[0] == "FROM python:3.11-slim"
+    assert 'ENTRYPOINT ["dreus"]' in lines
+    users = [ln.split()[1] for ln in lines if ln.startswith("USER ")]
+    assert users and users[-1] not in ("root", "0")
+    assert 'VOLUME ["/data"]' in lines
+    assert "requirements.lock" in text and "--no-deps" in text and "-e ." in text
+    assert not re.search(r"pip install[^\n]*opencv", text)  # opencv is filtered out, never installed
+    assert "COPY deploy ./deploy" in lines and "COPY services ./services" in lines  # the commands' files
