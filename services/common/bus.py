@@ -139,20 +139,28 @@ class Bus:
         self.close()
 
     # ------------------------------------------------------------------ pub/sub
-    def publish(self, key: str, msg: Any) -> str:
-        """Encode and put ``msg`` on ``key`` (through the link shaper if there is one)."""
+    def publish(self, key: str, msg: Any, drop_when_congested: bool = False) -> str:
+        """Encode and put ``msg`` on ``key`` (through the link shaper if there is one).
+
+        By default a full send queue blocks the publisher (Zenoh's BLOCK congestion control): a
+        lockstep tick must not lose an observation or an action to a momentary burst (with Zenoh's
+        default, DROP, 4-5% of a 150-UAV tick's observations were lost and each loss cost a whole
+        deadline). Streams where the newest sample is all that matters (camera frames) pass
+        ``drop_when_congested=True``. Loss on purpose is the link shaper's job.
+        """
         payload, encoding = codec.encode(msg), codec.encoding_of(msg)
         self.counts["published"] += 1
         if self.shaper is None:
-            self._put(key, payload, encoding)
+            self._put(key, payload, encoding, drop_when_congested)
             return "sent"
         self.shaper.flush()
-        return self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding))
+        return self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding, drop_when_congested))
 
-    def _put(self, key: str, payload: bytes, encoding: str) -> None:
+    def _put(self, key: str, payload: bytes, encoding: str, drop: bool) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            pub = self._publishers[key] = self.session.declare_publisher(key, encoding=encoding)
+            cc = zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK
+            pub = self._publishers[key] = self.session.declare_publisher(key, encoding=encoding, congestion_control=cc)
             self._declared.append(pub)
         pub.put(payload)
 
