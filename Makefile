@@ -16,10 +16,12 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
-## run: evaluate the shipped trained swarm on the small preset beside the baselines; picture + metrics
+## run: evaluate the shipped trained swarm on the small preset beside the baselines (picture + metrics),
+## then fly it as separate processes over Zenoh (router, aggregator, 2 UAV processes, env)
 run: install
 	$(BIN)/dreus evaluate --checkpoint deploy/models/small-fedavg.pt --scenario small --episodes 3 --seed 0 \
 		--out $(OUT) --picture
+	$(BIN)/dreus up --scenario small --episodes 2 --checkpoint deploy/models/small-fedavg.pt --out $(OUT)/up
 
 test: install
 	$(BIN)/python -m pytest -q -n 2 --durations=10

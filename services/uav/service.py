@@ -218,8 +218,14 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-learn", action="store_true", help="fly the policy without training it")
     p.add_argument("--buffer-size", type=int, default=5000)
     p.add_argument("--srmb-size", type=int, default=2000)
+    p.add_argument("--eps-start", type=float, help="initial exploration (default 1, or 0.05 from a checkpoint)")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         UavServiceConfig(ids=parse_ids(a.ids), scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
                          k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn,
-                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size))))
+                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a)))))
+
+
+def _eps(a: argparse.Namespace) -> float:
+    """A swarm that starts from a trained checkpoint explores little: it already knows how to fly."""
+    return a.eps_start if a.eps_start is not None else (0.05 if a.checkpoint else 1.0)
