@@ -1,6 +1,6 @@
 """Bus benchmark: the swarm as separate processes over the real Zenoh router on loopback, beside in-process.
 
-    python -m bench.bus_bench --out bench/results/bus.json [--procs 5] [--episodes 1] [--quick]
+    python -m bench.bus_bench --out bench/results/bus.json [--procs 2] [--episodes 1] [--quick]
 
 Per variant (UAVs acting only with ``--no-learn``, then learning), the bench starts a router
 (``services.launch.start_router``), the UAV processes (``dreus uav``, ``--k 0``, no aggregator), waits
@@ -201,12 +201,12 @@ def summary(report: dict) -> Table:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bus.json")
-    p.add_argument("--procs", type=int, help="UAV processes (default 5; 2 with --quick)")
+    p.add_argument("--procs", type=int, help="UAV processes (default 2, one per core of this machine)")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="small preset, 2 UAV processes (smoke test)")
     p.add_argument("--no-count-obs", action="store_true", help="the bench subscribes to the Tick only")
     a = p.parse_args(argv)
-    scenario, procs = ("small", a.procs or 2) if a.quick else ("paper", a.procs or 5)
+    scenario, procs = ("small", a.procs or 2) if a.quick else ("paper", a.procs or 2)
     cfg = load_scenario(scenario)
     t_start = time.perf_counter()
     sizes = message_sizes(cfg)
