@@ -122,7 +122,7 @@ def cmd_mobility_fit(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from services.common import router
 
-    return router.main(router.router_config(Path(args.config), args.listen, args.connect))
+    return router.main(router.router_config(Path(args.config), args.listen, args.connect, args.credentials))
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
@@ -219,6 +219,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                                             "router.json5"))
     ro.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (port 0: any)")
     ro.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="other routers to chain to")
+    ro.add_argument("--credentials", metavar="FILE", help="user:password lines; clients must log in "
+                    "(DREUS_USER / DREUS_PASSWORD)")
     ro.set_defaults(func=cmd_router)
 
     sc = sub.add_parser("scenario", help="print a scenario's validated configuration")

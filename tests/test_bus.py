@@ -158,3 +158,27 @@ def test_bus_config_from_the_environment(monkeypatch):
     monkeypatch.setenv("DREUS_MISSION", "quake-7")
     cfg = BusConfig.from_env()
     assert cfg.connect == ("tcp/127.0.0.2:7447", "tcp/127.0.0.3:7447") and cfg.keys.root == "dreus/quake-7"
+
+
+def test_a_router_with_credentials_admits_only_known_users(tmp_path):
+    creds = tmp_path / "users.txt"
+    creds.write_text("uav:s3cret\n")
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0",
+                             "--credentials", str(creds)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        endpoint = json.loads(proc.stdout.readline())["endpoints"][0]
+        good = BusConfig(mission="t1", connect=(endpoint,), user="uav", password="s3cret", wait_s=3.0)
+        with Bus(good, "uav", 0) as ok:
+            assert ok.session is not None
+        assert "s3cret" not in repr(good)
+        for user, password in (("uav", "wrong"), ("", "")):
+            bad = BusConfig(mission="t1", connect=(endpoint,), user=user, password=password, wait_s=1.0)
+            with pytest.raises(ConfigError, match="unreachable"):
+                Bus(bad, "uav", 1).open()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+    creds.write_text("no-colon-here\n")
+    result = subprocess.run([sys.executable, "-m", "services.cli", "router", "--credentials", str(creds)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "line 1 is not user:password" in result.stderr

@@ -133,3 +133,37 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
 def test_dreus_up_refuses_bad_arguments():
     result = subprocess.run([*PY, "up", "--episodes", "0"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "episodes: 0 must be at least 1" in result.stderr
+
+
+def test_malformed_payloads_on_every_subscribed_key_are_survived(router):
+    """Garbage on every key the env, UAV and aggregator processes subscribe to: the mission still completes."""
+    import zenoh
+
+    from services.common.bus import BusConfig, zenoh_config
+
+    mission = "m5"
+    agg = subprocess.Popen([*PY, "aggregator", "--router", router, "--mission", mission, "--deadline", "2"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    uavs = [uav(router, "0-2", mission, "--k", "1")]
+    world = env(router, mission, 3, "--deadline-ms", "1000")
+    keys = [f"dreus/{mission}/uav/{i}/{ch}" for i in range(3) for ch in ("obs", "action", "state")]
+    keys += [f"dreus/{mission}/world/tick", f"dreus/{mission}/fl/global", f"dreus/{mission}/fl/local/0"]
+    try:
+        with zenoh.open(zenoh_config(BusConfig(mission=mission, connect=(router,)))) as raw:
+            end = time.monotonic() + 60
+            while world.poll() is None and time.monotonic() < end:
+                for k in keys:
+                    raw.put(k, b"\x08\x01garbage\xff", encoding="application/protobuf;dreus.v1.Action")
+                    raw.put(k, b"not protobuf at all")
+                time.sleep(0.05)
+        out, err = world.communicate(timeout=60)
+        assert world.returncode == 0, err
+        assert [json.loads(line)["episode"] for line in out.splitlines()] == [0, 1, 2]
+        assert "dropped a malformed message" in err
+        uavs[0].wait(timeout=15)
+        assert uavs[0].returncode == 0 and "dropped a malformed message" in uavs[0].stderr.read()
+        assert agg.poll() is None  # still serving
+    finally:
+        for p in [*uavs, world, agg]:
+            stop(p)
+    assert "dropped a malformed message" in agg.stderr.read()

@@ -25,7 +25,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
@@ -46,6 +46,9 @@ class BusConfig:
     listen: tuple = ()
     wait_s: float = rng_field(30.0, 0.0, 86_400.0, doc="how long to wait for the router at start")
     lease_ms: int = rng_field(3000, 100, 600_000, doc="a silent link is declared dead after this")
+    # credentials for a router started with --credentials (Zenoh user/password authentication)
+    user: str = ""
+    password: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
         check(self)
@@ -54,6 +57,8 @@ class BusConfig:
             check_endpoint(ep)
         if self.mode == "client" and not self.connect:
             raise ConfigError("connect: a client needs at least one router endpoint")
+        if bool(self.user) != bool(self.password):
+            raise ConfigError("password: user and password go together")
 
     @property
     def keys(self) -> Keys:
@@ -61,8 +66,12 @@ class BusConfig:
 
     @classmethod
     def from_env(cls, **overrides: Any) -> BusConfig:
-        """``DREUS_ROUTER`` (comma-separated endpoints) and ``DREUS_MISSION``, then overrides."""
+        """``DREUS_ROUTER`` (comma-separated endpoints), ``DREUS_MISSION``, ``DREUS_USER`` and
+        ``DREUS_PASSWORD``, then overrides."""
         env: dict[str, Any] = {}
+        for var, name in (("DREUS_USER", "user"), ("DREUS_PASSWORD", "password")):
+            if os.environ.get(var):
+                env[name] = os.environ[var]
         if os.environ.get("DREUS_ROUTER"):
             env["connect"] = tuple(e.strip() for e in os.environ["DREUS_ROUTER"].split(",") if e.strip())
         if os.environ.get("DREUS_MISSION"):
@@ -83,6 +92,9 @@ def zenoh_config(cfg: BusConfig, connect_timeout_ms: int = 1000) -> zenoh.Config
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", str(cfg.lease_ms))
     conf.insert_json5("adminspace/enabled", "true")
+    if cfg.user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(cfg.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(cfg.password))
     return conf
 
 

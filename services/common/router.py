@@ -21,7 +21,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "rou
 
 
 def router_config(path: Path = DEFAULT_CONFIG, listen: list[str] | None = None,
-                  connect: list[str] | None = None) -> zenoh.Config:
+                  connect: list[str] | None = None, credentials: str | None = None) -> zenoh.Config:
+    """The router's Zenoh config; ``credentials``: a file of ``user:password`` lines that clients must
+    present (Zenoh's user/password authentication), checked to exist and be well formed."""
     try:
         conf = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own error type for a bad file
@@ -30,7 +32,21 @@ def router_config(path: Path = DEFAULT_CONFIG, listen: list[str] | None = None,
         conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
+    if credentials:
+        check_credentials(Path(credentials))
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(credentials).resolve())))
     return conf
+
+
+def check_credentials(path: Path) -> None:
+    try:
+        lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    except OSError as exc:
+        raise ConfigError(f"credentials: cannot read {path} ({exc.strerror})") from None
+    for n, line in enumerate(lines, 1):
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise ConfigError(f"credentials: {path} line {n} is not user:password")
 
 
 def locators(session: zenoh.Session) -> list[str]:
