@@ -182,3 +182,17 @@ def test_a_router_with_credentials_admits_only_known_users(tmp_path):
     result = subprocess.run([sys.executable, "-m", "services.cli", "router", "--credentials", str(creds)],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "line 1 is not user:password" in result.stderr
+
+
+def test_typed_queries_get_valid_replies_only(router):
+    with bus(router, "db") as db, bus(router, "uav", 5) as client, \
+            zenoh.open(zenoh_config(BusConfig(mission="t1", connect=(router,)))) as raw:
+        db.queryable("dreus/t1/db/tick", lambda key: codec.Tick(mission="t1", tick=42))
+        db.queryable("dreus/t1/db/broken", lambda key: 1 / 0)
+        raw.declare_queryable("dreus/t1/db/garbage", lambda q: q.reply("dreus/t1/db/garbage", b"\xff\xfe"))
+        time.sleep(0.3)
+        assert [m.tick for m in client.query("dreus/t1/db/tick", codec.Tick)] == [42]
+        assert client.query("dreus/t1/db/broken", codec.Tick, timeout=1.0) == []
+        assert db.counts["handler_errors"] == 1
+        assert client.query("dreus/t1/db/garbage", codec.Tick, timeout=1.0) == []
+        assert client.counts["dropped"] == 1

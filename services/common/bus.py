@@ -197,6 +197,36 @@ class Bus:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
+    # ------------------------------------------------------------------ queries
+    def queryable(self, key: str, handler: Callable[[str], Any]) -> None:
+        """Answer ``get``s on ``key`` with the protobuf message ``handler(selector_key)`` returns
+        (None: no answer); a handler that raises is counted and logged, and the query gets no reply."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                msg = handler(str(query.key_expr))
+            except Exception as exc:  # noqa: BLE001 - a handler bug must not kill the service
+                self.counts["handler_errors"] += 1
+                self._warn(f"queryable:{key}", "queryable failed", key=key, error=f"{type(exc).__name__}: {exc}")
+                return
+            if msg is not None:
+                query.reply(key, codec.encode(msg), encoding=codec.encoding_of(msg))
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, msg_type: type, timeout: float = 2.0) -> list[Any]:
+        """``get`` on ``key``: every valid ``msg_type`` reply (malformed ones are dropped and counted)."""
+        out = []
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is None:
+                continue
+            try:
+                out.append(codec.decode(reply.ok.payload.to_bytes(), msg_type, str(reply.ok.encoding)))
+            except codec.DecodeError as exc:
+                self.counts["dropped"] += 1
+                self._warn(f"query:{key}", "dropped a malformed reply", key=key, reason=str(exc))
+        return out
+
     def _warn(self, topic: str, msg: str, **fields: object) -> None:
         now = time.monotonic()
         if now - self._last_warn.get(topic, -1e9) >= 1.0:  # at most one line a second per topic
