@@ -167,3 +167,35 @@ def test_malformed_payloads_on_every_subscribed_key_are_survived(router):
         for p in [*uavs, world, agg]:
             stop(p)
     assert "dropped a malformed message" in agg.stderr.read()
+
+
+def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_outbox(router, tmp_path):
+    """The env's outbox resends what a (fake) database did not ack; each write is applied once."""
+    from services.common import codec
+    from services.common.bus import Bus, BusConfig
+    from services.common.outbox import IdempotentReceiver, Outbox
+
+    mission, applied, seen = "m6", [], []
+    receiver = IdempotentReceiver(tmp_path / "db.sqlite")
+    with Bus(BusConfig(mission=mission, connect=(router,)), "db", 0) as db:
+        def on_cells(key, msg):
+            seen.append(msg.write_id)
+            if seen.count(msg.write_id) == 1 and len(set(seen)) <= 10:
+                return  # the first ten writes are "lost": neither applied nor acked
+            receiver.apply(msg.write_id, lambda: applied.append(msg.write_id))
+            db.publish(db.keys.acks("env", 0), codec.Ack(write_ids=[msg.write_id]))
+
+        db.subscribe(db.keys.cells, codec.CoveredCells, on_cells)
+        uavs = [uav(router, "0-2", mission, "--k", "0")]
+        world = env(router, mission, 3, "--deadline-ms", "500", "--outbox", str(tmp_path / "env-outbox.sqlite"))
+        try:
+            out, err = world.communicate(timeout=120)
+            assert world.returncode == 0, err
+        finally:
+            for p in [*uavs, world]:
+                stop(p)
+    ticks = sum(1 for _ in out.splitlines()) * 40  # 40 steps per tiny episode, one CoveredCells each
+    assert len(applied) == len(set(applied)) == ticks == receiver.count()
+    assert len(seen) > ticks  # the lost ones came again
+    with Outbox(tmp_path / "env-outbox.sqlite", lambda *a: None) as left:
+        assert left.pending() == 0

@@ -168,6 +168,20 @@ class Bus:
         self.shaper.flush()
         return self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding, drop_when_congested))
 
+    def outbox_sender(self, msg_type: type) -> Callable[[str, str, bytes], None]:
+        """The ``send`` of an :class:`~services.common.outbox.Outbox` whose payloads are encoded
+        ``msg_type`` messages: puts them on the bus as they are (through the shaper, if any)."""
+        encoding = codec.encoding_of(msg_type)
+
+        def send(write_id: str, key: str, payload: bytes) -> None:
+            self.counts["outbox_sent"] += 1
+            if self.shaper is None:
+                self._put(key, payload, encoding, False)
+            else:
+                self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding, False))
+
+        return send
+
     def _put(self, key: str, payload: bytes, encoding: str, drop: bool) -> None:
         pub = self._publishers.get(key)
         if pub is None:

@@ -15,6 +15,7 @@ import argparse
 import json
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,7 @@ from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import check, rng_field
 from services.common.logs import event
+from services.common.outbox import Outbox
 from services.common.process import shutdown_event
 from services.env.actions import HOVER
 from services.env.config import load_scenario
@@ -37,6 +39,7 @@ class EnvServiceConfig:
     seed: int = rng_field(0, 0, 2**32 - 1)
     deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions")
     wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
+    outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
 
     def __post_init__(self) -> None:
         check(self)
@@ -77,7 +80,25 @@ class EnvService:
 
     def run(self, bus: Bus, stop: threading.Event) -> list[dict]:
         self.bus = bus
-        keys, A = bus.keys, self.world.n_agents
+        keys = bus.keys
+        self.outbox = None
+        if self.cfg.outbox:  # covered cells must not be lost: kept until the database acks them
+            self.world.report_cells = True
+            self.outbox = Outbox(self.cfg.outbox, bus.outbox_sender(codec.CoveredCells), jitter_seed=self.cfg.seed)
+            bus.subscribe(keys.acks("env", 0), codec.Ack, lambda k, m: self.outbox.ack(m.write_ids))
+        try:
+            return self._run(stop)
+        finally:
+            if self.outbox is not None:  # a short drain; what is still unacked stays in the file for next time
+                end = time.monotonic() + 3.0
+                while self.outbox.pending() and time.monotonic() < end:
+                    self.outbox.pump()
+                    time.sleep(0.05)
+                event(bus.log, "outbox closed", **self.outbox.stats())
+                self.outbox.close()
+
+    def _run(self, stop: threading.Event) -> list[dict]:
+        keys, A = self.bus.keys, self.world.n_agents
         self.bus.subscribe(keys.uav("*", "action"), codec.Action, self._on_action)
         self.bus.watch_alive("uav", self._on_alive)
         if not self._wait(lambda: len(self._alive) == A, self.cfg.wait_uavs_s, stop):
@@ -130,6 +151,11 @@ class EnvService:
         if late:
             self.bus.counts["late_actions"] += len(late)
         obs, rewards, _, truncated, info = self.world.step(actions)
+        if self.outbox is not None:
+            cells = codec.CoveredCells(write_id=uuid.uuid4().hex, tick=tick, episode=episode,
+                                       cells=self.world.covered_now.tolist())
+            self.outbox.put(keys.cells, codec.encode(cells), write_id=cells.write_id)
+            self.outbox.pump()
         encounter = (info["collisions"] > 0) | (info["strikes"] > 0)
         encounter[info["detections"]["uav"][info["detections"]["paid"]]] = True
         status = np.where(actions == HOVER, codec.UavState.HOVERING, codec.UavState.FLYING)
@@ -159,7 +185,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--deadline-ms", type=int, default=200)
     p.add_argument("--wait-uavs", type=float, default=30.0)
+    p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
-                         episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs)))
+                         episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs,
+                         outbox=a.outbox)))

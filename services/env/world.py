@@ -100,6 +100,8 @@ class World:
                            ).astype(np.float32)
         self._mobility = load_mobility_params(cfg.mobility_params or None)[cfg.disaster]
         self._seeds = np.random.SeedSequence(seed)
+        self.report_cells = False  # set by the env service: step() then fills covered_now
+        self.covered_now = np.zeros(0, dtype=np.intp)
         self.t = -1  # no episode yet
 
     # ------------------------------------------------------------------ reset
@@ -271,6 +273,10 @@ class World:
         self.stamp[cells] = np.where(value >= 0, t + 1, t - value)
         gain += collect
         self._block_stamp += np.bincount(self._block_g[cells], weights=gain, minlength=self._block_stamp.size)
+        if self.report_cells:  # the free cells covered this step (world e's cell x * Y + y is e * X * Y + x * Y + y)
+            env, local = np.divmod(cells[collect], self.geo.ground_size)
+            x, y = np.divmod(local - self.geo.ground_origin, self.geo.ground_shape[1])
+            self.covered_now = np.unique(env * (self.cfg.size_x * self.cfg.size_y) + x * self.cfg.size_y + y)
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
             return ground, np.zeros(A), roof
