@@ -179,43 +179,48 @@ def memory() -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _has_dsse(python: Path) -> bool:
-    if not python.exists():
-        return False
-    check = subprocess.run([str(python), "-c", "import DSSE"], capture_output=True, timeout=300,
-                           env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
-    return check.returncode == 0
+def run_peer(venv: Path, pins: list[str], probe: str, script: Path, args: list[str], timeout: float,
+             env: dict | None = None) -> dict:
+    """Run a peer's benchmark script in a throwaway venv, created and installed on first use.
 
-
-def peer(seconds: float) -> dict:
-    """DSSE in a throwaway venv (created and installed on first use); never raises."""
-    python = PEER_VENV / "bin" / "python"
-    result: dict = {"package": DSSE_PIN, "venv": str(PEER_VENV)}
+    ``probe`` is the import that proves the venv is ready. Never raises: the peer is optional, so a
+    failed install or run is recorded under ``error`` and the bench carries on.
+    """
+    python = venv / "bin" / "python"
+    env = {**os.environ, **(env or {})}
+    ready = lambda: python.exists() and subprocess.run(  # noqa: E731
+        [str(python), "-c", f"import {probe}"], capture_output=True, timeout=300, env=env).returncode == 0
+    result: dict = {"packages": pins, "venv": str(venv)}
     try:
-        if _has_dsse(python):
+        if ready():
             result["install"] = "reused"
         else:
-            log.log(f"installing {DSSE_PIN} into {PEER_VENV} (first run only; can take minutes)")
+            log.log(f"installing {' '.join(pins)} into {venv} (first run only; can take minutes)")
             t0 = time.perf_counter()
             if not python.exists():
-                subprocess.run(["python3", "-m", "venv", str(PEER_VENV)], check=True, capture_output=True,
-                               text=True, timeout=300)
-            pip = subprocess.run([str(python), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                                  DSSE_PIN], capture_output=True, text=True, timeout=900)
-            if pip.returncode != 0 or not _has_dsse(python):
+                subprocess.run(["python3", "-m", "venv", str(venv)], check=True, capture_output=True, text=True,
+                               timeout=300)
+            pip = subprocess.run([str(python), "-m", "pip", "install", "-q", "--disable-pip-version-check", *pins],
+                                 capture_output=True, text=True, timeout=1800)
+            if pip.returncode != 0 or not ready():
                 return {**result, "error": f"pip install failed: {(pip.stderr or pip.stdout)[-3000:]}"}
             result["install"] = f"installed in {time.perf_counter() - t0:.0f} s"
-        script = shared_dir() / "bench" / "peer_dsse.py"
-        cmd = [str(python), str(script), "--drones", "150", "--grid", "128", "--seconds", f"{seconds:g}"]
+        cmd = [str(python), str(script), *args]
         log.log(f"running the peer: {' '.join(cmd[1:])}")
-        run = subprocess.run(cmd, capture_output=True, text=True, timeout=seconds + 600,
-                             env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
         lines = [ln for ln in run.stdout.splitlines() if ln.strip().startswith("{")]
         if run.returncode != 0 or not lines:
             return {**result, "error": f"peer script failed (rc {run.returncode}): {run.stderr[-3000:]}"}
         return {**result, "script": str(script), "result": json.loads(lines[-1])}
     except Exception as exc:  # the peer is optional: record why and carry on
         return {**result, "error": f"{type(exc).__name__}: {exc}"}
+
+
+def peer(seconds: float) -> dict:
+    """DSSE, 150 drones on 128x128, in its own venv."""
+    return run_peer(PEER_VENV, [DSSE_PIN], "DSSE", shared_dir() / "bench" / "peer_dsse.py",
+                    ["--drones", "150", "--grid", "128", "--seconds", f"{seconds:g}"], seconds + 600,
+                    env={"SDL_VIDEODRIVER": "dummy"})
 
 
 def machine() -> dict:

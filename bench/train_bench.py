@@ -14,10 +14,8 @@ Stable-Baselines3 DQN (one agent, stub env) in a throwaway venv. Writes the JSON
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,7 +26,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from bench.env_bench import _vm_kb, finish, machine, shared_dir
+from bench.env_bench import _vm_kb, finish, machine, run_peer, shared_dir
 from services.aggregator.federated import AggregatorConfig
 from services.train.trainer import TrainConfig, Trainer
 from services.uav import qnet
@@ -161,40 +159,11 @@ def peak(agents: int, batch: int, sizes: list[int], repeats: int = 5) -> dict:
             "peak_gflops": max(bmm, square), "repeats": repeats}
 
 
-def _has_sb3(python: Path) -> bool:
-    return python.exists() and subprocess.run([str(python), "-c", "import stable_baselines3, torch"],
-                                              capture_output=True, timeout=300).returncode == 0
-
-
 def peer(obs: int, steps: int) -> dict:
-    """Stable-Baselines3 DQN in a throwaway venv (created and installed on first use); never raises."""
-    python = SB3_VENV / "bin" / "python"
-    result: dict = {"packages": list(SB3_PINS), "venv": str(SB3_VENV)}
-    try:
-        if _has_sb3(python):
-            result["install"] = "reused"
-        else:
-            log.log(f"installing {' '.join(SB3_PINS)} into {SB3_VENV} (first run only; can take minutes)")
-            t0 = time.perf_counter()
-            if not python.exists():
-                subprocess.run(["python3", "-m", "venv", str(SB3_VENV)], check=True, capture_output=True,
-                               text=True, timeout=300)
-            pip = subprocess.run([str(python), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                                  *SB3_PINS], capture_output=True, text=True, timeout=1800)
-            if pip.returncode != 0 or not _has_sb3(python):
-                return {**result, "error": f"pip install failed: {(pip.stderr or pip.stdout)[-3000:]}"}
-            result["install"] = f"installed in {time.perf_counter() - t0:.0f} s"
-        script = shared_dir() / "bench" / "peer_sb3.py"
-        cmd = [str(python), str(script), "--obs", str(obs), "--hidden", "64", "64", "--batch", "64",
-               "--train-freq", "4", "--threads", str(THREADS), "--steps", str(steps)]
-        log.log(f"running the peer: {' '.join(cmd[1:])}")
-        run = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-        lines = [ln for ln in run.stdout.splitlines() if ln.strip().startswith("{")]
-        if run.returncode != 0 or not lines:
-            return {**result, "error": f"peer script failed (rc {run.returncode}): {run.stderr[-3000:]}"}
-        return {**result, "script": str(script), "result": json.loads(lines[-1])}
-    except Exception as exc:  # the peer is optional: record why and carry on
-        return {**result, "error": f"{type(exc).__name__}: {exc}"}
+    """Stable-Baselines3 DQN, one agent with the same network and settings, in its own venv."""
+    return run_peer(SB3_VENV, list(SB3_PINS), "stable_baselines3, torch", shared_dir() / "bench" / "peer_sb3.py",
+                    ["--obs", str(obs), "--hidden", "64", "64", "--batch", "64", "--train-freq", "4",
+                     "--threads", str(THREADS), "--steps", str(steps)], 1800)
 
 
 def plot(report: dict, path: Path) -> None:

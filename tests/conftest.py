@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -44,3 +51,41 @@ def run_actions(world: World, actions: np.ndarray) -> list[tuple]:
         obs, rewards, _, _, info = world.step(a)
         out.append((obs, rewards, info))
     return out
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout`` seconds pass; its last value."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@contextlib.contextmanager
+def running_router() -> Iterator[str]:
+    """A real `dreus router` process on a free loopback port; yields its endpoint. On exit it gets
+    SIGTERM and must be gone within 5 s with exit code 0."""
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        yield json.loads(proc.stdout.readline())["endpoints"][0]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        proc.wait(timeout=10)
+        assert time.monotonic() - start < 5.0, "the router must exit within 5 s of SIGTERM"
+        assert proc.returncode == 0
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    with running_router() as endpoint:
+        yield endpoint
+
+
+@pytest.fixture(scope="module")
+def module_router() -> Iterator[str]:
+    with running_router() as endpoint:
+        yield endpoint

@@ -8,11 +8,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from contextlib import ExitStack
 
 import pytest
 import torch
+from conftest import wait_for
 
 from services.aggregator import federated
 from services.aggregator.federated import AggregatorConfig
@@ -24,24 +24,9 @@ from services.common.config import ConfigError
 D, H = 12, 8
 
 
-def wait_for(predicate, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
 @pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        yield json.loads(proc.stdout.readline())["endpoints"][0]
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=10)
+def router(module_router: str) -> str:
+    return module_router
 
 
 def bus(endpoint: str, mission: str, role: str, ident: int | str = 0) -> Bus:

@@ -9,40 +9,15 @@ import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Iterator
 
 import pytest
 import zenoh
+from conftest import wait_for
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig, zenoh_config
 from services.common.config import ConfigError
 from services.common.shaper import LinkRule, LinkShaper
-
-
-def wait_for(predicate, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen", "tcp/127.0.0.1:0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        endpoint = json.loads(line)["endpoints"][0]
-        yield endpoint
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        start = time.monotonic()
-        proc.wait(timeout=10)
-        assert time.monotonic() - start < 5.0, "the router must exit within 5 s of SIGTERM"
-        assert proc.returncode == 0
 
 
 def bus(endpoint: str, role: str, ident: int | str = 0, **kw) -> Bus:

@@ -8,22 +8,11 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 
 import pytest
 
 PY = [sys.executable, "-m", "services.cli"]
 SMALL_REPLAY = ["--buffer-size", "200", "--srmb-size", "100"]
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    proc = subprocess.Popen([*PY, "router", "--listen", "tcp/127.0.0.1:0"], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    try:
-        yield json.loads(proc.stdout.readline())["endpoints"][0]
-    finally:
-        stop(proc)
 
 
 def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> float:
