@@ -66,6 +66,15 @@ class Mission:
     out: Path = field(default_factory=lambda: Path("runs/up"))
 
 
+def last_round(log: Path) -> int:
+    """The latest federated round the aggregator logged (0 before the first one, or without one)."""
+    try:
+        lines = [ln for ln in log.read_text().splitlines() if '"round aggregated"' in ln]
+    except OSError:
+        return 0
+    return json.loads(lines[-1]).get("round", 0) if lines else 0
+
+
 def start_router(logs: Path) -> tuple[Service, str]:
     svc = Service("router", [*CLI, "router", "--listen", "tcp/127.0.0.1:0"], restartable=False, log=logs / "router.log")
     svc.start(stdout=subprocess.PIPE)
@@ -127,7 +136,7 @@ def up(m: Mission, console: Console | None = None) -> int:
                     r = rows[-1]
                     progress.update(task, completed=len(rows), last=(
                         f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"
-                        f"  UAVs up {r['uavs_alive']}"))
+                        f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"))
                 for s in services[:-1]:
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
