@@ -272,24 +272,18 @@ class LinkShaper:
                 raise TypeError(f"rules: expected LinkRule, got {type(r).__name__}")
         with self._lock:
             self._rules, self._match = rules, {}
-            release, still_held = [], []
-            for item in self._held:
-                rule = self.rule_for(item.key)
-                if rule is not None and rule.cut:
-                    self._count(rule.pattern, "dropped")
-                elif rule is not None and rule.stall:
-                    still_held.append(item)
-                else:
-                    release.append(item)
-            kept = []
-            for item in self._delayed:
-                rule = self.rule_for(item.key)
-                if rule is not None and rule.cut:
-                    self._count(rule.pattern, "dropped")
-                elif rule is not None and rule.stall:
-                    still_held.append(item)
-                else:
-                    kept.append(item)
+            release, still_held, kept = [], [], []
+            # under the new rules: a cut drops what is queued, a stall holds it, anything else lets
+            # held messages go now and delayed ones keep their due time
+            for queue, free in ((self._held, release), (self._delayed, kept)):
+                for item in queue:
+                    rule = self.rule_for(item.key)
+                    if rule is not None and rule.cut:
+                        self._count(rule.pattern, "dropped")
+                    elif rule is not None and rule.stall:
+                        still_held.append(item)
+                    else:
+                        free.append(item)
             heapq.heapify(kept)
             still_held.sort(key=lambda q: q.seq)
             self._held, self._delayed = still_held, kept
