@@ -30,7 +30,7 @@ from services.common.pb.dreus.v1 import db_pb2, fl_pb2, perception_pb2, world_pb
 
 REPO = Path(__file__).resolve().parents[1]
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(40))  # only the start-of-image marker is checked
-PARTS = {"dreus.v1.Tensor"}  # top-level messages that travel only inside payloads
+PARTS = {"dreus.v1.Tensor", "dreus.v1.KnownSurvivor"}  # top-level messages that travel only inside payloads
 
 
 def _tensor(name: str = "w", shape: tuple[int, ...] = (2, 3)) -> fl_pb2.Tensor:
@@ -71,6 +71,11 @@ SAMPLES: dict[str, Callable[[], Message]] = {
         schema=1, write_id="d-1", building_id=5, severity=db_pb2.DamageAssessment.SEVERE, uav_id=4, tick=9,
         x=3, y=11),
     "dreus.v1.Ack": lambda: db_pb2.Ack(schema=1, write_ids=["w-1", "c-1", "d-1"]),
+    "dreus.v1.RewardMap": lambda: db_pb2.RewardMap(
+        schema=1, mission="m1", episode=2, tick=9, size_x=3, size_y=2,
+        rewards=np.arange(6, dtype="<f4").tobytes(), covered=4),
+    "dreus.v1.KnownSurvivors": lambda: db_pb2.KnownSurvivors(schema=1, mission="m1", survivors=[
+        db_pb2.KnownSurvivor(id=3, x=1.5, y=2.5, last_seen_s=7.0, priority=0.7, emotion="fear", status="alerted")]),
     "dreus.v1.LocalModel": lambda: fl_pb2.LocalModel(
         schema=1, round=3, uav_id=4, experience=1200.0, tensors=[_tensor("w"), _tensor("b", (3,))]),
     "dreus.v1.GlobalModel": lambda: fl_pb2.GlobalModel(
@@ -273,6 +278,7 @@ INVALID = {
     "damage write_id": (_with("dreus.v1.DamageAssessment", write_id=""), "write_id is empty"),
     "damage severity": (_with("dreus.v1.DamageAssessment", severity=0), "severity unspecified"),
     "ack empty id": (_with("dreus.v1.Ack", write_ids=["a", ""]), "empty write_id"),
+    "reward map short": (_with("dreus.v1.RewardMap", rewards=b"\0" * 20), "bytes of rewards"),
     "tensor length": (_bad_tensor(data=b"\0" * 23), "23 bytes"),
     "tensor dtype": (_bad_tensor(dtype="complex64"), "unknown dtype"),
     "tensor shape": (_bad_tensor(shape=[2, 4]), "needs 32"),

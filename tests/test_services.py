@@ -164,7 +164,7 @@ def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_out
     from services.common.bus import Bus, BusConfig
     from services.common.outbox import IdempotentReceiver, Outbox
 
-    mission, applied, seen = "m6", [], []
+    mission, applied, seen, damage = "m6", [], [], []
     receiver = IdempotentReceiver(tmp_path / "db.sqlite")
     with Bus(BusConfig(mission=mission, connect=(router,)), "db", 0) as db:
         def on_cells(key, msg):
@@ -174,7 +174,12 @@ def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_out
             receiver.apply(msg.write_id, lambda: applied.append(msg.write_id))
             db.publish(db.keys.acks("env", 0), codec.Ack(write_ids=[msg.write_id]))
 
-        db.subscribe(db.keys.cells, codec.CoveredCells, on_cells)
+        def on_damage(key, msg):
+            damage.append(msg.write_id)
+            db.publish(db.keys.acks("env", 0), codec.Ack(write_ids=[msg.write_id]))
+
+        db.subscribe(db.keys.cells(), codec.CoveredCells, on_cells)
+        db.subscribe(db.keys.damage(), codec.DamageAssessment, on_damage)
         uavs = [uav(router, "0-2", mission, "--k", "0")]
         world = env(router, mission, 3, "--deadline-ms", "500", "--outbox", str(tmp_path / "env-outbox.sqlite"))
         try:
@@ -186,5 +191,6 @@ def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_out
     ticks = sum(1 for _ in out.splitlines()) * 40  # 40 steps per tiny episode, one CoveredCells each
     assert len(applied) == len(set(applied)) == ticks == receiver.count()
     assert len(seen) > ticks  # the lost ones came again
+    assert damage  # first assessments of buildings went through the same outbox
     with Outbox(tmp_path / "env-outbox.sqlite", lambda *a: None) as left:
         assert left.pending() == 0

@@ -24,7 +24,7 @@ import logging
 import os
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -168,12 +168,15 @@ class Bus:
         self.shaper.flush()
         return self.shaper.submit(key, payload, lambda k, p: self._put(k, p, encoding, drop_when_congested))
 
-    def outbox_sender(self, msg_type: type) -> Callable[[str, str, bytes], None]:
+    def outbox_sender(self, msg_type: type | Mapping[str, type]) -> Callable[[str, str, bytes], None]:
         """The ``send`` of an :class:`~services.common.outbox.Outbox` whose payloads are encoded
-        ``msg_type`` messages: puts them on the bus as they are (through the shaper, if any)."""
-        encoding = codec.encoding_of(msg_type)
+        ``msg_type`` messages (or ``{key: type}`` for an outbox that carries several kinds): puts
+        them on the bus as they are (through the shaper, if any)."""
+        types = msg_type if isinstance(msg_type, Mapping) else None
+        fixed = None if types is not None else codec.encoding_of(msg_type)
 
         def send(write_id: str, key: str, payload: bytes) -> None:
+            encoding = fixed or codec.encoding_of(types[key])
             self.counts["outbox_sent"] += 1
             if self.shaper is None:
                 self._put(key, payload, encoding, False)

@@ -64,6 +64,9 @@ Sighting = db_pb2.Sighting
 CoveredCells = db_pb2.CoveredCells
 DamageAssessment = db_pb2.DamageAssessment
 Ack = db_pb2.Ack
+RewardMap = db_pb2.RewardMap
+KnownSurvivor = db_pb2.KnownSurvivor
+KnownSurvivors = db_pb2.KnownSurvivors
 Tensor = fl_pb2.Tensor
 LocalModel = fl_pb2.LocalModel
 GlobalModel = fl_pb2.GlobalModel
@@ -289,6 +292,19 @@ def _damage(m: Any) -> str | None:
 @validator(Ack)
 def _ack(m: Any) -> str | None:
     return None if all(m.write_ids) else "an empty write_id"
+
+
+@validator(RewardMap)
+def _reward_map(m: Any) -> str | None:
+    if len(m.rewards) != 4 * m.size_x * m.size_y:
+        return f"{len(m.rewards)} bytes of rewards for a {m.size_x} x {m.size_y} map (needs {4 * m.size_x * m.size_y})"
+    return None
+
+
+@validator(KnownSurvivors)
+def _known_survivors(m: Any) -> str | None:
+    bad = [s.id for s in m.survivors if not _finite(s.x, s.y, s.last_seen_s, s.priority)]
+    return f"survivor {bad[0]}: a non-finite number" if bad else None
 
 
 @validator(LocalModel)

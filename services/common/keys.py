@@ -8,14 +8,20 @@ dreus/{m}/uav/{id}/state            env -> db, any    position, collisions, stat
 dreus/{m}/uav/{id}/camera           env -> detector   JPEG frame + pose
 dreus/{m}/perception/persons        detector -> face  person boxes with track ids
 dreus/{m}/perception/faces          face -> emotion   face crops
-dreus/{m}/sightings                 emotion -> db     survivor sighting
-dreus/{m}/cells                     env/uav -> db     covered cells
-dreus/{m}/damage                    env -> db         damage assessments
+dreus/{m}/sightings/{role}/{id}     emotion -> db     survivor sighting
+dreus/{m}/cells/{role}/{id}         env/uav -> db     covered cells
+dreus/{m}/damage/{role}/{id}        env -> db         damage assessments
 dreus/{m}/acks/{role}/{id}          db -> sender      write ids applied (outbox acks)
+dreus/{m}/db/map                    db -> any (get)   the shared ground reward map
+dreus/{m}/db/survivors              db -> any (get)   the known survivors
 dreus/{m}/fl/local/{id}             uav -> aggregator local Q-network
 dreus/{m}/fl/global                 aggregator -> uav global Q-network
 dreus/{m}/alive/{role}/{id}         liveliness tokens: who is up
 ```
+Writes that must reach the database (sightings, cells, damage) are put on a key that names their
+sender (``.../{role}/{id}``): the database acks each one on that sender's ``acks`` key, and access
+control can tell who may write what.
+
 A mission id, role or id is 1-64 characters of letters, digits, '_' or '-': nothing that could
 widen a key expression (no '*', '$', '/').
 """
@@ -68,22 +74,37 @@ class Keys:
     def faces(self) -> str:
         return f"{self.root}/perception/faces"
 
-    @property
-    def sightings(self) -> str:
-        return f"{self.root}/sightings"
-
-    @property
-    def cells(self) -> str:
-        return f"{self.root}/cells"
-
-    @property
-    def damage(self) -> str:
-        return f"{self.root}/damage"
-
-    def acks(self, role: str = "*", sender: int | str = "*") -> str:
+    def _sender(self, what: str, role: str, sender: int | str) -> str:
         r = "*" if role == "*" else check_name("role", role)
         s = "*" if sender == "*" else check_name("id", sender)
-        return f"{self.root}/acks/{r}/{s}"
+        return f"{self.root}/{what}/{r}/{s}"
+
+    def sightings(self, role: str = "*", sender: int | str = "*") -> str:
+        return self._sender("sightings", role, sender)
+
+    def cells(self, role: str = "*", sender: int | str = "*") -> str:
+        return self._sender("cells", role, sender)
+
+    def damage(self, role: str = "*", sender: int | str = "*") -> str:
+        return self._sender("damage", role, sender)
+
+    def acks(self, role: str = "*", sender: int | str = "*") -> str:
+        return self._sender("acks", role, sender)
+
+    def sender_of(self, key: str) -> tuple[str, str]:
+        """``(role, id)`` of the sender in a write key ``dreus/{m}/{what}/{role}/{id}``."""
+        parts = str(key).split("/")
+        if len(parts) != 5:
+            raise ValueError(f"{key!r} is not a write key dreus/{{m}}/{{what}}/{{role}}/{{id}}")
+        return parts[3], parts[4]
+
+    @property
+    def db_map(self) -> str:
+        return f"{self.root}/db/map"
+
+    @property
+    def db_survivors(self) -> str:
+        return f"{self.root}/db/survivors"
 
     def fl_local(self, uav_id: int | str = "*") -> str:
         chunk = "*" if uav_id == "*" else check_name("uav id", uav_id)

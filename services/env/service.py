@@ -84,7 +84,9 @@ class EnvService:
         self.outbox = None
         if self.cfg.outbox:  # covered cells must not be lost: kept until the database acks them
             self.world.report_cells = True
-            self.outbox = Outbox(self.cfg.outbox, bus.outbox_sender(codec.CoveredCells), jitter_seed=self.cfg.seed)
+            sender = bus.outbox_sender({keys.cells("env", 0): codec.CoveredCells,
+                                        keys.damage("env", 0): codec.DamageAssessment})
+            self.outbox = Outbox(self.cfg.outbox, sender, jitter_seed=self.cfg.seed)
             bus.subscribe(keys.acks("env", 0), codec.Ack, lambda k, m: self.outbox.ack(m.write_ids))
         try:
             return self._run(stop)
@@ -152,10 +154,7 @@ class EnvService:
             self.bus.counts["late_actions"] += len(late)
         obs, rewards, _, truncated, info = self.world.step(actions)
         if self.outbox is not None:
-            cells = codec.CoveredCells(write_id=uuid.uuid4().hex, tick=tick, episode=episode,
-                                       cells=self.world.covered_now.tolist())
-            self.outbox.put(keys.cells, codec.encode(cells), write_id=cells.write_id)
-            self.outbox.pump()
+            self._report(tick, episode, info)
         encounter = (info["collisions"] > 0) | (info["strikes"] > 0)
         encounter[info["detections"]["uav"][info["detections"]["paid"]]] = True
         status = np.where(actions == HOVER, codec.UavState.HOVERING, codec.UavState.FLYING)
@@ -165,6 +164,20 @@ class EnvService:
                 tick=tick, episode=episode, uav_id=i, x=x, y=y, z=z, reward=float(rewards[i]),
                 collisions=int(info["collisions"][i] > 0), status=int(status[i]), encounter=bool(encounter[i])))
         return obs, bool(truncated.all())
+
+
+    def _report(self, tick: int, episode: int, info: dict) -> None:
+        """Covered cells and first damage assessments of this step, through the outbox to the database."""
+        keys, b = self.bus.keys, self.world.buildings
+        writes = [(keys.cells("env", 0), codec.CoveredCells(write_id=uuid.uuid4().hex, tick=tick, episode=episode,
+                                                            cells=self.world.covered_now.tolist()))]
+        for bid, by in zip(info["assessed"].tolist(), info["assessed_by"].tolist(), strict=True):
+            writes.append((keys.damage("env", 0), codec.DamageAssessment(
+                write_id=uuid.uuid4().hex, building_id=bid, severity=int(b.severity[bid]) + 1, uav_id=by, tick=tick,
+                x=int(b.x0[bid] + b.width[bid] // 2), y=int(b.y0[bid] + b.depth[bid] // 2))))
+        for key, msg in writes:
+            self.outbox.put(key, codec.encode(msg), write_id=msg.write_id)
+        self.outbox.pump()
 
 
 def main(bus_cfg: BusConfig, cfg: EnvServiceConfig, stop: threading.Event | None = None) -> int:

@@ -187,7 +187,7 @@ class World:
         kind = self._move_uavs(a)
         strikes = self._move_debris()
         self._move_survivors()
-        ground, assess, ids_assessed = self._look_down()
+        ground, assess, ids_assessed, assessed_by = self._look_down()
         det_reward, detections = self._detect()
         self.t += 1
 
@@ -199,8 +199,8 @@ class World:
         self._mark_visited()
         over = self.t >= self.cfg.max_steps
         info = {"t": self.t, "collisions": kind, "strikes": strikes, "detections": detections,
-                "assessed": ids_assessed, "reward_parts": {"ground": ground, "assessment": assess,
-                                                           "survivor": det_reward, "penalty": penalty}}
+                "assessed": ids_assessed, "assessed_by": assessed_by,
+                "reward_parts": {"ground": ground, "assessment": assess, "survivor": det_reward, "penalty": penalty}}
         if over:
             info["metrics"] = self.metrics()
         truncated = np.full(self.n_agents, over)
@@ -249,8 +249,9 @@ class World:
         self._surv_v = self.mobility.cells @ self.geo.vol_strides[:2] + self._surv_voff
         self.code[self._surv_v] |= SURVIVOR
 
-    def _look_down(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Credit footprint cells to UAVs; return ground value and assessment reward per UAV."""
+    def _look_down(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Credit footprint cells to UAVs; return ground value and assessment reward per UAV, and the
+        buildings assessed for the first time with the UAV that assessed each."""
         A, t = self.n_agents, self.t
         # the lowest UAV writes last and owns shared cells (a stable int8 sort is a radix sort)
         order = np.argsort((self.cfg.size_z - self.pos[:, 2]).astype(np.int8), kind="stable")
@@ -279,7 +280,7 @@ class World:
             self.covered_now = np.unique(env * (self.cfg.size_x * self.cfg.size_y) + x * self.cfg.size_y + y)
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
-            return ground, np.zeros(A), roof
+            return ground, np.zeros(A), roof, roof
         bid = self._building_g[cells[roof]]
         fresh = bid >= 0
         bid, by = bid[fresh], uav[roof[fresh]]
@@ -288,7 +289,7 @@ class World:
         by = by[fresh][first]
         self.assessed[bid] = True
         rewards = np.asarray(self.cfg.assessment_rewards)[self.severity[bid]]
-        return ground, np.bincount(by, weights=rewards, minlength=A), bid
+        return ground, np.bincount(by, weights=rewards, minlength=A), bid, by
 
     def _detect(self) -> tuple[np.ndarray, dict]:
         """Detect survivors in owned footprint cells; reward first detections and reacquaintances."""

@@ -2,7 +2,7 @@ from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Iterable as _Iterable
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -86,3 +86,51 @@ class Ack(_message.Message):
     schema: int
     write_ids: _containers.RepeatedScalarFieldContainer[str]
     def __init__(self, schema: _Optional[int] = ..., write_ids: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class RewardMap(_message.Message):
+    __slots__ = ("schema", "mission", "episode", "tick", "size_x", "size_y", "rewards", "covered")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    MISSION_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    SIZE_X_FIELD_NUMBER: _ClassVar[int]
+    SIZE_Y_FIELD_NUMBER: _ClassVar[int]
+    REWARDS_FIELD_NUMBER: _ClassVar[int]
+    COVERED_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    mission: str
+    episode: int
+    tick: int
+    size_x: int
+    size_y: int
+    rewards: bytes
+    covered: int
+    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., episode: _Optional[int] = ..., tick: _Optional[int] = ..., size_x: _Optional[int] = ..., size_y: _Optional[int] = ..., rewards: _Optional[bytes] = ..., covered: _Optional[int] = ...) -> None: ...
+
+class KnownSurvivor(_message.Message):
+    __slots__ = ("id", "x", "y", "last_seen_s", "priority", "emotion", "status")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEEN_S_FIELD_NUMBER: _ClassVar[int]
+    PRIORITY_FIELD_NUMBER: _ClassVar[int]
+    EMOTION_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    x: float
+    y: float
+    last_seen_s: float
+    priority: float
+    emotion: str
+    status: str
+    def __init__(self, id: _Optional[int] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., last_seen_s: _Optional[float] = ..., priority: _Optional[float] = ..., emotion: _Optional[str] = ..., status: _Optional[str] = ...) -> None: ...
+
+class KnownSurvivors(_message.Message):
+    __slots__ = ("schema", "mission", "survivors")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    MISSION_FIELD_NUMBER: _ClassVar[int]
+    SURVIVORS_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    mission: str
+    survivors: _containers.RepeatedCompositeFieldContainer[KnownSurvivor]
+    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., survivors: _Optional[_Iterable[_Union[KnownSurvivor, _Mapping]]] = ...) -> None: ...

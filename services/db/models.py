@@ -1,0 +1,181 @@
+"""The shared swarm database's tables (SQLAlchemy 2.x declarative); migrations are in ``migrations/``.
+
+One database may hold several missions; every row names its mission. The tables and why they exist:
+
+- ``missions``: the grid a mission's cell indices refer to, and how far its world clock has got;
+- ``uavs``: each UAV's last reported state (last write wins, by tick);
+- ``cells``: per mission and episode, every ground cell some camera covered: first / last tick and
+  visits. The *current* reward of a cell changes every tick, so it is computed on read from
+  ``last_tick`` (see ``coverage.py``), never stored stale;
+- ``buildings`` + ``damage_assessments``: what was assessed, the latest severity on the building;
+- ``survivors`` + ``sightings``: identified people and every sighting that identified them. The
+  face encoding lives on the survivor (512 bytes of float32), never in a reader's response;
+- ``alerts``: survivors whose priority crossed the threshold, and who acknowledged / resolved them;
+- ``models``: versioned blobs (face, emotion, DRL models) the ground station shares with the swarm;
+- ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, LargeBinary, String, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+SURVIVOR_STATUSES = ("located", "alerted", "responding", "resolved")
+ALERT_STATES = ("open", "acknowledged", "resolved")
+SEVERITIES = ("minor", "moderate", "severe")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Mission(Base):
+    __tablename__ = "missions"
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    scenario: Mapped[str] = mapped_column(String(64), default="")
+    size_x: Mapped[int] = mapped_column(Integer)
+    size_y: Mapped[int] = mapped_column(Integer)
+    cell_m: Mapped[float] = mapped_column(Float, default=10.0)
+    initial_cell_reward: Mapped[float] = mapped_column(Float, default=10.0)
+    last_tick: Mapped[int] = mapped_column(Integer, default=0)
+    last_episode: Mapped[int] = mapped_column(Integer, default=0)
+    last_time_s: Mapped[float] = mapped_column(Float, default=0.0)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Uav(Base):
+    __tablename__ = "uavs"
+    mission: Mapped[str] = mapped_column(ForeignKey("missions.id"), primary_key=True)
+    uav_id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    tick: Mapped[int] = mapped_column(Integer)
+    episode: Mapped[int] = mapped_column(Integer)
+    x: Mapped[int] = mapped_column(Integer)
+    y: Mapped[int] = mapped_column(Integer)
+    z: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16))
+    collisions: Mapped[int] = mapped_column(Integer, default=0)  # refused moves so far (sum over reports)
+    reward: Mapped[float] = mapped_column(Float, default=0.0)  # of the last reported step
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Cell(Base):
+    __tablename__ = "cells"
+    mission: Mapped[str] = mapped_column(ForeignKey("missions.id"), primary_key=True)
+    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
+    cell: Mapped[int] = mapped_column(Integer, primary_key=True)  # x * size_y + y
+    first_tick: Mapped[int] = mapped_column(Integer)
+    last_tick: Mapped[int] = mapped_column(Integer)
+    visits: Mapped[int] = mapped_column(Integer, default=1)
+
+
+class Building(Base):
+    __tablename__ = "buildings"
+    mission: Mapped[str] = mapped_column(ForeignKey("missions.id"), primary_key=True)
+    building_id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    x: Mapped[int] = mapped_column(Integer)
+    y: Mapped[int] = mapped_column(Integer)
+    severity: Mapped[str] = mapped_column(String(16))
+    assessed_tick: Mapped[int] = mapped_column(Integer)
+
+
+class DamageAssessment(Base):
+    __tablename__ = "damage_assessments"
+    write_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    mission: Mapped[str] = mapped_column(String(64), index=True)
+    building_id: Mapped[int] = mapped_column(Integer)
+    severity: Mapped[str] = mapped_column(String(16))
+    uav_id: Mapped[int] = mapped_column(Integer)
+    tick: Mapped[int] = mapped_column(Integer)
+    x: Mapped[int] = mapped_column(Integer)
+    y: Mapped[int] = mapped_column(Integer)
+    received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Survivor(Base):
+    __tablename__ = "survivors"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    mission: Mapped[str] = mapped_column(ForeignKey("missions.id"))
+    first_seen_s: Mapped[float] = mapped_column(Float)
+    last_seen_s: Mapped[float] = mapped_column(Float)
+    last_reacq_s: Mapped[float] = mapped_column(Float)
+    x: Mapped[float] = mapped_column(Float)
+    y: Mapped[float] = mapped_column(Float)
+    first_x: Mapped[float] = mapped_column(Float)
+    first_y: Mapped[float] = mapped_column(Float)
+    max_disp: Mapped[float] = mapped_column(Float, default=0.0)  # farthest from the first position, cells
+    sightings: Mapped[int] = mapped_column(Integer, default=1)
+    reacquaintances: Mapped[int] = mapped_column(Integer, default=0)
+    emotion: Mapped[str] = mapped_column(String(16), default="unknown")  # dominant of emotion_scores
+    emotion_scores: Mapped[list | None] = mapped_column(JSON, nullable=True)  # 7 smoothed probabilities
+    priority: Mapped[float] = mapped_column(Float, default=0.0)
+    status: Mapped[str] = mapped_column(String(16), default="located")
+    encoding: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # 128 float32, little-endian
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (Index("survivors_mission_priority", "mission", "priority"),
+                      Index("survivors_mission_last_seen", "mission", "last_seen_s"))
+
+
+class Sighting(Base):
+    __tablename__ = "sightings"
+    write_id: Mapped[str] = mapped_column(String(64), primary_key=True)  # the sender's unique id
+    mission: Mapped[str] = mapped_column(String(64))
+    survivor_id: Mapped[int] = mapped_column(ForeignKey("survivors.id"))
+    uav_id: Mapped[int] = mapped_column(Integer)
+    tick: Mapped[int] = mapped_column(Integer)
+    time_s: Mapped[float] = mapped_column(Float)
+    x: Mapped[float] = mapped_column(Float)
+    y: Mapped[float] = mapped_column(Float)
+    confidence: Mapped[float] = mapped_column(Float)
+    emotion_scores: Mapped[list | None] = mapped_column(JSON, nullable=True)
+    track_id: Mapped[int] = mapped_column(Integer, default=0)
+    matched_by: Mapped[str] = mapped_column(String(16))  # new, track, face or position
+    face_distance: Mapped[float | None] = mapped_column(Float, nullable=True)
+    reacquainted: Mapped[bool] = mapped_column(Boolean, default=False)
+    received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (Index("sightings_survivor_time", "survivor_id", "time_s"),)
+
+
+class Alert(Base):
+    __tablename__ = "alerts"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    mission: Mapped[str] = mapped_column(String(64))
+    survivor_id: Mapped[int] = mapped_column(ForeignKey("survivors.id"), index=True)
+    priority: Mapped[float] = mapped_column(Float)  # when raised
+    state: Mapped[str] = mapped_column(String(16), default="open")
+    raised_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    acknowledged_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    acknowledged_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    resolved_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    resolved_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    note: Mapped[str] = mapped_column(String(500), default="")
+
+    __table_args__ = (Index("alerts_mission_state", "mission", "state"),)
+
+
+class Model(Base):
+    __tablename__ = "models"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(64))
+    version: Mapped[int] = mapped_column(Integer)
+    sha256: Mapped[str] = mapped_column(String(64))
+    size: Mapped[int] = mapped_column(Integer)
+    content: Mapped[bytes] = mapped_column(LargeBinary)
+    created_by: Mapped[str] = mapped_column(String(64), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (UniqueConstraint("name", "version", name="models_name_version"),)
+
+
+class AppliedWrite(Base):
+    __tablename__ = "applied_writes"
+    write_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))  # sighting, cells or damage
+    applied_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
