@@ -122,7 +122,8 @@ def cmd_mobility_fit(args: argparse.Namespace) -> int:
 def cmd_router(args: argparse.Namespace) -> int:
     from services.common import router
 
-    return router.main(router.router_config(Path(args.config), args.listen, args.connect, args.credentials))
+    users = [u.strip() for u in args.swarm_users.split(",") if u.strip()] if args.swarm_users else None
+    return router.main(router.router_config(Path(args.config), args.listen, args.connect, args.credentials, users))
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
@@ -138,6 +139,7 @@ def cmd_scenario(args: argparse.Namespace) -> int:
 SERVICES = {"env": ("services.env.service", "run the world as a service on the bus (lockstep ticks)"),
             "uav": ("services.uav.service", "fly UAV agents (own DQN + SRMB each) as a service on the bus"),
             "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus"),
+            "db": ("services.db.service", "the shared swarm database: serve (bus + REST), migrate, token"),
             "up": ("services.launch", "start the whole swarm as separate processes and follow the mission")}
 
 
@@ -221,6 +223,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ro.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="other routers to chain to")
     ro.add_argument("--credentials", metavar="FILE", help="user:password lines; clients must log in "
                     "(DREUS_USER / DREUS_PASSWORD)")
+    ro.add_argument("--swarm-users", metavar="USER,USER", help="with --credentials: only these users may write; "
+                    "the others may only subscribe and query (Zenoh access control)")
     ro.set_defaults(func=cmd_router)
 
     sc = sub.add_parser("scenario", help="print a scenario's validated configuration")

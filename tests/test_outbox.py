@@ -256,3 +256,14 @@ def test_acks_from_another_thread_while_pumping(tmp_path: Path) -> None:
     s = out.stats()
     assert s["acked"] == len(ids) and s["send_errors"] == 0
     out.close()
+
+
+def test_put_many_is_one_transaction_and_dedups(tmp_path: Path) -> None:
+    sent = []
+    with Outbox(tmp_path / "o.sqlite", lambda w, k, p: sent.append(w)) as box:
+        assert box.put_many([(f"w{i}", "k", b"x") for i in range(5)]) == 5
+        assert box.put_many([("w0", "k", b"x"), ("w9", "k", b"y")]) == 1  # w0 is still pending
+        with pytest.raises(ValueError, match="key"):
+            box.put_many([("w10", "k", b"x"), ("w11", "", b"x")])  # checked before anything is stored
+        assert box.pending() == 6 and box.pump() == 6
+        assert sorted(sent) == sorted([f"w{i}" for i in range(5)] + ["w9"])

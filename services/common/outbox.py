@@ -162,6 +162,25 @@ class Outbox:
             self._counts["put"] += cur.rowcount
         return wid
 
+    def put_many(self, writes: Iterable[tuple[str, str, bytes]]) -> int:
+        """Store ``(write_id, key, payload)`` writes in one transaction (one fsync for all); return how
+        many were new. For producers with bursts (a perception worker, a load generator)."""
+        rows = []
+        now_wall, now = time.time(), self._clock()
+        for wid, key, payload in writes:
+            if not isinstance(key, str) or not key:
+                raise ValueError(f"key: must be a non-empty string, got {key!r}")
+            rows.append((str(wid), key, bytes(payload), now_wall, now))
+        with self._lock:
+            conn = self._db()
+            before = conn.total_changes
+            with _tx(conn) as c:
+                c.executemany("INSERT OR IGNORE INTO outbox (write_id, key, payload, created, attempts, next_try) "
+                              "VALUES (?, ?, ?, ?, 0, ?)", rows)
+            added = conn.total_changes - before
+            self._counts["put"] += added
+        return added
+
     def due(self, now: float | None = None, limit: int | None = None) -> list[tuple[str, str, bytes]]:
         """Entries whose next try is at or before ``now``, oldest put first (a read-only peek)."""
         now = self._clock() if now is None else now

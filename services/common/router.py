@@ -20,10 +20,37 @@ from services.common.process import check_endpoint, shutdown_event
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "router.json5"
 
 
+ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+                "declare_liveliness_subscriber", "liveliness_query"]
+READ_IN = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+READ_OUT = ["put", "delete", "reply", "liveliness_token"]
+
+
+def swarm_acl(swarm: list[str], observers: list[str]) -> dict:
+    """Zenoh access control for an authenticated bus: ``swarm`` users may do everything; ``observers``
+    (every other user in the credentials file) may only subscribe and query, so nothing they put,
+    a forged sighting or a fake ack, reaches the database or the swarm. Anything else is denied."""
+    acl = {"enabled": True, "default_permission": "deny",
+           "rules": [{"id": "swarm", "permission": "allow", "flows": ["ingress", "egress"], "messages": ALL_MESSAGES,
+                      "key_exprs": ["**"]},
+                     {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": READ_IN,
+                      "key_exprs": ["dreus/**"]},
+                     {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": READ_OUT,
+                      "key_exprs": ["dreus/**"]}],
+           "subjects": [{"id": "swarm", "usernames": list(swarm)}],
+           "policies": [{"rules": ["swarm"], "subjects": ["swarm"]}]}
+    if observers:
+        acl["subjects"].append({"id": "observers", "usernames": list(observers)})
+        acl["policies"].append({"rules": ["observe-in", "observe-out"], "subjects": ["observers"]})
+    return acl
+
+
 def router_config(path: Path = DEFAULT_CONFIG, listen: list[str] | None = None,
-                  connect: list[str] | None = None, credentials: str | None = None) -> zenoh.Config:
+                  connect: list[str] | None = None, credentials: str | None = None,
+                  swarm_users: list[str] | None = None) -> zenoh.Config:
     """The router's Zenoh config; ``credentials``: a file of ``user:password`` lines that clients must
-    present (Zenoh's user/password authentication), checked to exist and be well formed."""
+    present (Zenoh's user/password authentication), checked to exist and be well formed;
+    ``swarm_users``: the users allowed to write (see :func:`swarm_acl`), the others only read."""
     try:
         conf = zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own error type for a bad file
@@ -33,12 +60,21 @@ def router_config(path: Path = DEFAULT_CONFIG, listen: list[str] | None = None,
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     if credentials:
-        check_credentials(Path(credentials))
+        users = check_credentials(Path(credentials))
         conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(credentials).resolve())))
+        if swarm_users:
+            unknown = sorted(set(swarm_users) - set(users))
+            if unknown:
+                raise ConfigError(f"swarm-users: {', '.join(unknown)} not in {credentials}")
+            conf.insert_json5("access_control", json.dumps(
+                swarm_acl(list(swarm_users), [u for u in users if u not in swarm_users])))
+    elif swarm_users:
+        raise ConfigError("swarm-users: needs --credentials (users must authenticate)")
     return conf
 
 
-def check_credentials(path: Path) -> None:
+def check_credentials(path: Path) -> list[str]:
+    """The users of a well-formed ``user:password`` file, else a ConfigError naming the line."""
     try:
         lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
     except OSError as exc:
@@ -47,6 +83,7 @@ def check_credentials(path: Path) -> None:
         user, sep, password = line.partition(":")
         if not sep or not user or not password:
             raise ConfigError(f"credentials: {path} line {n} is not user:password")
+    return [ln.partition(":")[0] for ln in lines]
 
 
 def locators(session: zenoh.Session) -> list[str]:

@@ -31,7 +31,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from sqlalchemy import case, func, insert, select, update
+from sqlalchemy import bindparam, case, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import codec
@@ -314,46 +314,77 @@ class Ingestor:
         np.add.at(ro.sightings, rows, 1)
         np.add.at(ro.reacq, rows[res.reacquainted & ~res.new], 1)
         np.maximum.at(ro.max_disp, rows, np.linalg.norm(pos - ro.first_pos[rows], axis=1))
-        for i in np.flatnonzero(res.reacquainted):
-            if msgs[i].emotion_scores:
-                r = rows[i]
-                ro.emotion[r] = prio.smooth_emotion(ro.emotion[r][None], np.asarray(msgs[i].emotion_scores)[None],
-                                               self.priority_cfg)[0]
+        self._smooth(rows, res.reacquainted, msgs)
         self.now_s = max(self.now_s, float(t.max()))
         self.tick = max(self.tick, max(g.tick for g in msgs))
         touched = np.unique(rows)
         self._score(touched)
         new_rows, old_rows = touched[touched >= old_n], touched[touched < old_n]
+        conn = s.connection()
         if new_rows.size:
-            s.execute(insert(m.Survivor), [self._survivor_row(r, full=True) for r in new_rows])
+            conn.execute(insert(m.Survivor.__table__), self._survivor_rows(new_rows, full=True))
         if old_rows.size:
-            s.execute(update(m.Survivor), [self._survivor_row(r, full=False) for r in old_rows])
-        mission = self.info.mission
-        s.execute(insert(m.Sighting), [
-            {"write_id": g.write_id, "mission": mission, "survivor_id": int(k.ids[rows[i]]), "uav_id": g.uav_id,
+            T = m.Survivor.__table__
+            upd = self._survivor_rows(old_rows, full=False)
+            fresh_enc = [r for r in upd if "encoding" in r]
+            plain = [r for r in upd if "encoding" not in r]
+            for part in (plain, fresh_enc):
+                if part:
+                    cols = {c: bindparam(f"v_{c}") for c in part[0] if c != "id"}
+                    conn.execute(update(T).where(T.c.id == bindparam("v_id")).values(cols),
+                                 [{f"v_{c}": v for c, v in r.items()} for r in part])
+        mission, ids, how = self.info.mission, k.ids[rows].tolist(), res.how.tolist()
+        dist, reacq = res.distance.tolist(), res.reacquainted.tolist()
+        conn.execute(insert(m.Sighting.__table__), [
+            {"write_id": g.write_id, "mission": mission, "survivor_id": ids[i], "uav_id": g.uav_id,
              "tick": g.tick, "time_s": g.time_s, "x": g.x, "y": g.y, "confidence": g.confidence,
-             "emotion_scores": list(g.emotion_scores) or None, "track_id": g.track_id,
-             "matched_by": str(res.how[i]),
-             "face_distance": None if math.isnan(res.distance[i]) else float(res.distance[i]),
-             "reacquainted": bool(res.reacquainted[i])} for i, g in enumerate(msgs)])
+             "emotion_scores": list(g.emotion_scores) or None, "track_id": g.track_id, "matched_by": how[i],
+             "face_distance": None if math.isnan(dist[i]) else dist[i], "reacquainted": reacq[i],
+             "received_at": now} for i, g, now in zip(range(B), msgs, [m.utcnow()] * B, strict=True)])
         self._raise_alerts(s, touched)
 
-    def _survivor_row(self, r: int, full: bool) -> dict:
+    def _smooth(self, rows: np.ndarray, reacquainted: np.ndarray, msgs: list) -> None:
+        """Fold each reacquainted sighting's emotion scores into its survivor's, in arrival order: in
+        rounds of one sighting per survivor, so a survivor seen twice in a batch is smoothed twice."""
+        pick = np.array([bool(reacquainted[i]) and bool(g.emotion_scores) for i, g in enumerate(msgs)], dtype=bool)
+        idx = np.flatnonzero(pick)
+        if not idx.size:
+            return
+        scores = np.array([msgs[i].emotion_scores for i in idx], dtype=np.float64)
+        who, emotion = rows[idx], self.roster.emotion
+        while who.size:
+            _, first = np.unique(who, return_index=True)
+            emotion[who[first]] = prio.smooth_emotion(emotion[who[first]], scores[first], self.priority_cfg)
+            rest = np.ones(who.size, dtype=bool)
+            rest[first] = False
+            who, scores = who[rest], scores[rest]
+
+    def _survivor_rows(self, rows: np.ndarray, full: bool) -> list[dict]:
         k, ro = self.known, self.roster
-        scores = ro.emotion[r]
-        row = {"id": int(k.ids[r]), "last_seen_s": float(k.last_seen[r]), "last_reacq_s": float(k.last_reacq[r]),
-               "x": float(k.pos[r, 0]), "y": float(k.pos[r, 1]), "max_disp": float(ro.max_disp[r]),
-               "sightings": int(ro.sightings[r]), "reacquaintances": int(ro.reacq[r]),
-               "emotion": str(prio.dominant(scores[None])[0]),
-               "emotion_scores": None if np.isnan(scores).any() else [round(float(v), 6) for v in scores],
-               "priority": float(ro.priority[r])}
-        if not ro.enc_saved[r] and not np.isnan(k.encoding[r, 0]):
-            row["encoding"] = k.encoding[r].astype("<f4").tobytes()
-            ro.enc_saved[r] = True
+        scores = ro.emotion[rows]
+        names = prio.dominant(scores).tolist()
+        unknown = np.isnan(scores).any(1).tolist()
+        scores_l = np.round(scores, 6).tolist()
+        cols = {"id": k.ids[rows], "last_seen_s": k.last_seen[rows], "last_reacq_s": k.last_reacq[rows],
+                "x": k.pos[rows, 0], "y": k.pos[rows, 1], "max_disp": ro.max_disp[rows],
+                "sightings": ro.sightings[rows], "reacquaintances": ro.reacq[rows], "priority": ro.priority[rows]}
         if full:
-            row.update(mission=self.info.mission, first_seen_s=float(ro.first_seen[r]),
-                       first_x=float(ro.first_pos[r, 0]), first_y=float(ro.first_pos[r, 1]))
-        return row
+            cols.update(first_seen_s=ro.first_seen[rows], first_x=ro.first_pos[rows, 0], first_y=ro.first_pos[rows, 1])
+        lists = {c: v.tolist() for c, v in cols.items()}
+        enc_new = (~ro.enc_saved[rows] & ~np.isnan(k.encoding[rows, 0])).tolist()
+        out = []
+        for j, r in enumerate(rows.tolist()):
+            row = {c: v[j] for c, v in lists.items()}
+            row["emotion"], row["emotion_scores"] = names[j], None if unknown[j] else scores_l[j]
+            if enc_new[j]:
+                row["encoding"] = k.encoding[r].astype("<f4").tobytes()
+                ro.enc_saved[r] = True
+            elif full:
+                row["encoding"] = None
+            if full:
+                row.update(mission=self.info.mission, status="located", created_at=m.utcnow())
+            out.append(row)
+        return out
 
     # ------------------------------------------------------------------ priority and alerts
     def _score(self, rows: np.ndarray) -> np.ndarray:

@@ -1,0 +1,156 @@
+"""``dreus db feed``: a seeded synthetic sighting source, through an outbox, for load and fault tests.
+
+Survivors stand on a grid and walk slowly; each sighting is one of them seen by a random UAV with a
+noisy position, a noisy version of the survivor's face encoding (the same person stays well under
+the 0.6 match distance, different people well over it) and noisy emotion scores around the
+survivor's own. A share of sightings has no face (seen from behind). Everything follows ``seed``.
+
+It is what the database benchmark drives at a fixed rate, and what the durability test keeps
+sending while it SIGKILLs the database: every sighting goes through a durable outbox and is resent
+until acked, so ``sent == acked`` at the end whatever happened in between. ``--truth`` writes
+``write_id,survivor`` lines (ground truth, for scoring identification; never sent on the bus).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError, check, rng_field
+from services.common.keys import check_name
+from services.common.outbox import Outbox
+from services.common.process import shutdown_event
+
+
+@dataclass(frozen=True)
+class FeedConfig:
+    count: int = rng_field(1000, 1, 10**9, doc="sightings to send")
+    rate: float = rng_field(1000.0, 0.0, 1e7, doc="sightings per second (0: as fast as possible)")
+    survivors: int = rng_field(100, 1, 10**6)
+    uavs: int = rng_field(10, 1, 100_000)
+    size: int = rng_field(128, 4, 100_000, doc="grid edge in cells")
+    face_share: float = rng_field(0.8, 0.0, 1.0, doc="share of sightings with a face")
+    seed: int = rng_field(0, 0, 2**32 - 1)
+    ident: str = "0"  # sends on dreus/{m}/sightings/feed/{ident}
+    outbox: str = ""
+    truth: str = ""
+    chunk: int = rng_field(200, 1, 100_000, doc="sightings per outbox transaction")
+    wait_acks_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long for the last acks")
+    retry_s: float = rng_field(2.0, 0.01, 3600.0, doc="first resend of an unacked sighting after this")
+
+    def __post_init__(self) -> None:
+        check(self)
+        check_name("ident", self.ident)
+        if not self.outbox:
+            raise ConfigError("outbox: a feed needs an outbox file (--outbox)")
+
+
+class Identities:
+    """Seeded survivors: a face encoding, an emotional state and a position each."""
+
+    def __init__(self, n: int, size: int, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        self.encoding = rng.normal(0.0, 0.09, (n, codec.FACE_ENCODING_DIM)).astype(np.float32)
+        self.mood = rng.normal(0.0, 1.5, (n, len(codec.EMOTIONS)))
+        self.pos = rng.uniform(0, size, (n, 2))
+        self.size = size
+
+    def sightings(self, who: np.ndarray, t: np.ndarray, uav: np.ndarray, face: np.ndarray,
+                  rng: np.random.Generator, tick: int) -> list[codec.Sighting]:
+        """One sighting of each survivor in ``who`` (they walk a little first)."""
+        self.pos[who] = np.clip(self.pos[who] + rng.normal(0, 0.05, (len(who), 2)), 0, self.size - 1e-3)
+        pos = np.clip(self.pos[who] + rng.normal(0, 0.3, (len(who), 2)), 0, self.size - 1e-3)
+        enc = self.encoding[who] + rng.normal(0, 0.015, (len(who), codec.FACE_ENCODING_DIM)).astype(np.float32)
+        logits = self.mood[who] + rng.normal(0, 0.3, (len(who), len(codec.EMOTIONS)))
+        scores = np.exp(logits - logits.max(1, keepdims=True))
+        scores /= scores.sum(1, keepdims=True)
+        return [codec.Sighting(
+            schema=codec.SCHEMA_VERSION, write_id=uuid.UUID(bytes=rng.bytes(16)).hex, uav_id=int(uav[i]), tick=tick,
+            time_s=float(t[i]), x=float(pos[i, 0]), y=float(pos[i, 1]), confidence=float(0.5 + 0.5 * rng.random()),
+            emotion_scores=scores[i].tolist() if face[i] else [], encoding=enc[i].tolist() if face[i] else [])
+            for i in range(len(who))]
+
+
+def run(bus: Bus, cfg: FeedConfig, stop: threading.Event) -> dict:
+    """Send ``cfg.count`` sightings at ``cfg.rate`` through the outbox; wait for their acks."""
+    rng = np.random.default_rng(cfg.seed)
+    people = Identities(cfg.survivors, cfg.size, cfg.seed)
+    key = bus.keys.sightings("feed", cfg.ident)
+    truth = open(cfg.truth, "a") if cfg.truth else None  # noqa: SIM115 - closed below
+    outbox = Outbox(cfg.outbox, bus.outbox_sender(codec.Sighting), jitter_seed=cfg.seed, base_delay=cfg.retry_s,
+                    max_delay=max(10.0, cfg.retry_s))
+    bus.subscribe(bus.keys.acks("feed", cfg.ident), codec.Ack, lambda k, msg: outbox.ack(msg.write_ids))
+    dt = 1.0 / cfg.rate if cfg.rate > 0 else 1e-3
+    start, sent = time.monotonic(), 0
+    try:
+        while sent < cfg.count and not stop.is_set():
+            n = min(cfg.chunk, cfg.count - sent)
+            idx = np.arange(sent, sent + n)
+            who = rng.integers(0, cfg.survivors, n)
+            batch = people.sightings(who, idx * dt, rng.integers(0, cfg.uavs, n), rng.random(n) < cfg.face_share,
+                                     rng, tick=int(sent * dt))
+            outbox.put_many((g.write_id, key, codec.encode(g)) for g in batch)
+            if truth is not None:
+                truth.write("".join(f"{g.write_id},{w}\n" for g, w in zip(batch, who, strict=True)))
+                truth.flush()
+            sent += n
+            outbox.pump()
+            if cfg.rate > 0:  # pace: never ahead of the schedule
+                ahead = start + sent / cfg.rate - time.monotonic()
+                if ahead > 0:
+                    stop.wait(ahead)
+        send_s = time.monotonic() - start
+        end = time.monotonic() + cfg.wait_acks_s
+        while outbox.pending() and time.monotonic() < end and not stop.is_set():
+            outbox.pump()
+            time.sleep(0.05)
+        stats = outbox.stats()
+        return {"sent": sent, "pending": stats["pending"], "acked": stats["acked"], "resent": stats["resent"],
+                "send_s": round(send_s, 3), "total_s": round(time.monotonic() - start, 3),
+                "rate": round(sent / send_s, 1) if send_s > 0 else None}
+    finally:
+        outbox.close()
+        if truth is not None:
+            truth.close()
+
+
+def main(bus_cfg: BusConfig, cfg: FeedConfig) -> int:
+    stop = shutdown_event()
+    with Bus(bus_cfg, "feed", cfg.ident) as bus:
+        result = run(bus, cfg, stop)
+    print(json.dumps(result), flush=True)
+    return 0 if result["pending"] == 0 else 1
+
+
+def add_cli(dsub: argparse._SubParsersAction) -> None:
+    f = dsub.add_parser("feed", help="send seeded synthetic sightings through an outbox (load and fault tests)")
+    f.add_argument("--mission", default=None)
+    f.add_argument("--router", nargs="+", metavar="ENDPOINT")
+    f.add_argument("--count", type=int, default=1000)
+    f.add_argument("--rate", type=float, default=1000.0, help="sightings/s (0: as fast as possible)")
+    f.add_argument("--survivors", type=int, default=100)
+    f.add_argument("--uavs", type=int, default=10)
+    f.add_argument("--size", type=int, default=128)
+    f.add_argument("--face-share", type=float, default=0.8)
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--id", default="0", dest="ident")
+    f.add_argument("--outbox", required=True, metavar="FILE")
+    f.add_argument("--truth", default="", metavar="CSV", help="append write_id,survivor lines (ground truth)")
+    f.add_argument("--chunk", type=int, default=200)
+    f.add_argument("--wait-acks", type=float, default=30.0)
+    f.add_argument("--retry", type=float, default=2.0, dest="retry_s", help="first resend after this (s)")
+    f.set_defaults(func=lambda a: main(
+        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
+        FeedConfig(count=a.count, rate=a.rate, survivors=a.survivors, uavs=a.uavs, size=a.size,
+                   face_share=a.face_share, seed=a.seed, ident=a.ident, outbox=str(Path(a.outbox)),
+                   truth=a.truth, chunk=a.chunk, wait_acks_s=a.wait_acks,
+                   retry_s=a.retry_s)))

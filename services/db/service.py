@@ -1,0 +1,274 @@
+"""The database service (``dreus db serve``): bus ingestion and the REST API in one process.
+
+Threads: Zenoh's callback threads only decode and queue each write (never touching SQL, so a slow
+disk never stalls the bus); one writer thread takes the queue in batches (up to ``batch_max``
+writes, waiting at most ``batch_wait_ms`` for a batch to fill), applies each batch in one
+transaction (``ingest.Ingestor``) and then publishes the acks, one ``Ack`` per sender on
+``dreus/{m}/acks/{role}/{id}``; uvicorn serves the REST API in the main thread and handles
+SIGTERM / SIGINT. Two queryables answer the swarm from memory: ``dreus/{m}/db/map`` (the shared
+ground reward map) and ``dreus/{m}/db/survivors`` (known survivors, highest priority first).
+
+Backpressure: the queue is bounded (``queue_max``). A write that finds it full is dropped *without
+an ack*, so its outbox sends it again later: nothing is lost, and the bus never blocks on the disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError, check, rng_field
+from services.common.logs import event, get_logger
+from services.common.process import shutdown_event
+from services.db.engine import check_url, open_db
+from services.db.ingest import Ingestor, MissionInfo, Write
+
+ACK_CHUNK = 1000  # write ids per Ack message
+
+
+@dataclass(frozen=True)
+class DbServiceConfig:
+    db: str = "sqlite:///runs/dreus.sqlite"
+    scenario: str = "small"
+    overrides: dict = field(default_factory=dict)
+    host: str = "127.0.0.1"
+    port: int = rng_field(8080, 0, 65535, doc="REST port (0: any free port, printed at start)")
+    tokens: str = ""  # YAML file of API tokens; else DREUS_DB_TOKENS
+    cors: tuple = ()  # allowed browser origins; none by default
+    bus: bool = True  # False: serve REST from the database only (no ingestion)
+    batch_max: int = rng_field(2000, 1, 1_000_000, doc="writes per transaction at most")
+    batch_wait_ms: int = rng_field(20, 0, 60_000, doc="wait this long for a batch to fill")
+    queue_max: int = rng_field(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
+    refresh_s: float = rng_field(2.0, 0.05, 3600.0, doc="re-score priorities this often")
+
+    def __post_init__(self) -> None:
+        check(self)
+        check_url(self.db)
+
+
+class DbService:
+    """Ingestion of one mission's writes into the database (the writer thread and the bus wiring)."""
+
+    def __init__(self, cfg: DbServiceConfig) -> None:
+        from services.env.config import load_scenario
+
+        self.cfg = cfg
+        self.world = load_scenario(cfg.scenario, **cfg.overrides)
+        self.engine, self.sessions = open_db(cfg.db)
+        self.queue: queue.Queue[Write] = queue.Queue(cfg.queue_max)
+        self.log = get_logger("db.0")
+        self.bus: Bus | None = None
+        self.ingest: Ingestor | None = None
+        self.world_time_s = 0.0
+        self.refused = 0
+        self._stop = threading.Event()
+        self._writer: threading.Thread | None = None
+
+    def start(self, bus: Bus | None, mission: str) -> None:
+        """Load the mission's state and start the writer; with ``bus``, subscribe and serve queryables."""
+        self.bus = bus
+        w = self.world
+        self.ingest = Ingestor(self.sessions, MissionInfo(mission, w.size_x, w.size_y, scenario=w.name,
+                                                          cell_m=w.cell_m, initial_cell_reward=w.initial_cell_reward))
+        self._writer = threading.Thread(target=self._write_loop, name="db-writer", daemon=True)
+        self._writer.start()
+        if bus is None:
+            return
+        k = bus.keys
+        for key, kind, typ in ((k.sightings(), "sighting", codec.Sighting), (k.cells(), "cells", codec.CoveredCells),
+                               (k.damage(), "damage", codec.DamageAssessment)):
+            bus.subscribe(key, typ, self._enqueue(kind))
+        bus.subscribe(k.uav("*", "state"), codec.UavState,
+                      lambda key, msg: self._offer(Write("state", ("uav", str(msg.uav_id)), msg)))
+        bus.subscribe(k.tick, codec.Tick, self._on_tick)
+        bus.queryable(k.db_map, lambda key: self.ingest.reward_map())
+        bus.queryable(k.db_survivors, lambda key: self.ingest.known_survivors())
+
+    @property
+    def mission(self) -> str:
+        return self.ingest.info.mission
+
+    def _enqueue(self, kind: str):
+        def handler(key: str, msg: object) -> None:
+            try:
+                sender = self.bus.keys.sender_of(key)
+            except ValueError:
+                self.bus.counts["dropped:no_sender"] += 1
+                return
+            self._offer(Write(kind, sender, msg))
+
+        return handler
+
+    def _offer(self, w: Write) -> None:
+        try:
+            self.queue.put_nowait(w)
+        except queue.Full:
+            self.refused += 1  # not acked: the sender's outbox resends it
+
+    def _on_tick(self, key: str, msg: codec.Tick) -> None:
+        self.world_time_s = max(self.world_time_s, msg.world_time_s)
+
+    def _write_loop(self) -> None:
+        last_refresh = time.monotonic()
+        while True:
+            batch = self._take()
+            if batch:
+                try:
+                    acks = self.ingest.apply(batch)
+                except Exception as exc:  # noqa: BLE001 - not acked, so resent; the service keeps running
+                    event(self.log, "batch failed (not acked; senders will resend)", size=len(batch),
+                          error=f"{type(exc).__name__}: {exc}")
+                    time.sleep(0.2)
+                else:
+                    self._ack(acks)
+            if time.monotonic() - last_refresh >= self.cfg.refresh_s:
+                last_refresh = time.monotonic()
+                try:
+                    self.ingest.refresh(self.world_time_s)
+                except Exception as exc:  # noqa: BLE001
+                    event(self.log, "priority refresh failed", error=f"{type(exc).__name__}: {exc}")
+            if self._stop.is_set() and self.queue.empty():
+                return
+
+    def _take(self) -> list[Write]:
+        try:
+            batch = [self.queue.get(timeout=0.1)]
+        except queue.Empty:
+            return []
+        end = time.monotonic() + self.cfg.batch_wait_ms / 1000
+        while len(batch) < self.cfg.batch_max:
+            left = end - time.monotonic()
+            try:
+                batch.append(self.queue.get(timeout=left) if left > 0 else self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return batch
+
+    def _ack(self, acks: dict[tuple[str, str], list[str]]) -> None:
+        if self.bus is None:
+            return
+        for (role, ident), ids in acks.items():
+            try:
+                key = self.bus.keys.acks(role, ident)
+            except ConfigError:
+                continue
+            for lo in range(0, len(ids), ACK_CHUNK):
+                self.bus.publish(key, codec.Ack(write_ids=ids[lo:lo + ACK_CHUNK]))
+            self.bus.counts["acked"] += len(ids)
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Apply what is queued, then stop the writer."""
+        self._stop.set()
+        if self._writer is not None:
+            self._writer.join(timeout)
+
+    def ready(self) -> tuple[bool, str]:
+        if self._writer is None or not self._writer.is_alive():
+            return False, "the writer thread is not running"
+        if self.cfg.bus and (self.bus is None or self.bus.session is None):
+            return False, "not on the bus"
+        return True, "ok"
+
+    def stats(self) -> dict[str, float | int]:
+        out: dict[str, float | int] = dict(self.ingest.stats()) if self.ingest else {}
+        out.update(queue_depth=self.queue.qsize(), refused_queue_full=self.refused)
+        if self.bus is not None:
+            out.update({f"bus_{k}": v for k, v in self.bus.counts.items() if isinstance(v, int)})
+        return out
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """A listening socket (port 0: any free port), bound before uvicorn starts so the port is known."""
+    try:
+        sock = socket.create_server((host, port), reuse_port=False)
+    except OSError as exc:
+        raise ConfigError(f"port: cannot listen on {host}:{port} ({exc.strerror})") from None
+    return sock
+
+
+def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
+    """Serve until SIGTERM / SIGINT (uvicorn's handlers), then drain the queue and close the bus."""
+    import uvicorn
+
+    from services.db.api import create_app
+    from services.db.auth import AuthConfig
+
+    auth = AuthConfig.load(cfg.tokens or None)  # no tokens: refuse to start (ConfigError, exit 2)
+    service = DbService(cfg)
+    sock = bind(cfg.host, cfg.port)
+    bus = Bus(bus_cfg, "db", 0) if cfg.bus else None
+    try:
+        if bus is not None:
+            bus.open()
+        service.start(bus, bus_cfg.mission)
+        app = create_app(service.sessions, service.mission, auth, stats=service.stats, ready=service.ready,
+                         cors_origins=tuple(cfg.cors))
+        port = sock.getsockname()[1]
+        print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
+                          "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
+        # uvicorn handles SIGTERM / SIGINT while it serves, then re-raises the signal to the handler that was
+        # there before: this one only records it, so the queue is drained and the process exits 0
+        shutdown_event()
+        server.run(sockets=[sock])
+    finally:
+        service.stop()
+        if bus is not None:
+            event(service.log, "db stopping", **service.stats())
+            bus.close()
+        sock.close()
+    return 0
+
+
+def cmd_migrate(args: argparse.Namespace) -> int:
+    check_url(args.db)
+    engine, _ = open_db(args.db)
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        print(json.dumps({"db": engine.url.render_as_string(hide_password=True),
+                          "revision": MigrationContext.configure(conn).get_current_revision()}))
+    return 0
+
+
+def cmd_token(args: argparse.Namespace) -> int:
+    import secrets
+
+    print(secrets.token_urlsafe(32))
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("db", help="the shared swarm database: serve (bus ingestion + REST), migrate, token")
+    dsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
+    s = dsub.add_parser("serve", help="ingest the swarm's writes from the bus and serve the REST API")
+    s.add_argument("--db", default=DbServiceConfig.db, help="SQLAlchemy URL (sqlite:///FILE or postgresql+psycopg://...)")
+    s.add_argument("--mission", default=None)
+    s.add_argument("--router", nargs="+", metavar="ENDPOINT")
+    s.add_argument("--scenario", default="small", help="the mission's preset (its grid size)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8080, help="REST port (0: any free port)")
+    s.add_argument("--tokens", default="", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
+    s.add_argument("--cors", nargs="+", default=(), metavar="ORIGIN", help="browser origins allowed (none by default)")
+    s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
+    s.add_argument("--batch-max", type=int, default=2000)
+    s.add_argument("--batch-wait-ms", type=int, default=20)
+    s.set_defaults(func=lambda a: main(
+        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
+        DbServiceConfig(db=a.db, scenario=a.scenario, host=a.host, port=a.port, tokens=a.tokens, cors=tuple(a.cors),
+                        bus=not a.no_bus, batch_max=a.batch_max, batch_wait_ms=a.batch_wait_ms)))
+    mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
+    mg.add_argument("--db", default=DbServiceConfig.db)
+    mg.set_defaults(func=cmd_migrate)
+    tk = dsub.add_parser("token", help="print a new random API token (for the tokens file)")
+    tk.set_defaults(func=cmd_token)
+    from services.db import feed
+
+    feed.add_cli(dsub)
