@@ -278,6 +278,7 @@ INVALID = {
     "damage write_id": (_with("dreus.v1.DamageAssessment", write_id=""), "write_id is empty"),
     "damage severity": (_with("dreus.v1.DamageAssessment", severity=0), "severity unspecified"),
     "ack empty id": (_with("dreus.v1.Ack", write_ids=["a", ""]), "empty write_id"),
+    "long write id": (_with("dreus.v1.Sighting", write_id="x" * 65), "longer than 64"),
     "reward map short": (_with("dreus.v1.RewardMap", rewards=b"\0" * 20), "bytes of rewards"),
     "tensor length": (_bad_tensor(data=b"\0" * 23), "23 bytes"),
     "tensor dtype": (_bad_tensor(dtype="complex64"), "unknown dtype"),

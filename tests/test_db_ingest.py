@@ -18,9 +18,11 @@ FEAR = [0, 0, 1, 0, 0, 0, 0]
 HAPPY = [0, 0, 0, 1, 0, 0, 0]
 
 
-@pytest.fixture
-def db(tmp_path):
-    engine, sessions = open_db(f"sqlite:///{tmp_path / 'db.sqlite'}")
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path):
+    """Every ingestion test runs on SQLite and on a real PostgreSQL server (skipped where there is none)."""
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}" if request.param == "sqlite" else request.getfixturevalue("postgres_db")
+    engine, sessions = open_db(url)
     yield sessions
     engine.dispose()
 
@@ -172,18 +174,21 @@ def test_a_new_ingester_resumes_from_the_database(db):
         Ingestor(db, MissionInfo("m1", 32, 32))
 
 
-def test_a_failed_batch_rolls_back_and_is_not_acked(db):
+def test_a_write_the_database_refuses_goes_to_dead_letters_without_blocking_the_batch(db):
     ing = Ingestor(db, MissionInfo("m1", 64, 64))
-    f = faces(1)[0]
-    ing.apply([sighting(10, 10, 0.0, f, write_id="dup")])
-    bad = [sighting(20, 20, 1.0, faces(2, 9)[1]),
-           Write("damage", ("env", "0"), codec.DamageAssessment(schema=1, write_id="dup", building_id=1, severity=1,
-                                                                 uav_id=0, tick=1, x=1, y=1))]
-    bad[1].msg.write_id = "x" * 70  # too long for the column on PostgreSQL; on SQLite force a failure instead
-    with db.begin() as s:  # a damage row with the same primary key already exists: the insert must fail
-        s.add(m.DamageAssessment(write_id="x" * 70, mission="m1", building_id=1, severity="minor", uav_id=0, tick=0,
+    f = faces(2, 9)
+    ing.apply([sighting(10, 10, 0.0, f[0], write_id="first")])
+    with db.begin() as s:  # a row the sender could not know about: the same damage write id, applied elsewhere
+        s.add(m.DamageAssessment(write_id="clash", mission="m1", building_id=1, severity="minor", uav_id=0, tick=0,
                                  x=0, y=0))
-    with pytest.raises(Exception):  # noqa: B017 - any database error
-        ing.apply(bad)
-    assert count(db, m.Survivor) == 1 and len(ing.known) == 1  # memory rebuilt from the database
-    assert ing.stats()["batch_errors"] == 1
+    bad = Write("damage", ("env", "0"), codec.DamageAssessment(schema=1, write_id="clash", building_id=1, severity=1,
+                                                                uav_id=0, tick=1, x=1, y=1))
+    acks = ing.apply([sighting(20, 20, 1.0, f[1], write_id="good"), bad])
+    assert acks == {("uav", "1"): ["good"], ("env", "0"): ["clash"]}  # both acked: neither returns
+    with db() as s:
+        assert s.execute(select(m.Sighting.write_id).order_by(m.Sighting.write_id)).scalars().all() == ["first", "good"]
+        dead = s.execute(select(m.DeadLetter)).scalar_one()
+    assert dead.write_id == "clash" and "Integrity" in dead.reason
+    assert codec.decode(dead.payload, codec.DamageAssessment).building_id == 1
+    assert len(ing.known) == 2 and ing.stats()["batch_errors"] == 1 and ing.stats()["dead_letters"] == 1
+    assert ing.apply([bad]) == {("env", "0"): ["clash"]} and ing.stats()["dead_letters"] == 1  # a resend: acked

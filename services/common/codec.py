@@ -44,6 +44,8 @@ ENCODING_PREFIX = "application/protobuf"
 DECODE_ERROR_KINDS = ("encoding", "parse", "schema", "invalid")
 #: Emotion labels, in the order of ``Sighting.emotion_scores``.
 EMOTIONS = ("angry", "disgust", "fear", "happy", "neutral", "sad", "surprise")
+#: Longest ``write_id`` (the database's key column).
+WRITE_ID_MAX = 64
 #: Length of ``Sighting.encoding`` (a face embedding).
 FACE_ENCODING_DIM = 128
 #: ``Tensor.dtype`` names (torch's, without ``torch.``) and their item sizes in bytes.
@@ -264,10 +266,16 @@ def _face_crops(m: Any) -> str | None:
     return None
 
 
+def _write_id_problem(write_id: str) -> str | None:
+    if not write_id:
+        return "write_id is empty"
+    return f"write_id longer than {WRITE_ID_MAX} characters" if len(write_id) > WRITE_ID_MAX else None
+
+
 @validator(Sighting)
 def _sighting(m: Any) -> str | None:
-    if not m.write_id:
-        return "write_id is empty"
+    if (reason := _write_id_problem(m.write_id)) is not None:
+        return reason
     if len(m.emotion_scores) not in (0, len(EMOTIONS)):
         return f"{len(m.emotion_scores)} emotion scores (needs 0 or {len(EMOTIONS)})"
     if len(m.encoding) not in (0, FACE_ENCODING_DIM):
@@ -279,13 +287,13 @@ def _sighting(m: Any) -> str | None:
 
 @validator(CoveredCells)
 def _covered_cells(m: Any) -> str | None:
-    return None if m.write_id else "write_id is empty"
+    return _write_id_problem(m.write_id)
 
 
 @validator(DamageAssessment)
 def _damage(m: Any) -> str | None:
-    if not m.write_id:
-        return "write_id is empty"
+    if (reason := _write_id_problem(m.write_id)) is not None:
+        return reason
     return None if m.severity != DamageAssessment.SEVERITY_UNSPECIFIED else "severity unspecified"
 
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from sqlalchemy import bindparam, case, func, insert, select, update
+from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import codec
@@ -163,33 +164,67 @@ class Ingestor:
 
     # ------------------------------------------------------------------ one batch
     def apply(self, writes: list[Write]) -> dict[tuple[str, str], list[str]]:
-        """Apply a batch in one transaction; return the write ids to ack, by sender."""
+        """Apply a batch in one transaction; return the write ids to ack, by sender.
+
+        A transient failure (the database locked, a lost connection, a full disk) raises: nothing is
+        acked and the senders resend. A batch refused for its data (a constraint violation) is
+        retried one write at a time; a write that still fails goes to ``dead_letters`` with the
+        reason, and is acked, so that one bad write neither blocks the others nor returns forever.
+        """
         acks: dict[tuple[str, str], list[str]] = {}
         for w in writes:
             if w.write_id:
                 acks.setdefault(w.sender, []).append(w.write_id)
         try:
-            with self.sessions.begin() as s:
-                fresh = self._fresh(s, writes)
-                by_kind = {k: [w.msg for w in fresh if w.kind == k] for k in KINDS}
-                self._cells(s, by_kind["cells"])
-                self._damage(s, by_kind["damage"])
-                self._states(s, by_kind["state"])
-                self._sightings(s, by_kind["sighting"])
-                ids = [{"write_id": w.write_id, "kind": w.kind} for w in fresh if w.write_id]
-                if ids:
-                    s.execute(insert(m.AppliedWrite), ids)
-                s.execute(update(m.Mission).where(m.Mission.id == self.info.mission).values(
-                    last_tick=self.tick, last_episode=self.episode, last_time_s=self.now_s))
-        except Exception:
+            self._apply(writes)
+        except OperationalError:
             self.counts["batch_errors"] += 1
             self.load()  # memory may be ahead of the rolled-back database
             raise
+        except SQLAlchemyError:
+            self.counts["batch_errors"] += 1
+            self.load()
+            for w in writes:
+                try:
+                    self._apply([w])
+                except OperationalError:
+                    self.load()
+                    raise
+                except SQLAlchemyError as exc:
+                    self.load()
+                    self._dead_letter(w, exc)
+        return acks
+
+    def _apply(self, writes: list[Write]) -> None:
+        with self.sessions.begin() as s:
+            fresh = self._fresh(s, writes)
+            by_kind = {k: [w.msg for w in fresh if w.kind == k] for k in KINDS}
+            self._cells(s, by_kind["cells"])
+            self._damage(s, by_kind["damage"])
+            self._states(s, by_kind["state"])
+            self._sightings(s, by_kind["sighting"])
+            ids = [{"write_id": w.write_id, "kind": w.kind} for w in fresh if w.write_id]
+            if ids:
+                s.execute(insert(m.AppliedWrite), ids)
+            s.execute(update(m.Mission).where(m.Mission.id == self.info.mission).values(
+                last_tick=self.tick, last_episode=self.episode, last_time_s=self.now_s))
         self.counts["batches"] += 1
         for w in fresh:
             self.counts[f"applied_{w.kind}"] += 1
         self.counts["duplicates"] += sum(1 for w in writes if w.write_id) - sum(1 for w in fresh if w.write_id)
-        return acks
+
+    def _dead_letter(self, w: Write, exc: Exception) -> None:
+        reason = f"{type(exc).__name__}: {str(exc).splitlines()[0]}"[:1000]
+        with self.sessions.begin() as s:
+            if w.write_id and not self._fresh(s, [w]):
+                return  # applied after all (by an earlier write of the same batch)
+            if w.write_id:
+                s.add(m.DeadLetter(write_id=w.write_id, kind=w.kind, sender="/".join(w.sender), reason=reason,
+                                   payload=codec.encode(w.msg, check=False)))
+                s.add(m.AppliedWrite(write_id=w.write_id, kind="dead"))
+        self.counts["dead_letters"] += 1
+        event(log, "write refused by the database (kept in dead_letters)", level=logging.ERROR,
+              write_id=w.write_id, kind=w.kind, reason=reason)
 
     def _fresh(self, s: Session, writes: list[Write]) -> list[Write]:
         ids = list({w.write_id for w in writes if w.write_id})

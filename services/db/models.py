@@ -12,7 +12,9 @@ One database may hold several missions; every row names its mission. The tables 
   face encoding lives on the survivor (512 bytes of float32), never in a reader's response;
 - ``alerts``: survivors whose priority crossed the threshold, and who acknowledged / resolved them;
 - ``models``: versioned blobs (face, emotion, DRL models) the ground station shares with the swarm;
-- ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice.
+- ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice;
+- ``dead_letters``: writes that valid on the bus still could not be applied (a constraint the
+  sender could not know), kept with the reason and the payload instead of being lost or retried forever.
 """
 
 from __future__ import annotations
@@ -179,3 +181,13 @@ class AppliedWrite(Base):
     write_id: Mapped[str] = mapped_column(String(64), primary_key=True)
     kind: Mapped[str] = mapped_column(String(16))  # sighting, cells or damage
     applied_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class DeadLetter(Base):
+    __tablename__ = "dead_letters"
+    write_id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))
+    sender: Mapped[str] = mapped_column(String(130))
+    reason: Mapped[str] = mapped_column(String(1000))
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
