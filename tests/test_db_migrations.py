@@ -1,0 +1,48 @@
+"""The Alembic migrations build exactly the schema the models describe, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+
+from services.db.engine import alembic_config, open_db
+from services.db.models import Base
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def url(request, tmp_path) -> str:
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'db.sqlite'}"
+    return request.getfixturevalue("postgres_db")
+
+
+def test_migrations_match_the_models_and_are_idempotent(url):
+    engine, _ = open_db(url)
+    open_db(url)  # a second open finds the schema current and changes nothing
+    with engine.connect() as conn:
+        ctx = MigrationContext.configure(conn)
+        assert compare_metadata(ctx, Base.metadata) == []
+        head = ScriptDirectory.from_config(alembic_config(url)).get_current_head()
+        assert ctx.get_current_revision() == head
+    engine.dispose()
+
+
+def test_sqlite_runs_in_wal_with_full_synchronous(tmp_path):
+    engine, _ = open_db(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+
+
+def test_dreus_db_migrate_reports_the_revision(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "services.cli", "db", "migrate", "--db",
+                          f"sqlite:///{tmp_path / 'x.sqlite'}"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["revision"] == "0002"
