@@ -44,7 +44,8 @@ compose-check: install
 	@bin="$$($(BIN)/python -c "$(COMPOSE_GO_FIND)")" && test -x "$$bin" \
 		|| { echo "compose-check: compose-go's docker-compose binary not found (make install)" >&2; exit 1; }; \
 	echo "$$bin -f docker-compose.yml config --quiet"; \
-	"$$bin" -f docker-compose.yml config --quiet && echo "ok -- compose-go config"
+	DREUS_DB_TOKENS="$${DREUS_DB_TOKENS:-check:admin:compose-check-placeholder}" \
+		"$$bin" -f docker-compose.yml config --quiet && echo "ok -- compose-go config"
 	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
 
 clean:

@@ -8,8 +8,12 @@
 # No Docker engine runs on the project's build machines: there this file is validated, not run
 # (`make compose-check`: compose-go's `config --quiet` and check-jsonschema's compose-spec schema;
 # tests/test_compose.py also checks every command against the real `dreus` argument parser).
-# The database (swarm database + REST API) and perception (detector, face, emotion) services
-# arrive with their issues.
+# The swarm database (db) serves its REST API on http://localhost:8080 (OpenAPI at /docs); it needs
+# API tokens and refuses to start without them (`dreus db token` makes one):
+#
+#   DREUS_DB_TOKENS="ops:admin:$(dreus db token),team:reader:$(dreus db token)" docker compose up ...
+#
+# Perception (detector, face, emotion) arrives with its issue.
 #
 # UAVs: the small preset flies 10 UAVs, split over two processes, uav-a (ids 0-4) and uav-b (ids
 # 5-9). Every UAV process needs its own id range, so they are separate services, not replicas of one
@@ -35,6 +39,11 @@ x-probe: &probe |-
   need = {str(i) for i in range(int(lo), int(hi or lo) + 1)}
   with Bus(BusConfig.from_env(wait_s=0), "probe", role) as bus:
       sys.exit(0 if role == "router" or need <= bus.alive(role) else 1)
+
+# The database's healthcheck: its /readyz answers 200 (on the bus, writer running, database reachable).
+x-readyz: &readyz |-
+  import sys, urllib.request
+  sys.exit(0 if urllib.request.urlopen("http://127.0.0.1:8080/readyz", timeout=5).status == 200 else 1)
 
 # What every service has: the one image, built from deploy/Dockerfile.
 x-dreus: &dreus
@@ -109,15 +118,44 @@ services:
       retries: 6
       start_period: 60s
 
-  # The world: starts its episodes once every UAV is on the bus, exits 0 when they are done.
+  # The shared swarm database: ingests sightings, cells, damage and UAV states from the bus into SQLite
+  # (WAL, synchronous=FULL) on the runs volume and serves the REST API.
+  db:
+    <<: *dreus
+    command: ["db", "serve", "--db", "sqlite:////data/dreus.sqlite", "--scenario", "small",
+              "--host", "0.0.0.0", "--port", "8080"]
+    environment:
+      <<: *client-env
+      DREUS_DB_TOKENS: ${DREUS_DB_TOKENS:?set DREUS_DB_TOKENS (name:role:token,...); see the comment at the top}
+    volumes:
+      - dreus-data:/data
+    ports:
+      - "8080:8080"
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", *readyz]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 20s
+
+  # The world: starts its episodes once every UAV is on the bus, exits 0 when they are done. Covered
+  # cells and damage assessments go through its outbox (on the runs volume) until the db acks them.
   env:
     <<: *dreus
     command: ["env", "--scenario", "small", "--episodes", "12", "--deadline-ms", "500",
-              "--wait-uavs", "120"]
+              "--wait-uavs", "120", "--outbox", "/data/env-outbox.sqlite"]
     environment: *client-env
+    volumes:
+      - dreus-data:/data
     restart: "no"
     depends_on:
       router:
+        condition: service_healthy
+      db:
         condition: service_healthy
       aggregator:
         condition: service_healthy
@@ -127,5 +165,5 @@ services:
         condition: service_healthy
 
 volumes:
-  # Runs volume: the aggregator's state (/data/aggregator.pt) and, with its issue, the database file.
+  # Runs volume: the aggregator's state (/data/aggregator.pt), the database file and the env's outbox.
   dreus-data:

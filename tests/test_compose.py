@@ -9,6 +9,7 @@ parses with the real `dreus` argument parser; the UAV processes cover the small 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import sys
@@ -25,7 +26,8 @@ from services.uav.service import parse_ids
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "deploy" / "Dockerfile"
-CLIENTS = ("aggregator", "env", "uav")  # dreus subcommands that are clients of the router
+CLIENTS = ("aggregator", "env", "uav", "db")  # dreus subcommands that are clients of the router
+TOKENS = {"DREUS_DB_TOKENS": "ops:admin:compose-check-token-0123"}  # compose refuses to run the db without
 
 
 def compose_go_binary() -> Path | None:
@@ -41,12 +43,12 @@ def compose_go_binary() -> Path | None:
     return None
 
 
-def compose_go(path: Path, *args: str) -> subprocess.CompletedProcess:
+def compose_go(path: Path, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     binary = compose_go_binary()
     if binary is None:
         pytest.skip("compose-go's docker-compose binary is not installed (dev pin in requirements.lock)")
     return subprocess.run([str(binary), "-f", str(path), *args], capture_output=True, text=True, timeout=60,
-                          cwd=path.parent)
+                          cwd=path.parent, env={**os.environ, **TOKENS, **(env or {})})
 
 
 def check_jsonschema(path: Path) -> subprocess.CompletedProcess:
@@ -121,7 +123,7 @@ def test_compose_go_resolves_the_same_services_and_environment(services):
 # ---------------------------------------------------------------------- structure
 def test_the_swarm_services_exist(services):
     assert {"router", "aggregator", "env"} <= set(services)
-    assert {svc["command"][0] for svc in services.values()} == {"router", "aggregator", "env", "uav"}
+    assert {svc["command"][0] for svc in services.values()} == {"router", "aggregator", "env", "uav", "db"}
     assert len(uav_services(services)) >= 2
     assert all("entrypoint" not in svc for svc in services.values())  # the image's ENTRYPOINT is `dreus`
 
@@ -129,7 +131,7 @@ def test_the_swarm_services_exist(services):
 def test_every_command_parses_with_the_real_dreus_parser(services):
     for name, svc in services.items():
         argv = [str(a) for a in svc["command"]]
-        assert argv[0] in {"router", "aggregator", "env", "uav"}, f"{name}: {argv[0]} is not a dreus service"
+        assert argv[0] in {"router", "aggregator", "env", "uav", "db"}, f"{name}: {argv[0]} is not a dreus service"
         args = parse(argv)
         assert args.command == argv[0] and callable(args.func), name
     # files the commands name are in the image (WORKDIR /app is the repository root)
@@ -177,7 +179,7 @@ def test_start_order_and_healthchecks(services):
             if how["condition"] == "service_healthy":
                 assert "healthcheck" in services[dep], f"{name} waits for {dep}'s health, which it has not"
     (env,) = (s for s in services.values() if s["command"][0] == "env")
-    assert set(uav_services(services)) | {"router", "aggregator"} <= set(env["depends_on"])
+    assert set(uav_services(services)) | {"router", "aggregator", "db"} <= set(env["depends_on"])
     assert env["restart"] == "no"  # one mission: exits when its episodes are done
     for svc in services.values():
         if "healthcheck" in svc:
@@ -191,6 +193,21 @@ def test_the_runs_volume(spec, services):
     agg = services["aggregator"]
     assert "dreus-data:/data" in agg["volumes"]
     assert flag(agg["command"], "--state").startswith("/data/")
+
+
+def test_the_database_service(services):
+    db = services["db"]
+    argv = db["command"]
+    assert argv[:2] == ["db", "serve"] and flag(argv, "--db").startswith("sqlite:////data/")
+    assert flag(argv, "--host") == "0.0.0.0" and f"{flag(argv, '--port')}:{flag(argv, '--port')}" in db["ports"]
+    assert "dreus-data:/data" in db["volumes"]
+    env = services["env"]
+    assert flag(env["command"], "--outbox").startswith("/data/") and "dreus-data:/data" in env["volumes"]
+
+
+def test_compose_refuses_a_database_without_api_tokens():
+    result = compose_go(COMPOSE, "config", "--quiet", env={"DREUS_DB_TOKENS": ""})
+    assert result.returncode != 0 and "DREUS_DB_TOKENS" in result.stderr
 
 
 def test_dockerfile_facts():
