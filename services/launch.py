@@ -1,10 +1,12 @@
 """``dreus up``: the whole swarm as separate OS processes on this machine.
 
-Starts a router (unless one is given), the aggregator, the UAV processes (``--per-process`` UAVs
-each) and the env, then follows the mission: a progress bar fed by the env's one-line-per-episode
-output, a UAV or aggregator process that dies is restarted (up to ``--restarts`` times each), and
-at the mission's end every process is stopped with SIGTERM. Exits 0 when the mission completed,
-1 naming the service that died and could not be restarted, 130 on Ctrl-C.
+Starts a router (unless one is given), the swarm database (REST API, tokens in ``OUT/tokens.txt``
+unless ``DREUS_DB_TOKENS`` is set; the env reports covered cells and damage to it through an
+outbox), the aggregator, the UAV processes (``--per-process`` UAVs each) and the env, then follows
+the mission: a progress bar fed by the env's one-line-per-episode output, a UAV or aggregator
+process that dies is restarted (up to ``--restarts`` times each), and at the mission's end every
+process is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
+and could not be restarted, 130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -33,11 +35,12 @@ class Service:
     proc: subprocess.Popen | None = None
     restarts: int = 0
     log: Path | None = None
+    env: dict | None = None
 
     def start(self, stdout: int | None = None) -> None:
         err = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 - lives with the process
         self.proc = subprocess.Popen(self.argv, stdout=stdout if stdout is not None else subprocess.DEVNULL,
-                                     stderr=err, text=stdout is not None)
+                                     stderr=err, text=stdout is not None, env=self.env)
 
     def stop(self, timeout: float = 5.0) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -63,6 +66,8 @@ class Mission:
     checkpoint: str = ""
     router: str = ""
     restarts: int = 2
+    db: bool = True
+    db_port: int = 0
     out: Path = field(default_factory=lambda: Path("runs/up"))
 
 
@@ -82,6 +87,50 @@ def start_router(logs: Path) -> tuple[Service, str]:
     if not line:
         raise RuntimeError("router: did not start (see its log)")
     return svc, json.loads(line)["endpoints"][0]
+
+
+def db_tokens(out: Path) -> tuple[dict[str, str], str]:
+    """API tokens for this run's database: ``DREUS_DB_TOKENS`` if set, else fresh ones written to
+    ``out/tokens.txt`` (mode 0600). Returns the environment for the db process and a reader token."""
+    import os
+    import secrets
+
+    if os.environ.get("DREUS_DB_TOKENS"):
+        return {}, ""
+    tokens = {role: secrets.token_urlsafe(24) for role in ("admin", "responder", "reader")}
+    path = out / "tokens.txt"
+    path.touch(mode=0o600)
+    path.write_text("".join(f"{role}: {tok}\n" for role, tok in tokens.items()))
+    return {"DREUS_DB_TOKENS": ",".join(f"{role}:{role}:{tok}" for role, tok in tokens.items())}, tokens["reader"]
+
+
+def start_db(m: Mission, bus: list[str], scen: list[str]) -> tuple[Service, str]:
+    import os
+
+    env, _ = db_tokens(m.out)
+    svc = Service("db", [*CLI, "db", "serve", *bus, "--scenario", scen[1], "--db",
+                         f"sqlite:///{(m.out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
+                  restartable=False, log=m.out / "db.log")
+    svc.env = {**os.environ, **env}
+    svc.start(stdout=subprocess.PIPE)
+    line = svc.proc.stdout.readline()
+    if not line:
+        raise RuntimeError(f"db: did not start (see {m.out / 'db.log'})")
+    return svc, json.loads(line)["http"]
+
+
+def db_counts(url: str) -> str:
+    """``survivors N  alerts M`` from the database's /metrics (empty if it does not answer)."""
+    import urllib.request
+
+    try:
+        text = urllib.request.urlopen(f"{url}/metrics", timeout=0.5).read().decode()
+    except OSError:
+        return ""
+    found = dict(line.rsplit(" ", 1) for line in text.splitlines() if line.startswith(("dreus_db_survivors ",
+                                                                                        "dreus_db_alerts_raised ")))
+    return (f"  survivors {int(float(found.get('dreus_db_survivors', 0)))}"
+            f"  alerts {int(float(found.get('dreus_db_alerts_raised', 0)))}")
 
 
 def up(m: Mission, console: Console | None = None) -> int:
@@ -106,6 +155,12 @@ def up(m: Mission, console: Console | None = None) -> int:
         services.append(router_svc)
     bus = ["--router", m.router, "--mission", m.mission]
     scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
+    db_url, outbox = "", []
+    if m.db:  # first, so that the env's outbox finds its receiver
+        db_svc, db_url = start_db(m, bus, scen)
+        services.append(db_svc)
+        outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
+        console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.txt'} unless DREUS_DB_TOKENS)")
     if m.aggregator != "none":
         services.append(Service("aggregator", [*CLI, "aggregator", *bus, "--aggregator", m.aggregator,
                                                "--state", str(m.out / "aggregator.pt")], True,
@@ -116,9 +171,10 @@ def up(m: Mission, console: Console | None = None) -> int:
         services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
                                                "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log"))
     env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
-                          "--deadline-ms", str(m.deadline_ms)], False, log=m.out / "env.log")
-    for s in services[1 if router_svc else 0:]:
-        s.start()
+                          "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log")
+    for s in services:
+        if s.proc is None:
+            s.start()
     env.start(stdout=subprocess.PIPE)
     services.append(env)
     rows: list[dict] = []
@@ -136,7 +192,8 @@ def up(m: Mission, console: Console | None = None) -> int:
                     r = rows[-1]
                     progress.update(task, completed=len(rows), last=(
                         f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"
-                        f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"))
+                        f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"
+                        f"{db_counts(db_url) if db_url else ''}"))
                 for s in services[:-1]:
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
@@ -176,7 +233,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default="")
     p.add_argument("--router", default="", help="use this router instead of starting one")
     p.add_argument("--out", default="runs/up")
+    p.add_argument("--no-db", action="store_true", help="fly without the swarm database")
+    p.add_argument("--db-port", type=int, default=0, help="REST port of the database (0: any free port)")
     p.set_defaults(func=lambda a: up(Mission(
         scenario=a.scenario, uavs=a.uavs, episodes=a.episodes, per_process=a.per_process, aggregator=a.aggregator,
         k=a.k, mission=a.mission, seed=a.seed, deadline_ms=a.deadline_ms, checkpoint=a.checkpoint, router=a.router,
-        out=Path(a.out))))
+        db=not a.no_db, db_port=a.db_port, out=Path(a.out))))

@@ -117,6 +117,13 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
     assert [r["episode"] for r in rows] == [0, 1] and rows[-1]["uavs_alive"] == 3
     assert '"round aggregated"' in (out / "aggregator.log").read_text()
     assert "global model adopted" in (out / "uav-0-1.log").read_text()
+    import sqlite3
+
+    with sqlite3.connect(out / "dreus.sqlite") as conn:  # the env reported its cells to the swarm database
+        assert conn.execute("SELECT COUNT(*) FROM cells").fetchone()[0] > 0
+    with sqlite3.connect(out / "env-outbox.sqlite") as conn:
+        assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # and the database acked them
+    assert "reader:" in (out / "tokens.txt").read_text() and (out / "tokens.txt").stat().st_mode & 0o077 == 0
 
 
 def test_dreus_up_refuses_bad_arguments():

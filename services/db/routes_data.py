@@ -1,0 +1,333 @@
+"""REST routes over the mission's data: survivors, sightings, coverage, damage, alerts, UAVs.
+
+Every route takes ``?mission=`` (default: the app's mission) and a token of at least ``reader``; acking
+and resolving alerts needs ``responder``, and a face encoding needs ``admin``. Lists select columns, not
+ORM objects, never the encoding blob, and count with one ``SELECT count(*)`` over the same filters.
+Sorts always end with the ascending id, so pages are stable and disjoint; SQLite walks its
+``(mission, priority)`` / ``(mission, last_seen_s)`` indices for the sort key and only orders ties.
+
+Alert transitions are conditional ``UPDATE ... WHERE state IN (...)``: two responders acking at once
+cannot both win, and the loser sees the state the winner left (idempotent ack, or 409).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import AsyncIterator, Sequence
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, TypeAdapter
+from sqlalchemy import case, func, select, update
+from sqlalchemy.orm import Session
+
+from services.common.codec import EMOTIONS
+from services.db.auth import Principal, require
+from services.db.coverage import coverage_png, covered_mask, reward_map
+from services.db.models import (
+    ALERT_STATES,
+    SEVERITIES,
+    SURVIVOR_STATUSES,
+    Alert,
+    Building,
+    Cell,
+    Mission,
+    Sighting,
+    Survivor,
+    Uav,
+    utcnow,
+)
+from services.db.schemas import (
+    AckBody,
+    AlertOut,
+    BuildingOut,
+    CoverageOut,
+    Page,
+    ResolveBody,
+    SightingOut,
+    SurvivorOut,
+    UavOut,
+)
+
+router = APIRouter()
+
+
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """One session per request, closed when the response is done.
+
+    An async dependency: making a session does no I/O (it connects on first use, in the endpoint's
+    thread), and a sync generator dependency would cost two thread-pool hops a request. Closing returns
+    the connection to the pool with a ROLLBACK: microseconds on SQLite, so it stays on the event loop; a
+    network round trip elsewhere, so it goes to the thread pool there.
+    """
+    session = request.app.state.sessions()
+    try:
+        yield session
+    finally:
+        bind = session.get_bind()
+        if bind.dialect.name == "sqlite":
+            session.close()
+        else:
+            await run_in_threadpool(session.close)
+
+
+async def mission_of(request: Request, mission: Annotated[str | None, Query(
+        min_length=1, max_length=64, description="mission (default: the service's)")] = None) -> str:
+    """``?mission=`` or the app's; async because a sync dependency costs a thread-pool hop."""
+    return mission or request.app.state.mission
+
+
+Db = Annotated[Session, Depends(get_session)]
+MissionId = Annotated[str, Depends(mission_of)]
+Reader = Annotated[Principal, Depends(require("reader"))]
+Responder = Annotated[Principal, Depends(require("responder"))]
+Limit = Annotated[int, Query(ge=1, le=500, description="page size")]
+Offset = Annotated[int, Query(ge=0, description="rows to skip")]
+Emotion = Literal[(*EMOTIONS, "unknown")]
+SurvivorStatus = Literal[SURVIVOR_STATUSES]
+AlertState = Literal[ALERT_STATES]
+Severity = Literal[SEVERITIES]
+SurvivorSort = Literal["priority", "-priority", "last_seen", "-last_seen", "first_seen", "-first_seen", "id", "-id"]
+AlertSort = Literal["priority", "-priority", "id", "-id"]
+
+
+
+def _columns(table, schema: type[BaseModel], *, skip: tuple[str, ...] = ()) -> tuple:
+    """The table's columns behind ``schema``'s fields: lists select these, never whole rows."""
+    return tuple(getattr(table, f) for f in schema.model_fields if f not in skip)
+
+
+_SURVIVOR_FIELDS = tuple(f for f in SurvivorOut.model_fields if f not in ("has_encoding", "encoding"))
+_SURVIVOR_COLS = (*_columns(Survivor, SurvivorOut, skip=("has_encoding", "encoding")),
+                  Survivor.encoding.is_not(None).label("has_encoding"))
+_SURVIVORS = TypeAdapter(list[SurvivorOut])
+_SIGHTINGS = TypeAdapter(list[SightingOut])
+_ALERTS = TypeAdapter(list[AlertOut])
+_BUILDINGS = TypeAdapter(list[BuildingOut])
+_UAVS = TypeAdapter(list[UavOut])
+_SURVIVOR_KEYS = {"priority": Survivor.priority, "last_seen": Survivor.last_seen_s,
+                  "first_seen": Survivor.first_seen_s, "id": Survivor.id}
+_SEVERITY_RANK = case({s: -i for i, s in enumerate(SEVERITIES)}, value=Building.severity, else_=1)
+
+
+def _order(sort: str, keys: dict, id_col) -> tuple:
+    """ORDER BY for ``sort`` (``-`` = descending), ties broken by ascending ``id_col``."""
+    col = keys[sort.lstrip("-")]
+    first = col.desc() if sort.startswith("-") else col.asc()
+    return (first,) if col is id_col else (first, id_col.asc())
+
+
+def _page(session: Session, table, query, conds: list, order: tuple, limit: int, offset: int,
+          adapter: TypeAdapter) -> tuple[list, int]:
+    """One page of ``query`` under ``conds`` as validated items, and the total over all pages.
+
+    The total is one ``SELECT count(*)`` over ``table`` with the same filters, skipped when the page
+    itself shows it (a non-empty page shorter than ``limit`` is the last one).
+    """
+    rows = session.execute(query.where(*conds).order_by(*order).limit(limit).offset(offset)).all()
+    if 0 < len(rows) < limit or (not rows and offset == 0):
+        total = offset + len(rows)
+    else:
+        total = session.scalar(select(func.count()).select_from(table).where(*conds)) or 0
+    return adapter.validate_python(_dicts(rows)), total
+
+
+def _dicts(rows: Sequence) -> list[dict]:
+    """Rows as dicts; ``dict(zip(fields, row))`` is several times faster than ``row._mapping``."""
+    if not rows:
+        return []
+    keys = rows[0]._fields
+    return [dict(zip(keys, row, strict=True)) for row in rows]
+
+
+def _json(model: BaseModel | list, total: int | None = None, adapter: TypeAdapter | None = None) -> Response:
+    """A list endpoint's JSON response, serialized once by pydantic-core; ``X-Total-Count`` if ``total``.
+
+    Returning the model would make FastAPI validate it again, in one more thread-pool hop: together a
+    sizeable share of a list's CPU time. The route's ``response_model`` still documents the shape.
+    """
+    headers = None if total is None else {"X-Total-Count": str(total)}
+    body = adapter.dump_json(model) if adapter is not None else model.__pydantic_serializer__.to_json(model)
+    return Response(body, media_type="application/json", headers=headers)
+
+
+def _bbox(raw: str) -> tuple[float, float, float, float]:
+    parts = raw.split(",")
+    try:
+        x0, y0, x1, y1 = (float(p) for p in parts)
+    except ValueError:
+        raise HTTPException(422, detail=f"bbox {raw!r} must be x0,y0,x1,y1 (four numbers, cells)") from None
+    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+        raise HTTPException(422, detail=f"bbox {raw!r} must be finite numbers")
+    if x0 > x1 or y0 > y1:
+        raise HTTPException(422, detail=f"bbox {raw!r}: needs x0 <= x1 and y0 <= y1")
+    return x0, y0, x1, y1
+
+
+@router.get("/survivors", response_model=Page[SurvivorOut], tags=["survivors"],
+            summary="Survivors, most urgent first (filters combine with AND)")
+def list_survivors(principal: Reader, session: Db, mission: MissionId,
+                   min_priority: Annotated[float | None, Query(ge=0, le=1)] = None,
+                   emotion: Annotated[list[Emotion] | None, Query(description="repeatable")] = None,
+                   status: Annotated[list[SurvivorStatus] | None, Query(description="repeatable")] = None,
+                   bbox: Annotated[str | None, Query(description="x0,y0,x1,y1 in cells, inclusive")] = None,
+                   since: Annotated[float | None, Query(allow_inf_nan=False,
+                                                        description="last_seen_s >= since (world s)")] = None,
+                   limit: Limit = 50, offset: Offset = 0, sort: SurvivorSort = "-priority") -> Response:
+    conds = [Survivor.mission == mission]
+    if min_priority is not None:
+        conds.append(Survivor.priority >= min_priority)
+    if emotion:
+        conds.append(Survivor.emotion.in_(emotion))
+    if status:
+        conds.append(Survivor.status.in_(status))
+    if bbox is not None:
+        x0, y0, x1, y1 = _bbox(bbox)
+        conds += [Survivor.x.between(x0, x1), Survivor.y.between(y0, y1)]
+    if since is not None:
+        conds.append(Survivor.last_seen_s >= since)
+    items, total = _page(session, Survivor, select(*_SURVIVOR_COLS), conds, _order(sort, _SURVIVOR_KEYS, Survivor.id),
+                         limit, offset, _SURVIVORS)
+    return _json(Page[SurvivorOut](items=items, total=total, limit=limit, offset=offset), total)
+
+
+def _survivor(session: Session, mission: str, survivor_id: int) -> Survivor:
+    row = session.get(Survivor, survivor_id)
+    if row is None or row.mission != mission:
+        raise HTTPException(404, detail=f"no survivor {survivor_id} in mission {mission!r}")
+    return row
+
+
+@router.get("/survivors/{survivor_id}", response_model=SurvivorOut, tags=["survivors"],
+            summary="One survivor; an admin may ask for the face encoding")
+def get_survivor(survivor_id: int, principal: Reader, session: Db, mission: MissionId,
+                 include_encoding: Annotated[bool, Query(description="admin only")] = False) -> SurvivorOut:
+    if include_encoding and not principal.can("admin"):
+        raise HTTPException(403, detail="include_encoding needs the 'admin' role: face encodings are biometric")
+    row = _survivor(session, mission, survivor_id)
+    out = SurvivorOut.model_validate({f: getattr(row, f) for f in _SURVIVOR_FIELDS}
+                                     | {"has_encoding": row.encoding is not None})
+    if include_encoding and row.encoding is not None:
+        blob = row.encoding[: len(row.encoding) // 4 * 4]
+        out.encoding = np.frombuffer(blob, dtype="<f4").astype(np.float64).tolist()
+    return out
+
+
+@router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],
+            summary="A survivor's sightings, oldest first")
+def list_sightings(survivor_id: int, principal: Reader, session: Db, mission: MissionId,
+                   limit: Limit = 50, offset: Offset = 0) -> Response:
+    _survivor(session, mission, survivor_id)
+    items, total = _page(session, Sighting, select(*_columns(Sighting, SightingOut)),
+                         [Sighting.survivor_id == survivor_id], (Sighting.time_s.asc(), Sighting.write_id.asc()),
+                         limit, offset, _SIGHTINGS)
+    return _json(Page[SightingOut](items=items, total=total, limit=limit, offset=offset), total)
+
+
+@router.get("/coverage", response_model=CoverageOut, tags=["coverage"],
+            summary="The shared ground reward map of an episode (JSON, or ?format=png)",
+            responses={200: {"content": {"image/png": {}}}})
+def get_coverage(principal: Reader, session: Db, mission: MissionId,
+                 episode: Annotated[int | None, Query(ge=0, description="default: the latest")] = None,
+                 fmt: Annotated[Literal["json", "png"], Query(alias="format")] = "json"):
+    m = session.get(Mission, mission)
+    if m is None:
+        raise HTTPException(404, detail=f"no mission {mission!r}")
+    ep = m.last_episode if episode is None else episode
+    if ep > m.last_episode:
+        raise HTTPException(404, detail=f"mission {mission!r} has no episode {ep} (latest: {m.last_episode})")
+    total = m.size_x * m.size_y
+    rows = session.execute(select(Cell.cell, Cell.first_tick, Cell.last_tick).where(
+        Cell.mission == mission, Cell.episode == ep, Cell.cell >= 0, Cell.cell < total)).all()
+    arr = np.array(rows, dtype=np.int64).reshape(-1, 3)
+    # the clock of a past episode stopped at its last coverage; the latest one runs to the mission's tick
+    now = m.last_tick if ep == m.last_episode or not len(arr) else int(arr[:, 2].max())
+    start = int(arr[:, 1].min()) if len(arr) else now
+    reward = reward_map(m.size_x, m.size_y, arr[:, 0], arr[:, 2], now, start, m.initial_cell_reward)
+    if fmt == "png":
+        png = coverage_png(reward, covered_mask(m.size_x, m.size_y, arr[:, 0]),
+                           f"{mission} episode {ep} tick {now}: {len(arr)}/{total} cells covered")
+        return Response(png, media_type="image/png")
+    return CoverageOut(mission=mission, episode=ep, tick=now, size_x=m.size_x, size_y=m.size_y, covered=len(arr),
+                       cells_total=total, coverage_pct=round(100.0 * len(arr) / total, 2) if total else 0.0,
+                       map=np.round(reward.astype(np.float64), 2).tolist())
+
+
+@router.get("/damage", response_model=list[BuildingOut], tags=["damage"],
+            summary="Assessed buildings, severe first")
+def list_damage(principal: Reader, session: Db, mission: MissionId,
+                severity: Annotated[list[Severity] | None, Query(description="repeatable")] = None) -> Response:
+    query = select(*_columns(Building, BuildingOut)).where(Building.mission == mission)
+    if severity:
+        query = query.where(Building.severity.in_(severity))
+    rows = session.execute(query.order_by(_SEVERITY_RANK, Building.building_id)).all()
+    return _json(_BUILDINGS.validate_python(_dicts(rows)), adapter=_BUILDINGS)
+
+
+@router.get("/alerts", response_model=Page[AlertOut], tags=["alerts"], summary="Alerts, most urgent first")
+def list_alerts(principal: Reader, session: Db, mission: MissionId,
+                state: Annotated[list[AlertState] | None, Query(description="repeatable")] = None,
+                limit: Limit = 50, offset: Offset = 0, sort: AlertSort = "-priority") -> Response:
+    conds = [Alert.mission == mission]
+    if state:
+        conds.append(Alert.state.in_(state))
+    order = _order(sort, {"priority": Alert.priority, "id": Alert.id}, Alert.id)
+    items, total = _page(session, Alert, select(*_columns(Alert, AlertOut)), conds, order, limit, offset, _ALERTS)
+    return _json(Page[AlertOut](items=items, total=total, limit=limit, offset=offset), total)
+
+
+_TRANSITIONS = {  # target state: (states it may come from, the state that is an idempotent no-op, survivor status)
+    "acknowledged": (("open",), "acknowledged", "responding"),
+    "resolved": (("open", "acknowledged"), None, "resolved"),
+}
+
+
+def _transition(session: Session, mission: str, alert_id: int, principal: Principal, note: str | None,
+                target: str) -> Alert:
+    sources, noop, survivor_status = _TRANSITIONS[target]
+    for _ in range(len(ALERT_STATES)):  # states only move forward: a lost race is retried at most twice
+        alert = session.get(Alert, alert_id, populate_existing=True)
+        if alert is None or alert.mission != mission:
+            raise HTTPException(404, detail=f"no alert {alert_id} in mission {mission!r}")
+        if alert.state == noop:
+            return alert
+        if alert.state not in sources:
+            raise HTTPException(409, detail=f"alert {alert_id} is {alert.state}: it cannot become {target}")
+        who = "acknowledged" if target == "acknowledged" else "resolved"
+        values = {"state": target, f"{who}_by": principal.name, f"{who}_at": utcnow()}
+        if note is not None:
+            values["note"] = note
+        done = session.execute(update(Alert).where(Alert.id == alert_id, Alert.state.in_(sources))
+                               .values(**values).execution_options(synchronize_session=False))
+        if done.rowcount != 1:
+            session.rollback()
+            continue
+        session.execute(update(Survivor).where(Survivor.id == alert.survivor_id)
+                        .values(status=survivor_status).execution_options(synchronize_session=False))
+        session.commit()
+        return session.get(Alert, alert_id, populate_existing=True)
+    raise HTTPException(409, detail=f"alert {alert_id} changed concurrently; retry")
+
+
+@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"],
+             summary="Acknowledge an open alert (responder); acking again is a no-op")
+def ack_alert(alert_id: int, principal: Responder, session: Db, mission: MissionId,
+              body: Annotated[AckBody | None, Body()] = None) -> AlertOut:
+    return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
+                                               "acknowledged"))
+
+
+@router.post("/alerts/{alert_id}/resolve", response_model=AlertOut, tags=["alerts"],
+             summary="Resolve an open or acknowledged alert (responder)")
+def resolve_alert(alert_id: int, principal: Responder, session: Db, mission: MissionId,
+                  body: Annotated[ResolveBody | None, Body()] = None) -> AlertOut:
+    return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
+                                               "resolved"))
+
+
+@router.get("/uavs", response_model=list[UavOut], tags=["uavs"], summary="Each UAV's last reported state")
+def list_uavs(principal: Reader, session: Db, mission: MissionId) -> Response:
+    rows = session.execute(select(*_columns(Uav, UavOut)).where(Uav.mission == mission).order_by(Uav.uav_id)).all()
+    return _json(_UAVS.validate_python(_dicts(rows)), adapter=_UAVS)

@@ -1,0 +1,90 @@
+"""REST routes for versioned model blobs (admin only): upload, latest metadata, download.
+
+A model is uploaded as the raw request body, not as multipart or JSON: it is one opaque blob (face,
+emotion or DRL weights), and base64 would cost a third more bytes on a link the swarm shares. The body
+is streamed into memory with a hard cap (:data:`MAX_MODEL_BYTES`); the API's middleware also refuses an
+oversized ``Content-Length`` before a byte is read. Versions are ``previous max + 1`` per name; two
+uploads racing for the same version meet the ``(name, version)`` unique constraint and the loser retries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import load_only
+
+from services.db.auth import Principal, require
+from services.db.models import Model
+from services.db.routes_data import Db
+from services.db.schemas import ModelOut
+
+MAX_MODEL_BYTES = 256 * 1024 * 1024
+NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+_RETRIES = 5
+
+router = APIRouter(tags=["models"])
+Admin = Annotated[Principal, Depends(require("admin"))]
+ModelName = Annotated[str, Path(pattern=NAME_PATTERN, description="1-64 of A-Z a-z 0-9 _ . -")]
+_META = load_only(Model.name, Model.version, Model.sha256, Model.size, Model.created_at, Model.created_by)
+
+
+async def _model_body(request: Request) -> bytes:
+    """The raw request body, at most MAX_MODEL_BYTES (else 413), non-empty (else 422)."""
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > MAX_MODEL_BYTES:
+            raise HTTPException(413, detail=f"model larger than {MAX_MODEL_BYTES} bytes")
+        chunks.append(chunk)
+    if size == 0:
+        raise HTTPException(422, detail="empty model: send the model's bytes as the request body")
+    return b"".join(chunks)
+
+
+_BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes",
+                             "content": {"application/octet-stream": {"schema": {"type": "string",
+                                                                                   "format": "binary"}}}}}
+
+
+@router.put("/models/{name}", status_code=201, response_model=ModelOut, openapi_extra=_BODY_DOC,
+            summary="Upload a new version of a model (admin)")
+def put_model(name: ModelName, principal: Admin, content: Annotated[bytes, Depends(_model_body)],
+              session: Db) -> ModelOut:
+    digest = hashlib.sha256(content).hexdigest()
+    for _ in range(_RETRIES):
+        latest = session.scalar(select(func.max(Model.version)).where(Model.name == name)) or 0
+        row = Model(name=name, version=latest + 1, sha256=digest, size=len(content), content=content,
+                    created_by=principal.name)
+        session.add(row)
+        try:
+            session.commit()
+        except IntegrityError:  # a concurrent upload took this version: read the max again
+            session.rollback()
+            continue
+        return ModelOut.model_validate(row)
+    raise HTTPException(409, detail=f"model {name!r}: concurrent uploads kept taking the next version; retry")
+
+
+@router.get("/models/{name}/latest", response_model=ModelOut, summary="Latest version's metadata (admin)")
+def latest_model(name: ModelName, principal: Admin, session: Db) -> ModelOut:
+    row = session.scalars(select(Model).options(_META).where(Model.name == name)
+                          .order_by(Model.version.desc()).limit(1)).first()
+    if row is None:
+        raise HTTPException(404, detail=f"no model named {name!r}")
+    return ModelOut.model_validate(row)
+
+
+@router.get("/models/{name}/{version}/content", response_class=Response, summary="A version's bytes (admin)",
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "headers": {"X-Content-SHA256": {"description": "hex SHA-256 of the body"}}}})
+def model_content(name: ModelName, version: Annotated[int, Path(ge=1)], principal: Admin,
+                  session: Db) -> Response:
+    row = session.scalars(select(Model).where(Model.name == name, Model.version == version)).first()
+    if row is None:
+        raise HTTPException(404, detail=f"no model {name!r} version {version}")
+    return Response(row.content, media_type="application/octet-stream", headers={"X-Content-SHA256": row.sha256})

@@ -1,0 +1,229 @@
+"""The database service as a real process on the bus: ingestion, acks, queryables, faults, access control.
+
+Real parts: a `dreus router`, `dreus db serve` (uvicorn + SQLite in WAL), `dreus db feed` (sightings
+through a durable outbox), the env and UAV processes, and a real SIGKILL.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+from conftest import wait_for
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+
+PY = [sys.executable, "-m", "services.cli"]
+ADMIN, READER = "admin-token-0123456789", "reader-token-0123456789"
+TOKENS = {"DREUS_DB_TOKENS": f"ops:admin:{ADMIN},team:reader:{READER}"}
+
+
+def start_db(router: str, mission: str, db: Path, log: Path, *extra: str, env: dict | None = None
+             ) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([*PY, "db", "serve", "--db", f"sqlite:///{db}", "--router", router, "--mission", mission,
+                             "--port", "0", "--scenario", "tiny", "--batch-wait-ms", "5", *extra],
+                            stdout=subprocess.PIPE, stderr=open(log, "ab"), text=True,  # noqa: SIM115
+                            env={**os.environ, **TOKENS, **(env or {})})
+    line = proc.stdout.readline()
+    assert line, f"db serve did not start: {log.read_text()[-2000:]}"
+    return proc, json.loads(line)["http"]
+
+
+def feed(router: str, mission: str, tmp: Path, count: int, rate: float, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([*PY, "db", "feed", "--router", router, "--mission", mission, "--count", str(count),
+                             "--rate", str(rate), "--survivors", "40", "--size", "12", "--outbox",
+                             str(tmp / "feed-outbox.sqlite"), "--truth", str(tmp / "truth.csv"), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def committed(db: Path) -> list[str]:
+    """Write ids of the sightings committed in the database file (a separate reader, as after a crash)."""
+    with sqlite3.connect(db) as conn:
+        return [r[0] for r in conn.execute("SELECT write_id FROM sightings")]
+
+
+def truth_ids(tmp: Path) -> list[str]:
+    with open(tmp / "truth.csv") as f:
+        return [row[0] for row in csv.reader(f)]
+
+
+def metrics(url: str) -> dict[str, float]:
+    out = {}
+    for line in httpx.get(f"{url}/metrics").text.splitlines():
+        if line and not line.startswith("#") and "{" not in line:
+            name, value = line.rsplit(" ", 1)
+            out[name] = float(value)
+    return out
+
+
+@contextmanager
+def client(router: str, mission: str, **cfg):
+    with Bus(BusConfig(mission=mission, connect=(router,), **cfg), "test", 0) as bus:
+        yield bus
+
+
+def test_sightings_from_an_outbox_land_once_and_are_served_over_rest_and_the_bus(router, tmp_path):
+    db, url = start_db(router, "m1", tmp_path / "db.sqlite", tmp_path / "db.log")
+    try:
+        sender = feed(router, "m1", tmp_path, 3000, 3000)
+        out, _ = sender.communicate(timeout=60)
+        result = json.loads(out.strip().splitlines()[-1])
+        assert sender.returncode == 0 and result["pending"] == 0 and result["acked"] == 3000
+        ids = committed(tmp_path / "db.sqlite")
+        truth = set(truth_ids(tmp_path))
+        assert len(ids) == len(set(ids)) == 3000 and set(ids) == truth
+        page = httpx.get(f"{url}/survivors", params={"limit": 500},
+                         headers={"Authorization": f"Bearer {READER}"}).json()
+        assert 40 <= page.get("total", -1) <= 60, page  # 40 people; faceless first sightings may add a few
+        with client(router, "m1") as bus:
+            known = bus.query(bus.keys.db_survivors, codec.KnownSurvivors)
+            rmap = bus.query(bus.keys.db_map, codec.RewardMap)
+        assert len(known) == 1 and len(known[0].survivors) == page["total"]
+        priorities = [s.priority for s in known[0].survivors]
+        assert priorities == sorted(priorities, reverse=True)
+        assert len(rmap) == 1 and (rmap[0].size_x, rmap[0].size_y) == (12, 12)
+    finally:
+        stop(db)
+    assert db.returncode == 0
+
+
+def test_sigkill_during_ingestion_loses_no_acknowledged_sighting(router, tmp_path):
+    path, log = tmp_path / "db.sqlite", tmp_path / "db.log"
+    db, _ = start_db(router, "m2", path, log)
+    sender = feed(router, "m2", tmp_path, 12_000, 2000, "--retry", "0.5", "--wait-acks", "60")
+    try:
+        assert wait_for(lambda: path.exists() and len(committed(path)) > 3000, timeout=30)
+        db.send_signal(signal.SIGKILL)  # mid-ingestion: batches are being applied
+        db.wait()
+        put = truth_ids(tmp_path)  # read before the outbox
+        with sqlite3.connect(tmp_path / "feed-outbox.sqlite") as conn:
+            pending = {r[0] for r in conn.execute("SELECT write_id FROM outbox")}
+        acked = set(put) - pending  # acked before the kill: the database is gone
+        assert len(acked) > 1000
+        assert acked <= set(committed(path)), "an acknowledged sighting was lost"
+        time.sleep(1.0)  # the sender keeps putting and resending into the void
+        db, url = start_db(router, "m2", path, log)
+        out, _ = sender.communicate(timeout=120)
+        assert sender.returncode == 0, out
+        ids = committed(path)
+        assert len(ids) == len(set(ids)) == 12_000  # everything, once
+        assert metrics(url)["dreus_db_duplicates"] >= 0
+    finally:
+        stop(sender)
+        stop(db)
+
+
+def test_malformed_bus_payloads_are_dropped_counted_and_survived(router, tmp_path):
+    db, url = start_db(router, "m3", tmp_path / "db.sqlite", tmp_path / "db.log")
+    try:
+        with client(router, "m3") as bus:
+            time.sleep(0.5)
+            key = bus.keys.sightings("uav", 1)
+            bus.session.put(key, b"\xff\x00 not protobuf", encoding=codec.encoding_of(codec.Sighting))
+            bus.publish(key, codec.Sighting(write_id="ok-1", x=1, y=1, confidence=0.5, time_s=1.0))
+            bus.session.put(key, codec.encode(codec.Sighting(write_id="", confidence=0.5), check=False),
+                            encoding=codec.encoding_of(codec.Sighting))  # parses, but has no write id
+            bus.session.put(bus.keys.cells("env", 0), codec.encode(codec.Tick(mission="m3")),
+                            encoding=codec.encoding_of(codec.Tick))  # the wrong type on a key
+            acks = []
+            bus.subscribe(bus.keys.acks("uav", 1), codec.Ack, lambda k, m: acks.extend(m.write_ids))
+            assert wait_for(lambda: "ok-1" in acks, timeout=10)
+        assert wait_for(lambda: metrics(url).get("dreus_db_bus_dropped", 0) >= 3, timeout=5)
+        assert httpx.get(f"{url}/healthz").status_code == 200 and db.poll() is None
+        assert committed(tmp_path / "db.sqlite") == ["ok-1"]
+    finally:
+        stop(db)
+
+
+def test_only_authenticated_swarm_users_write_into_the_database(tmp_path):
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("swarm:swarm-secret-1\nwatcher:watcher-secret-1\n")
+    proc = subprocess.Popen([*PY, "router", "--listen", "tcp/127.0.0.1:0", "--credentials", str(creds),
+                             "--swarm-users", "swarm"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        router = json.loads(proc.stdout.readline())["endpoints"][0]
+        swarm = {"DREUS_USER": "swarm", "DREUS_PASSWORD": "swarm-secret-1"}
+        db, url = start_db(router, "m4", tmp_path / "db.sqlite", tmp_path / "db.log", env=swarm)
+        try:
+            with client(router, "m4", user="watcher", password="watcher-secret-1") as watcher, \
+                    client(router, "m4", user="swarm", password="swarm-secret-1") as uav:
+                time.sleep(0.5)
+                watcher.publish(watcher.keys.sightings("uav", 1), codec.Sighting(write_id="forged", confidence=1))
+                uav.publish(uav.keys.sightings("uav", 1), codec.Sighting(write_id="real", confidence=1))
+                assert wait_for(lambda: "real" in committed(tmp_path / "db.sqlite"), timeout=10)
+                time.sleep(0.5)
+                assert committed(tmp_path / "db.sqlite") == ["real"]
+                assert watcher.query(watcher.keys.db_map, codec.RewardMap)  # observers may still read
+            with pytest.raises(Exception, match="unreachable"):  # noqa: B017
+                Bus(BusConfig(mission="m4", connect=(router,), wait_s=0.5, user="swarm", password="wrong-1"),
+                    "test", 1).open()
+        finally:
+            stop(db)
+    finally:
+        stop(proc)
+
+
+def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path):
+    db, url = start_db(router, "m5", tmp_path / "db.sqlite", tmp_path / "db.log")
+    uavs = subprocess.Popen([*PY, "uav", "--ids", "0-2", "--scenario", "tiny", "--router", router, "--mission", "m5",
+                             "--buffer-size", "200", "--srmb-size", "100"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        world = subprocess.run([*PY, "env", "--scenario", "tiny", "--episodes", "1", "--router", router, "--mission",
+                                "m5", "--outbox", str(tmp_path / "env-outbox.sqlite"), "--deadline-ms", "500"],
+                               capture_output=True, text=True, timeout=120)
+        assert world.returncode == 0, world.stderr[-2000:]
+        with sqlite3.connect(tmp_path / "env-outbox.sqlite") as conn:
+            assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # the database acked it all
+        auth = {"Authorization": f"Bearer {READER}"}
+        cov = httpx.get(f"{url}/coverage", headers=auth).json()
+        assert cov["covered"] > 0 and cov["size_x"] == 12
+        assert wait_for(lambda: len(httpx.get(f"{url}/uavs", headers=auth).json()) == 3, timeout=5)
+        with sqlite3.connect(tmp_path / "db.sqlite") as conn:
+            assessed = conn.execute("SELECT COUNT(*) FROM damage_assessments").fetchone()[0]
+            buildings = conn.execute("SELECT COUNT(*) FROM buildings").fetchone()[0]
+        assert assessed == buildings  # each building assessed once (first assessments only)
+    finally:
+        stop(uavs)
+        stop(db)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["db", "serve", "--db", "nosuch://x", "--no-bus"], "not supported"),
+    (["db", "serve", "--db", "sqlite:///x.sqlite", "--no-bus", "--port", "70000"], "port"),
+    (["router", "--listen", "tcp/127.0.0.1:0", "--swarm-users", "a"], "needs --credentials"),
+    (["db", "feed", "--count", "0", "--outbox", "o.sqlite"], "count"),
+])
+def test_bad_database_arguments_exit_2_with_one_line(args, needle, tmp_path):
+    out = subprocess.run([*PY, *args], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                         env={**os.environ, **TOKENS})
+    assert out.returncode == 2 and needle in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_the_database_refuses_to_start_without_api_tokens(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "DREUS_DB_TOKENS"}
+    out = subprocess.run([*PY, "db", "serve", "--db", f"sqlite:///{tmp_path / 'x.sqlite'}", "--no-bus"],
+                         capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 2 and "token" in out.stderr
