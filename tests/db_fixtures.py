@@ -29,6 +29,7 @@ from services.db.models import (
     Mission,
     Sighting,
     Survivor,
+    SurvivorEncoding,
     Uav,
 )
 
@@ -77,6 +78,7 @@ class Populated:
     buildings: list[dict] = field(default_factory=list)
     cells: list[dict] = field(default_factory=list)
     uavs: list[dict] = field(default_factory=list)
+    encodings: dict[int, bytes] = field(default_factory=dict)  # survivor id -> float32 blob
 
     def survivor(self, survivor_id: int) -> dict:
         return next(s for s in self.survivors if s["id"] == survivor_id)
@@ -108,7 +110,9 @@ def populate(sessions: sessionmaker[Session], mission: str, n_survivors: int, n_
             "x": x, "y": y, "first_x": x, "first_y": y, "max_disp": 0.0, "sightings": 1, "reacquaintances": 0,
             "emotion": emotions[int(rng.integers(len(emotions)))], "emotion_scores": scores,
             "priority": round(float(rng.uniform(0, 1)), 2),
-            "status": SURVIVOR_STATUSES[int(rng.integers(len(SURVIVOR_STATUSES)))], "encoding": enc})
+            "status": SURVIVOR_STATUSES[int(rng.integers(len(SURVIVOR_STATUSES)))], "has_encoding": enc is not None})
+        if enc is not None:
+            out.encodings[first_id + i] = enc
     owners = rng.integers(0, max(n_survivors, 1), size=n_sightings)
     for i in range(n_sightings if n_survivors else 0):
         sv = out.survivors[int(owners[i])]
@@ -134,7 +138,9 @@ def populate(sessions: sessionmaker[Session], mission: str, n_survivors: int, n_
                  "status": "flying", "collisions": 0, "reward": 0.5} for u in (3, 0, 2, 1)]
     with sessions() as s:
         s.execute(insert(Mission), [mrow])
-        for table, rows in ((Survivor, out.survivors), (Sighting, out.sightings), (Alert, out.alerts),
+        encodings = [{"survivor_id": k, "encoding": v} for k, v in out.encodings.items()]
+        for table, rows in ((Survivor, out.survivors), (SurvivorEncoding, encodings), (Sighting, out.sightings),
+                            (Alert, out.alerts),
                             (Building, out.buildings), (Cell, out.cells), (Uav, out.uavs)):
             if rows:
                 s.execute(insert(table), rows)

@@ -135,7 +135,7 @@ def test_survivor_detail_and_mission_scoping(env):
     got = env.client.get(f"/survivors/{want['id']}").json()
     for k in ("priority", "emotion", "status", "x", "y", "last_seen_s", "emotion_scores"):
         assert got[k] == want[k]
-    assert got["has_encoding"] is (want["encoding"] is not None) and got["encoding"] is None
+    assert got["has_encoding"] is want["has_encoding"] and got["encoding"] is None
     other = env.m2.survivors[0]["id"]
     r = env.client.get(f"/survivors/{other}")
     assert r.status_code == 404 and str(other) in r.json()["detail"]

@@ -64,12 +64,12 @@ def test_each_role_gets_exactly_its_rights(server):
 
 
 def _stored(data: Populated, survivor_id: int) -> np.ndarray:
-    return np.frombuffer(data.survivor(survivor_id)["encoding"], dtype="<f4")
+    return np.frombuffer(data.encodings[survivor_id], dtype="<f4")
 
 
 def test_readers_never_see_encodings(server):
     url, data = server
-    with_enc = [s["id"] for s in data.survivors if s["encoding"] is not None]
+    with_enc = [s["id"] for s in data.survivors if s["has_encoding"]]
     fingerprints = [repr(float(_stored(data, i)[0])) for i in with_enc]
     for token in (READER_TOKEN, RESPONDER_TOKEN, ADMIN_TOKEN):  # no list carries them, whoever asks
         r = get(url, "/survivors", token, params={"limit": 500})
@@ -87,12 +87,12 @@ def test_readers_never_see_encodings(server):
 
 def test_admin_gets_the_stored_float32_encoding(server):
     url, data = server
-    sid = next(s["id"] for s in data.survivors if s["encoding"] is not None)
+    sid = next(s["id"] for s in data.survivors if s["has_encoding"])
     got = get(url, f"/survivors/{sid}", ADMIN_TOKEN, params={"include_encoding": "true"}).json()
     assert len(got["encoding"]) == 128
     np.testing.assert_array_equal(np.asarray(got["encoding"], dtype=np.float32), _stored(data, sid))
     assert get(url, f"/survivors/{sid}", ADMIN_TOKEN).json()["encoding"] is None  # only when asked
-    faceless = next(s["id"] for s in data.survivors if s["encoding"] is None)
+    faceless = next(s["id"] for s in data.survivors if not s["has_encoding"])
     got = get(url, f"/survivors/{faceless}", ADMIN_TOKEN, params={"include_encoding": "true"}).json()
     assert got["encoding"] is None and got["has_encoding"] is False
 

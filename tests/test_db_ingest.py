@@ -98,7 +98,9 @@ def test_sightings_become_survivors_by_face_track_and_position(db):
     assert [x.sightings for x in surv] == [3, 1, 1]
     assert how.count("new") == 3 and "face" in how and "position" in how
     assert surv[0].emotion == "fear" and surv[1].emotion == "happy"
-    assert surv[0].encoding is not None and len(surv[0].encoding) == 128 * 4
+    with db() as s:
+        blob = s.get(m.SurvivorEncoding, surv[0].id).encoding
+    assert surv[0].has_encoding and len(blob) == 128 * 4
 
 
 def test_reacquaintance_moves_a_survivor_only_after_the_interval(db):

@@ -45,4 +45,32 @@ def test_dreus_db_migrate_reports_the_revision(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.cli", "db", "migrate", "--db",
                           f"sqlite:///{tmp_path / 'x.sqlite'}"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["revision"] == "0002"
+    assert json.loads(out.stdout)["revision"] == "0003"
+
+
+def test_0003_moves_existing_face_encodings_into_their_own_table(tmp_path):
+    from alembic import command
+    from sqlalchemy import create_engine, text
+
+    url = f"sqlite:///{tmp_path / 'old.sqlite'}"
+    command.upgrade(alembic_config(url), "0002")
+    engine = create_engine(url)
+    blob = bytes(range(256)) * 2
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO missions (id, scenario, size_x, size_y, cell_m, initial_cell_reward, "
+                          "last_tick, last_episode, last_time_s, created_at) "
+                          "VALUES ('m1', '', 4, 4, 10, 10, 0, 0, 0, '2026-01-01')"))
+        for sid, enc in ((1, blob), (2, None)):
+            conn.execute(text(
+                "INSERT INTO survivors (id, mission, first_seen_s, last_seen_s, last_reacq_s, x, y, first_x, first_y, "
+                "max_disp, sightings, reacquaintances, emotion, priority, status, encoding, created_at) VALUES "
+                "(:id, 'm1', 0, 0, 0, 1, 1, 1, 1, 0, 1, 0, 'unknown', 0, 'located', :enc, '2026-01-01')"),
+                {"id": sid, "enc": enc})
+    command.upgrade(alembic_config(url), "head")
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT id, has_encoding FROM survivors ORDER BY id")).all() == [(1, 1), (2, 0)]
+        assert conn.execute(text("SELECT survivor_id, encoding FROM survivor_encodings")).all() == [(1, blob)]
+    command.downgrade(alembic_config(url), "0002")
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT encoding FROM survivors WHERE id = 1")).scalar() == blob
+    engine.dispose()

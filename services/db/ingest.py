@@ -129,6 +129,9 @@ class Ingestor:
                              .order_by(m.Survivor.id)).scalars().all()
             cells = s.execute(select(m.Cell.cell, m.Cell.first_tick, m.Cell.last_tick).where(
                 m.Cell.mission == info.mission, m.Cell.episode == self.episode)).all()
+            encodings = s.execute(select(m.SurvivorEncoding.survivor_id, m.SurvivorEncoding.encoding).join(
+                m.Survivor, m.Survivor.id == m.SurvivorEncoding.survivor_id).where(
+                m.Survivor.mission == info.mission)).all()
             severe = s.execute(select(m.Building.x, m.Building.y).where(
                 m.Building.mission == info.mission, m.Building.severity == "severe")).all()
             self.next_id = (s.execute(select(func.max(m.Survivor.id))).scalar() or 0) + 1
@@ -141,9 +144,9 @@ class Ingestor:
             k.last_seen = np.array([r.last_seen_s for r in surv], dtype=np.float64)
             k.last_reacq = np.array([r.last_reacq_s for r in surv], dtype=np.float64)
             k.encoding = np.full((n, codec.FACE_ENCODING_DIM), np.nan, dtype=np.float32)
-            for i, r in enumerate(surv):
-                if r.encoding:
-                    k.encoding[i] = np.frombuffer(r.encoding, dtype="<f4")
+            row_of = {r.id: i for i, r in enumerate(surv)}
+            for sid, blob in encodings:
+                k.encoding[row_of[sid]] = np.frombuffer(blob, dtype="<f4")
             ro = self.roster
             ro.grow(n)
             ro.first_seen[:] = [r.first_seen_s for r in surv]
@@ -152,7 +155,7 @@ class Ingestor:
             ro.sightings[:] = [r.sightings for r in surv]
             ro.reacq[:] = [r.reacquaintances for r in surv]
             ro.priority[:] = [r.priority for r in surv]
-            ro.enc_saved[:] = [r.encoding is not None for r in surv]
+            ro.enc_saved[:] = [r.has_encoding for r in surv]
             for i, r in enumerate(surv):
                 if r.emotion_scores:
                     ro.emotion[i] = r.emotion_scores
@@ -356,18 +359,18 @@ class Ingestor:
         self._score(touched)
         new_rows, old_rows = touched[touched >= old_n], touched[touched < old_n]
         conn = s.connection()
+        enc_new = touched[~ro.enc_saved[touched] & ~np.isnan(k.encoding[touched, 0])]
+        ro.enc_saved[enc_new] = True
         if new_rows.size:
             conn.execute(insert(m.Survivor.__table__), self._survivor_rows(new_rows, full=True))
         if old_rows.size:
             T = m.Survivor.__table__
-            upd = self._survivor_rows(old_rows, full=False)
-            fresh_enc = [r for r in upd if "encoding" in r]
-            plain = [r for r in upd if "encoding" not in r]
-            for part in (plain, fresh_enc):
-                if part:
-                    cols = {c: bindparam(f"v_{c}") for c in part[0] if c != "id"}
-                    conn.execute(update(T).where(T.c.id == bindparam("v_id")).values(cols),
-                                 [{f"v_{c}": v for c, v in r.items()} for r in part])
+            cols = {c: bindparam(f"v_{c}") for c in self._survivor_rows(old_rows[:1], full=False)[0] if c != "id"}
+            conn.execute(update(T).where(T.c.id == bindparam("v_id")).values(cols),
+                         [{f"v_{c}": v for c, v in r.items()} for r in self._survivor_rows(old_rows, full=False)])
+        if enc_new.size:  # a survivor's first face: stored once, then only matched against
+            conn.execute(insert(m.SurvivorEncoding.__table__), [
+                {"survivor_id": int(k.ids[r]), "encoding": k.encoding[r].astype("<f4").tobytes()} for r in enc_new])
         mission, ids, how = self.info.mission, k.ids[rows].tolist(), res.how.tolist()
         dist, reacq = res.distance.tolist(), res.reacquainted.tolist()
         conn.execute(insert(m.Sighting.__table__), [
@@ -405,17 +408,12 @@ class Ingestor:
                 "sightings": ro.sightings[rows], "reacquaintances": ro.reacq[rows], "priority": ro.priority[rows]}
         if full:
             cols.update(first_seen_s=ro.first_seen[rows], first_x=ro.first_pos[rows, 0], first_y=ro.first_pos[rows, 1])
+        cols["has_encoding"] = ro.enc_saved[rows]
         lists = {c: v.tolist() for c, v in cols.items()}
-        enc_new = (~ro.enc_saved[rows] & ~np.isnan(k.encoding[rows, 0])).tolist()
         out = []
-        for j, r in enumerate(rows.tolist()):
+        for j in range(len(rows)):
             row = {c: v[j] for c, v in lists.items()}
             row["emotion"], row["emotion_scores"] = names[j], None if unknown[j] else scores_l[j]
-            if enc_new[j]:
-                row["encoding"] = k.encoding[r].astype("<f4").tobytes()
-                ro.enc_saved[r] = True
-            elif full:
-                row["encoding"] = None
             if full:
                 row.update(mission=self.info.mission, status="located", created_at=m.utcnow())
             out.append(row)

@@ -9,7 +9,7 @@ One database may hold several missions; every row names its mission. The tables 
   ``last_tick`` (see ``coverage.py``), never stored stale;
 - ``buildings`` + ``damage_assessments``: what was assessed, the latest severity on the building;
 - ``survivors`` + ``sightings``: identified people and every sighting that identified them. The
-  face encoding lives on the survivor (512 bytes of float32), never in a reader's response;
+  face encoding (512 bytes of float32) lives in ``survivor_encodings``, never in a reader's response;
 - ``alerts``: survivors whose priority crossed the threshold, and who acknowledged / resolved them;
 - ``models``: versioned blobs (face, emotion, DRL models) the ground station shares with the swarm;
 - ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice;
@@ -117,11 +117,22 @@ class Survivor(Base):
     emotion_scores: Mapped[list | None] = mapped_column(JSON, nullable=True)  # 7 smoothed probabilities
     priority: Mapped[float] = mapped_column(Float, default=0.0)
     status: Mapped[str] = mapped_column(String(16), default="located")
-    encoding: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)  # 128 float32, little-endian
+    has_encoding: Mapped[bool] = mapped_column(Boolean, default=False)  # the blob is in survivor_encodings
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     __table_args__ = (Index("survivors_mission_priority", "mission", "priority"),
-                      Index("survivors_mission_last_seen", "mission", "last_seen_s"))
+                      Index("survivors_mission_last_seen", "mission", "last_seen_s"),
+                      Index("survivors_mission_emotion", "mission", "emotion"),
+                      Index("survivors_mission_status", "mission", "status"))
+
+
+class SurvivorEncoding(Base):
+    """A survivor's face encoding (128 float32, little-endian), in its own table: biometric data kept
+    out of the rows that every list and count scans (5,000 survivors: 0.7 MB instead of 3.3 MB)."""
+
+    __tablename__ = "survivor_encodings"
+    survivor_id: Mapped[int] = mapped_column(ForeignKey("survivors.id"), primary_key=True)
+    encoding: Mapped[bytes] = mapped_column(LargeBinary)
 
 
 class Sighting(Base):

@@ -36,6 +36,7 @@ from services.db.models import (
     Mission,
     Sighting,
     Survivor,
+    SurvivorEncoding,
     Uav,
     utcnow,
 )
@@ -99,9 +100,8 @@ def _columns(table, schema: type[BaseModel], *, skip: tuple[str, ...] = ()) -> t
     return tuple(getattr(table, f) for f in schema.model_fields if f not in skip)
 
 
-_SURVIVOR_FIELDS = tuple(f for f in SurvivorOut.model_fields if f not in ("has_encoding", "encoding"))
-_SURVIVOR_COLS = (*_columns(Survivor, SurvivorOut, skip=("has_encoding", "encoding")),
-                  Survivor.encoding.is_not(None).label("has_encoding"))
+_SURVIVOR_FIELDS = tuple(f for f in SurvivorOut.model_fields if f != "encoding")
+_SURVIVOR_COLS = _columns(Survivor, SurvivorOut, skip=("encoding",))
 _SURVIVORS = TypeAdapter(list[SurvivorOut])
 _SIGHTINGS = TypeAdapter(list[SightingOut])
 _ALERTS = TypeAdapter(list[AlertOut])
@@ -207,10 +207,10 @@ def get_survivor(survivor_id: int, principal: Reader, session: Db, mission: Miss
     if include_encoding and not principal.can("admin"):
         raise HTTPException(403, detail="include_encoding needs the 'admin' role: face encodings are biometric")
     row = _survivor(session, mission, survivor_id)
-    out = SurvivorOut.model_validate({f: getattr(row, f) for f in _SURVIVOR_FIELDS}
-                                     | {"has_encoding": row.encoding is not None})
-    if include_encoding and row.encoding is not None:
-        blob = row.encoding[: len(row.encoding) // 4 * 4]
+    out = SurvivorOut.model_validate({f: getattr(row, f) for f in _SURVIVOR_FIELDS})
+    stored = session.get(SurvivorEncoding, survivor_id) if include_encoding else None
+    if stored is not None:
+        blob = stored.encoding[: len(stored.encoding) // 4 * 4]
         out.encoding = np.frombuffer(blob, dtype="<f4").astype(np.float64).tolist()
     return out
 
