@@ -164,7 +164,7 @@ def validate(msg: Message) -> None:
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    return all(map(math.isfinite, values))  # map: no generator frame per value (a sighting has 140)
 
 
 def _box_problem(x0: float, y0: float, x1: float, y1: float) -> str | None:

@@ -28,6 +28,7 @@ from sqlalchemy.orm import sessionmaker
 
 from services.db import routes_data, routes_models
 from services.db.auth import ROLES, AuthConfig
+from services.db.cache import ResponseCache
 from services.db.metrics import CONTENT_TYPE, Metrics
 
 log = logging.getLogger(__name__)
@@ -153,17 +154,19 @@ def _health_routes(app: FastAPI) -> None:
             except Exception:
                 log.exception("stats() failed while rendering /metrics")
                 extra = {"stats_errors": 1}
+        extra.update(request.app.state.cache_stats)
         return Response(request.app.state.metrics.render(extra), media_type=CONTENT_TYPE)
 
 
 def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
                stats: Callable[[], dict] | None = None,
                ready: Callable[[], tuple[bool, str]] | None = None,
-               cors_origins: tuple[str, ...] = ()) -> FastAPI:
+               cors_origins: tuple[str, ...] = (), cache_s: float = 0.5) -> FastAPI:
     """The REST API over ``sessions`` for ``mission`` (the default of every ``?mission=``).
 
     ``stats`` feeds extra ``dreus_db_<key>`` gauges into ``/metrics``; ``ready`` is asked by ``/readyz``
-    (``(False, reason)`` makes it 503); ``cors_origins`` opens CORS to exactly those origins.
+    (``(False, reason)`` makes it 503); ``cors_origins`` opens CORS to exactly those origins;
+    ``cache_s``: list responses may be served this old from memory (``cache.py``; 0: never).
     """
     if not isinstance(auth, AuthConfig):
         raise TypeError("auth must be an AuthConfig (the API never starts without tokens)")
@@ -178,6 +181,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.state.stats = stats
     app.state.ready = ready
     app.state.metrics = Metrics()
+    app.state.cache_stats = {}
     app.add_exception_handler(OperationalError, _operational_error)
     app.include_router(routes_data.router)
     app.include_router(routes_models.router)
@@ -188,6 +192,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
         app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["GET", "POST", "PUT"],
                            allow_headers=["Authorization", "Content-Type"],
                            expose_headers=["X-Total-Count", "X-Content-SHA256"])
+    app.add_middleware(ResponseCache, auth=auth, ttl_s=cache_s, stats=app.state.cache_stats)
     app.add_middleware(_Guard, metrics=app.state.metrics)  # added last: outermost of the user middleware
     return app
 

@@ -39,7 +39,8 @@ class FeedConfig:
     uavs: int = rng_field(10, 1, 100_000)
     size: int = rng_field(128, 4, 100_000, doc="grid edge in cells")
     face_share: float = rng_field(0.8, 0.0, 1.0, doc="share of sightings with a face")
-    seed: int = rng_field(0, 0, 2**32 - 1)
+    seed: int = rng_field(0, 0, 2**32 - 1, doc="the people (faces, moods, places); the stream also uses ident")
+    t0: float = rng_field(0.0, 0.0, 1e9, doc="world time of the first sighting (s)")
     ident: str = "0"  # sends on dreus/{m}/sightings/feed/{ident}
     outbox: str = ""
     truth: str = ""
@@ -82,8 +83,8 @@ class Identities:
 
 def run(bus: Bus, cfg: FeedConfig, stop: threading.Event) -> dict:
     """Send ``cfg.count`` sightings at ``cfg.rate`` through the outbox; wait for their acks."""
-    rng = np.random.default_rng(cfg.seed)
-    people = Identities(cfg.survivors, cfg.size, cfg.seed)
+    people = Identities(cfg.survivors, cfg.size, cfg.seed)  # the same people for every sender of one seed
+    rng = np.random.default_rng([cfg.seed, *cfg.ident.encode()])  # each sender sees them its own way
     key = bus.keys.sightings("feed", cfg.ident)
     truth = open(cfg.truth, "a") if cfg.truth else None  # noqa: SIM115 - closed below
     outbox = Outbox(cfg.outbox, bus.outbox_sender(codec.Sighting), jitter_seed=cfg.seed, base_delay=cfg.retry_s,
@@ -96,8 +97,8 @@ def run(bus: Bus, cfg: FeedConfig, stop: threading.Event) -> dict:
             n = min(cfg.chunk, cfg.count - sent)
             idx = np.arange(sent, sent + n)
             who = rng.integers(0, cfg.survivors, n)
-            batch = people.sightings(who, idx * dt, rng.integers(0, cfg.uavs, n), rng.random(n) < cfg.face_share,
-                                     rng, tick=int(sent * dt))
+            batch = people.sightings(who, cfg.t0 + idx * dt, rng.integers(0, cfg.uavs, n),
+                                     rng.random(n) < cfg.face_share, rng, tick=int(cfg.t0 + sent * dt))
             outbox.put_many((g.write_id, key, codec.encode(g)) for g in batch)
             if truth is not None:
                 truth.write("".join(f"{g.write_id},{w}\n" for g, w in zip(batch, who, strict=True)))
@@ -141,7 +142,8 @@ def add_cli(dsub: argparse._SubParsersAction) -> None:
     f.add_argument("--uavs", type=int, default=10)
     f.add_argument("--size", type=int, default=128)
     f.add_argument("--face-share", type=float, default=0.8)
-    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--seed", type=int, default=0, help="the people; senders with one seed see the same people")
+    f.add_argument("--t0", type=float, default=0.0, help="world time of the first sighting (s)")
     f.add_argument("--id", default="0", dest="ident")
     f.add_argument("--outbox", required=True, metavar="FILE")
     f.add_argument("--truth", default="", metavar="CSV", help="append write_id,survivor lines (ground truth)")
@@ -151,6 +153,6 @@ def add_cli(dsub: argparse._SubParsersAction) -> None:
     f.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         FeedConfig(count=a.count, rate=a.rate, survivors=a.survivors, uavs=a.uavs, size=a.size,
-                   face_share=a.face_share, seed=a.seed, ident=a.ident, outbox=str(Path(a.outbox)),
+                   face_share=a.face_share, seed=a.seed, t0=a.t0, ident=a.ident, outbox=str(Path(a.outbox)),
                    truth=a.truth, chunk=a.chunk, wait_acks_s=a.wait_acks,
                    retry_s=a.retry_s)))

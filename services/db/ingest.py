@@ -25,6 +25,7 @@ If a transaction fails, the in-memory state is rebuilt from the database, which 
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections import Counter
@@ -98,6 +99,22 @@ class Roster:
             setattr(self, name, np.concatenate([old, np.full(n, blank, dtype=old.dtype)]))
         self.first_pos = np.concatenate([self.first_pos, np.zeros((n, 2))])
         self.emotion = np.concatenate([self.emotion, np.full((n, len(codec.EMOTIONS)), np.nan)])
+
+
+_SIGHTING_COLS = ("write_id", "mission", "survivor_id", "uav_id", "tick", "time_s", "x", "y", "confidence",
+                  "emotion_scores", "track_id", "matched_by", "face_distance", "reacquainted", "received_at")
+
+
+def _insert_raw(conn, dialect: str, table: str, columns: tuple[str, ...], rows: list[tuple]) -> None:
+    """``executemany`` of already-converted values, past SQLAlchemy's per-row parameter processing.
+
+    For the hottest insert only (sightings: thousands a second): at that rate SQLAlchemy's bind
+    processing (JSON, datetime) cost as much CPU as SQLite itself. Values must be in the driver's
+    form: JSON as text, datetimes as SQLite's text format (a datetime object for PostgreSQL).
+    """
+    mark = "?" if dialect == "sqlite" else "%s"
+    conn.exec_driver_sql(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({', '.join([mark] * len(columns))})",
+                         rows)
 
 
 class Ingestor:
@@ -244,10 +261,14 @@ class Ingestor:
             out.append(w)
         return out
 
+    @staticmethod
+    def _dialect(s: Session) -> str:
+        return s.get_bind().dialect.name
+
     def _upsert(self, s: Session, table, rows: list[dict], keys: list[str], set_: dict) -> None:
         if not rows:
             return
-        if s.get_bind().dialect.name == "postgresql":
+        if self._dialect(s) == "postgresql":
             from sqlalchemy.dialects.postgresql import insert as dialect_insert
         else:
             from sqlalchemy.dialects.sqlite import insert as dialect_insert
@@ -373,12 +394,12 @@ class Ingestor:
                 {"survivor_id": int(k.ids[r]), "encoding": k.encoding[r].astype("<f4").tobytes()} for r in enc_new])
         mission, ids, how = self.info.mission, k.ids[rows].tolist(), res.how.tolist()
         dist, reacq = res.distance.tolist(), res.reacquainted.tolist()
-        conn.execute(insert(m.Sighting.__table__), [
-            {"write_id": g.write_id, "mission": mission, "survivor_id": ids[i], "uav_id": g.uav_id,
-             "tick": g.tick, "time_s": g.time_s, "x": g.x, "y": g.y, "confidence": g.confidence,
-             "emotion_scores": list(g.emotion_scores) or None, "track_id": g.track_id, "matched_by": how[i],
-             "face_distance": None if math.isnan(dist[i]) else dist[i], "reacquainted": reacq[i],
-             "received_at": now} for i, g, now in zip(range(B), msgs, [m.utcnow()] * B, strict=True)])
+        now = m.utcnow()
+        stamp = now if self._dialect(s) == "postgresql" else now.strftime("%Y-%m-%d %H:%M:%S.%f")
+        _insert_raw(conn, self._dialect(s), "sightings", _SIGHTING_COLS, [
+            (g.write_id, mission, ids[i], g.uav_id, g.tick, g.time_s, g.x, g.y, g.confidence,
+             json.dumps([round(v, 6) for v in g.emotion_scores]) if g.emotion_scores else None, g.track_id, how[i],
+             None if math.isnan(dist[i]) else dist[i], reacq[i], stamp) for i, g in enumerate(msgs)])
         self._raise_alerts(s, touched)
 
     def _smooth(self, rows: np.ndarray, reacquainted: np.ndarray, msgs: list) -> None:

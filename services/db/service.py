@@ -47,6 +47,7 @@ class DbServiceConfig:
     batch_wait_ms: int = rng_field(20, 0, 60_000, doc="wait this long for a batch to fill")
     queue_max: int = rng_field(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
     refresh_s: float = rng_field(2.0, 0.05, 3600.0, doc="re-score priorities this often")
+    cache_ms: int = rng_field(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
 
     def __post_init__(self) -> None:
         check(self)
@@ -70,17 +71,19 @@ class DbService:
         self.refused = 0
         self._stop = threading.Event()
         self._writer: threading.Thread | None = None
+        self._mission = ""
 
     def start(self, bus: Bus | None, mission: str) -> None:
-        """Load the mission's state and start the writer; with ``bus``, subscribe and serve queryables."""
-        self.bus = bus
+        """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
+        Without: nothing to ingest (a REST-only reader of the database)."""
+        self.bus, self._mission = bus, mission
+        if bus is None:
+            return
         w = self.world
         self.ingest = Ingestor(self.sessions, MissionInfo(mission, w.size_x, w.size_y, scenario=w.name,
                                                           cell_m=w.cell_m, initial_cell_reward=w.initial_cell_reward))
         self._writer = threading.Thread(target=self._write_loop, name="db-writer", daemon=True)
         self._writer.start()
-        if bus is None:
-            return
         k = bus.keys
         for key, kind, typ in ((k.sightings(), "sighting", codec.Sighting), (k.cells(), "cells", codec.CoveredCells),
                                (k.damage(), "damage", codec.DamageAssessment)):
@@ -93,7 +96,7 @@ class DbService:
 
     @property
     def mission(self) -> str:
-        return self.ingest.info.mission
+        return self._mission
 
     def _enqueue(self, kind: str):
         def handler(key: str, msg: object) -> None:
@@ -170,9 +173,11 @@ class DbService:
             self._writer.join(timeout)
 
     def ready(self) -> tuple[bool, str]:
+        if not self.cfg.bus:
+            return True, "ok (REST only, no ingestion)"
         if self._writer is None or not self._writer.is_alive():
             return False, "the writer thread is not running"
-        if self.cfg.bus and (self.bus is None or self.bus.session is None):
+        if self.bus is None or self.bus.session is None:
             return False, "not on the bus"
         return True, "ok"
 
@@ -190,6 +195,9 @@ def bind(host: str, port: int) -> socket.socket:
         sock = socket.create_server((host, port), reuse_port=False)
     except OSError as exc:
         raise ConfigError(f"port: cannot listen on {host}:{port} ({exc.strerror})") from None
+    # asyncio sets TCP_NODELAY only on sockets made with proto=IPPROTO_TCP, and create_server's has proto 0:
+    # without it, Nagle + delayed ACKs add ~40 ms to every keep-alive request. Accepted sockets inherit it.
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     return sock
 
 
@@ -209,7 +217,7 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
             bus.open()
         service.start(bus, bus_cfg.mission)
         app = create_app(service.sessions, service.mission, auth, stats=service.stats, ready=service.ready,
-                         cors_origins=tuple(cfg.cors))
+                         cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000)
         port = sock.getsockname()[1]
         print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
                           "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
@@ -260,10 +268,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
     s.add_argument("--batch-max", type=int, default=2000)
     s.add_argument("--batch-wait-ms", type=int, default=20)
+    s.add_argument("--cache-ms", type=int, default=500, help="serve list responses up to this old (0: never)")
     s.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         DbServiceConfig(db=a.db, scenario=a.scenario, host=a.host, port=a.port, tokens=a.tokens, cors=tuple(a.cors),
-                        bus=not a.no_bus, batch_max=a.batch_max, batch_wait_ms=a.batch_wait_ms)))
+                        bus=not a.no_bus, batch_max=a.batch_max, batch_wait_ms=a.batch_wait_ms,
+                        cache_ms=a.cache_ms)))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
     mg.add_argument("--db", default=DbServiceConfig.db)
     mg.set_defaults(func=cmd_migrate)

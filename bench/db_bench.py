@@ -1,0 +1,320 @@
+"""Database benchmark: sightings ingested from the bus, identification quality, REST latency under load.
+
+    python -m bench.db_bench --out bench/results/db.json [--quick]
+
+Real processes on loopback: a `dreus router`, `dreus db serve` (paper grid, SQLite in WAL with
+synchronous=FULL on local disk) and `dreus db feed` senders (seeded survivors, every sighting through
+a durable outbox, resent until acked). The bench polls the database's /metrics twice a second.
+
+1. sustained: 60,000 sightings at 5,000/s from 5,000 people; the database must keep up (applied rate,
+   queue depth, how long after the last send the last one was applied);
+2. peak: 40,000 sightings as fast as the sender can put them: the most the database applies per second;
+3. identification: the feed's ground truth (write_id -> person, never on the bus) against the
+   survivors the database made: purity, fragmentation;
+4. REST: ``GET /survivors`` (a mix of the default page, filters, sorts and deep pages) with wrk, paced
+   to 200 requests/s (wrk's ``delay()`` per connection), on the database now holding 100,000
+   sightings; again while 1,000 sightings/s are being ingested; unpaced, for capacity; and paced
+   against a second, REST-only process on the same file with the list cache off (every request a
+   query: what the cache buys).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter, defaultdict
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+from rich.console import Console
+from rich.table import Table
+
+from bench.env_bench import finish, machine
+from services.launch import CLI, Service, start_router
+
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "bench-reader-token-0123456789"
+ENV = {**os.environ, "DREUS_DB_TOKENS": f"bench:reader:{TOKEN}"}
+TARGET_INGEST, TARGET_P99_MS, TARGET_RPS = 5000.0, 20.0, 200.0
+QUERIES = ["/survivors", "/survivors?sort=-last_seen&limit=100", "/survivors?min_priority=0.4",
+           "/survivors?emotion=fear&emotion=sad", "/survivors?bbox=0,0,64,64", "/survivors?offset=2000",
+           "/survivors?status=located&since=5&sort=first_seen", "/survivors?limit=10&sort=id"]
+log = Console(stderr=True, log_path=False)
+
+WRK_LUA = """
+local paths = {%(paths)s}
+local i = 0
+request = function()
+  i = i %% #paths + 1
+  return wrk.format("GET", paths[i], {["Authorization"] = "Bearer %(token)s"})
+end
+%(delay)s
+done = function(summary, latency, requests)
+  io.write(string.format('WRKJSON {"requests": %%d, "duration_us": %%d, "errors": %%d, "non2xx": %%d, '
+    .. '"p50_us": %%d, "p90_us": %%d, "p99_us": %%d, "p999_us": %%d, "max_us": %%d, "mean_us": %%.1f}\\n',
+    summary.requests, summary.duration, summary.errors.connect + summary.errors.read + summary.errors.write
+    + summary.errors.timeout, summary.errors.status, latency:percentile(50), latency:percentile(90),
+    latency:percentile(99), latency:percentile(99.9), latency.max, latency.mean))
+end
+"""
+
+
+class Metrics(threading.Thread):
+    """Polls /metrics: a time series of the counters the bench needs."""
+
+    def __init__(self, url: str, every: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.url, self.every, self.rows, self.stop = url, every, [], threading.Event()
+
+    def read(self) -> dict[str, float]:
+        text = httpx.get(f"{self.url}/metrics", timeout=5).text
+        return {k: float(v) for k, v in (ln.rsplit(" ", 1) for ln in text.splitlines()
+                                         if ln.startswith("dreus_db_") and "{" not in ln)}
+
+    def run(self) -> None:
+        t0 = time.monotonic()
+        while not self.stop.wait(self.every):
+            try:
+                m = self.read()
+            except httpx.HTTPError:
+                continue
+            self.rows.append({"t": round(time.monotonic() - t0, 3), "applied": m.get("dreus_db_applied_sighting", 0),
+                              "queue": m.get("dreus_db_queue_depth", 0),
+                              "duplicates": m.get("dreus_db_duplicates", 0),
+                              "survivors": m.get("dreus_db_survivors", 0)})
+
+
+def feed(router: str, tmp: Path, ident: str, count: int, rate: float, survivors: int, t0: float) -> dict:
+    argv = [*CLI, "db", "feed", "--router", router, "--mission", "bench", "--id", ident, "--count", str(count),
+            "--rate", str(rate), "--survivors", str(survivors), "--size", "128", "--uavs", "150", "--chunk", "500",
+            "--seed", "0", "--t0", str(t0), "--outbox", str(tmp / f"outbox-{ident}.sqlite"),
+            "--truth", str(tmp / f"truth-{ident}.csv"), "--wait-acks", "120", "--retry", "5"]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=900)
+    if out.returncode != 0:
+        raise RuntimeError(f"feed {ident} failed: {out.stderr[-1500:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def window(rows: list[dict], t0: float, t1: float) -> dict:
+    """Applied rate and worst queue depth between two bench times (from the polled series)."""
+    inside = [r for r in rows if t0 <= r["t"] <= t1]
+    if len(inside) < 2:
+        return {"applied_per_s": None, "max_queue": None}
+    base = inside[0]["applied"]
+    grow = [i for i, r in enumerate(inside) if r["applied"] > base]
+    if not grow:
+        return {"applied_per_s": None, "max_queue": max(r["queue"] for r in inside)}
+    first, last = inside[max(grow[0] - 1, 0)], inside[grow[-1]]  # from the last sample before the first write
+    span = last["t"] - first["t"]
+    return {"applied_per_s": round((last["applied"] - first["applied"]) / span, 1) if span > 0 else None,
+            "max_queue": max(r["queue"] for r in inside), "last_applied_at_s": round(last["t"] - t0, 2)}
+
+
+def phase(name: str, metrics: Metrics, t_origin: float, fn) -> dict:
+    t0 = time.monotonic() - t_origin
+    result = fn()
+    time.sleep(1.5)  # let the poller see the tail
+    t1 = time.monotonic() - t_origin
+    result.update(window(metrics.rows, t0, t1), start_s=round(t0, 2), end_s=round(t1, 2))
+    log.log(f"{name}: {result}")
+    return result
+
+
+def truth(tmp: Path, ident: str = "*") -> dict[str, int]:
+    """write_id -> person, from the feeds' ground-truth files (one per sender)."""
+    out: dict[str, int] = {}
+    for path in sorted(tmp.glob(f"truth-{ident}.csv")):
+        with open(path) as f:
+            out.update((w, int(p)) for w, p in csv.reader(f))
+    return out
+
+
+def applied_rate(db: Path, ids: set[str]) -> dict:
+    """How fast the database applied one sender's sightings, from its own commit timestamps."""
+    with sqlite3.connect(db) as conn:
+        stamps = sorted(datetime.fromisoformat(r[1]).timestamp() for r in conn.execute(
+            "SELECT write_id, received_at FROM sightings") if r[0] in ids)
+    span = stamps[-1] - stamps[0] if len(stamps) > 1 else 0.0
+    return {"applied": len(stamps), "applied_span_s": round(span, 3),
+            "applied_per_s": round((len(stamps) - 1) / span, 1) if span > 0 else None}
+
+
+def identification(tmp: Path, db: Path) -> dict:
+    """Purity and fragmentation of the database's survivors against the feed's ground truth."""
+    truth_of = truth(tmp)
+    with sqlite3.connect(db) as conn:
+        rows = conn.execute("SELECT write_id, survivor_id, matched_by FROM sightings").fetchall()
+    by_survivor: dict[int, Counter] = defaultdict(Counter)
+    by_person: dict[int, Counter] = defaultdict(Counter)
+    for w, sid, _ in rows:
+        by_survivor[sid][truth_of[w]] += 1
+        by_person[truth_of[w]][sid] += 1
+    n = len(rows)
+    return {"sightings": n, "people_seen": len(by_person), "survivors_made": len(by_survivor),
+            "survivors_per_person": round(len(by_survivor) / max(len(by_person), 1), 4),
+            "purity": round(sum(c.most_common(1)[0][1] for c in by_survivor.values()) / n, 4),
+            "completeness": round(sum(c.most_common(1)[0][1] for c in by_person.values()) / n, 4),
+            "matched_by": dict(Counter(r[2] for r in rows))}
+
+
+def wrk(url: str, tmp: Path, seconds: int, connections: int, rate: float | None) -> dict:
+    if shutil.which("wrk") is None:
+        return {"skipped": "wrk is not installed (apt-get install wrk)"}
+    delay = "" if rate is None else f"delay = function() return {connections * 1000.0 / rate - 1.0:.2f} end"
+    script = tmp / f"wrk-{connections}-{rate}.lua"
+    script.write_text(WRK_LUA % {"paths": ", ".join(f'"{q}"' for q in QUERIES), "token": TOKEN, "delay": delay})
+    out = subprocess.run(["wrk", "-t", "1", "-c", str(connections), "-d", f"{seconds}s", "--timeout", "5s",
+                          "-s", str(script), url], capture_output=True, text=True, timeout=seconds + 60)
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("WRKJSON ")), None)
+    if line is None:
+        raise RuntimeError(f"wrk gave no summary: {out.stdout[-1500:]} {out.stderr[-500:]}")
+    r = json.loads(line[len("WRKJSON "):])
+    ms = {f"{k[:-3]}_ms": round(r[k] / 1000, 2) for k in ("p50_us", "p90_us", "p99_us", "p999_us", "max_us")}
+    return {"requests": r["requests"], "rps": round(r["requests"] / (r["duration_us"] / 1e6), 1),
+            "errors": r["errors"], "non2xx": r["non2xx"], "connections": connections,
+            "paced_rps": rate, "seconds": seconds, **ms, "mean_ms": round(r["mean_us"] / 1000, 2)}
+
+
+def plot(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
+    series = report["series"]
+    a.plot([r["t"] for r in series], [r["applied"] for r in series], color="C0", label="sightings applied")
+    for name, color in (("sustained", "C1"), ("peak", "C2"), ("rest_under_ingest", "C3")):
+        ph = report["ingest"].get(name) or report["rest"].get(name, {}).get("ingest")
+        if ph and "start_s" in ph:
+            a.axvspan(ph["start_s"], ph["end_s"], color=color, alpha=0.15, label=name.replace("_", " "))
+    a.set_xlabel("time (s)")
+    a.set_ylabel("sightings applied (cumulative)")
+    a.set_title(f"ingest: sustained {report['ingest']['sustained'].get('applied_per_s')}/s, "
+                f"peak {report['ingest']['peak'].get('applied_per_s')}/s")
+    a.legend(loc="upper left", fontsize=8)
+    runs = {k: v for k, v in report["rest"].items() if isinstance(v, dict) and "p99_ms" in v}
+    labels, x = list(runs), range(len(runs))
+    for i, q in enumerate(("p50_ms", "p90_ms", "p99_ms")):
+        b.bar([j + (i - 1) * 0.25 for j in x], [runs[k][q] for k in labels], width=0.25, label=q[:-3])
+    b.axhline(TARGET_P99_MS, color="red", ls="--", lw=1, label=f"target p99 {TARGET_P99_MS:g} ms")
+    b.set_xticks(list(x), [f"{k.replace('_', ' ')}\n{runs[k]['rps']:.0f} req/s" for k in labels], fontsize=8)
+    b.set_ylabel("GET /survivors latency (ms)")
+    b.set_yscale("log")
+    b.set_title(f"REST (wrk), {report['config']['survivors_in_db']} survivors, "
+                f"{report['config']['sightings_in_db']:,} sightings")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def summary(report: dict) -> Table:
+    t = Table(title="database benchmark")
+    t.add_column("what")
+    t.add_column("value", justify="right")
+    ing = report["ingest"]
+    t.add_row("sustained: sent / applied per s", f"{ing['sustained']['rate']} / {ing['sustained']['applied_per_s']}")
+    t.add_row("sustained: last applied after the last send", f"{ing['sustained']['ack_lag_s']} s")
+    t.add_row("peak: applied per s", f"{ing['peak']['applied_per_s']}")
+    idn = report["identification"]
+    t.add_row("identification: purity / survivors per person", f"{idn['purity']} / {idn['survivors_per_person']}")
+    for k, v in report["rest"].items():
+        if isinstance(v, dict) and "p99_ms" in v:
+            t.add_row(f"REST {k}: req/s, p50 / p99 ms", f"{v['rps']}, {v['p50_ms']} / {v['p99_ms']}")
+    for k, ok in report["targets"].items():
+        t.add_row(k, "-" if ok is None else ("met" if ok else "NOT met"))
+    return t
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "db.json")
+    p.add_argument("--quick", action="store_true", help="small counts (smoke test)")
+    a = p.parse_args(argv)
+    t_start = time.perf_counter()
+    sustained, peak, people = (3000, 1000, 200) if a.quick else (60_000, 40_000, 5000)
+    rate, rest_s = (1000.0, 2) if a.quick else (TARGET_INGEST, 20)
+    report: dict = {"date": datetime.now(UTC).isoformat(timespec="seconds"),
+                    "machine": {**machine(), "loadavg_1m": os.getloadavg()[0]}, "quick": a.quick,
+                    "config": {"scenario": "paper (128 x 128)", "people": people, "sustained_count": sustained,
+                               "sustained_rate": rate, "peak_count": peak, "queries": QUERIES,
+                               "storage": "SQLite WAL, synchronous=FULL, local disk; batches of up to 2000",
+                               "transport": "tcp loopback via one dreus router"}, "ingest": {}, "rest": {}}
+    with tempfile.TemporaryDirectory(prefix="db-bench-") as tmpdir:
+        tmp = Path(tmpdir)
+        router, endpoint = start_router(tmp)
+        db = Service("db", [*CLI, "db", "serve", "--router", endpoint, "--mission", "bench", "--scenario", "paper",
+                            "--db", f"sqlite:///{tmp / 'db.sqlite'}", "--port", "0"], False, log=tmp / "db.log",
+                     env=ENV)
+        db.start(stdout=subprocess.PIPE)
+        try:
+            url = json.loads(db.proc.stdout.readline())["http"]
+            metrics = Metrics(url)
+            metrics.start()
+            t0 = time.monotonic()
+            world_t = 0.0  # the feeds continue one world clock: the same people, seen later
+            for name, count, r, ident in (("sustained", sustained, rate, "0"), ("peak", peak, 0.0, "1")):
+                ph = phase(name, metrics, t0, lambda c=count, r=r, i=ident, w=world_t: feed(
+                    endpoint, tmp, i, c, r, people, w))
+                world_t += count / (r or 1000.0)
+                ph["ack_lag_s"] = round(ph["total_s"] - ph["send_s"], 3)
+                ph["polled_per_s"] = ph.pop("applied_per_s")  # coarse (0.5 s polls); the exact rate from the db:
+                ph.update(applied_rate(tmp / "db.sqlite", set(truth(tmp, ident))))
+                report["ingest"][name] = ph
+            m = metrics.read()
+            report["config"].update(survivors_in_db=int(m["dreus_db_survivors"]),
+                                    sightings_in_db=int(m["dreus_db_applied_sighting"]))
+            report["identification"] = identification(tmp, tmp / "db.sqlite")
+            log.log(f"identification: {report['identification']}")
+            report["rest"]["paced_200"] = wrk(url, tmp, rest_s, 5, TARGET_RPS)
+            background: dict = {}
+            bg = threading.Thread(target=lambda: background.update(phase(
+                "ingest during REST", metrics, t0, lambda: feed(endpoint, tmp, "2", int(1000 * (rest_s + 2)), 1000.0,
+                                                                people, world_t))))
+            bg.start()
+            time.sleep(1.0)
+            report["rest"]["paced_200_while_ingesting_1000"] = wrk(url, tmp, rest_s, 5, TARGET_RPS)
+            bg.join()
+            report["rest"]["paced_200_while_ingesting_1000"]["ingest"] = background
+            report["rest"]["unpaced_capacity"] = wrk(url, tmp, max(rest_s // 2, 2), 8, None)
+            raw = Service("db-raw", [*CLI, "db", "serve", "--no-bus", "--mission", "bench", "--scenario", "paper",
+                                     "--db", f"sqlite:///{tmp / 'db.sqlite'}", "--port", "0", "--cache-ms", "0"],
+                          False, log=tmp / "db-raw.log", env=ENV)
+            raw.start(stdout=subprocess.PIPE)
+            try:  # a second, REST-only process on the same file, with the list cache off: every request queried
+                raw_url = json.loads(raw.proc.stdout.readline())["http"]
+                report["rest"]["paced_200_no_cache"] = wrk(raw_url, tmp, rest_s, 5, TARGET_RPS)
+            finally:
+                raw.stop()
+            for k, v in report["rest"].items():
+                log.log(f"REST {k}: {v}")
+            metrics.stop.set()
+            report["series"] = metrics.rows
+        finally:
+            db.stop()
+            router.stop()
+    sus, paced = report["ingest"]["sustained"], report["rest"]["paced_200"]
+    report["targets"] = {
+        f"ingest >= {TARGET_INGEST:g} sightings/s sustained": None if a.quick else bool(
+            sus["rate"] >= 0.98 * TARGET_INGEST and (sus["applied_per_s"] or 0) >= 0.98 * TARGET_INGEST
+            and sus["ack_lag_s"] < 2.0),
+        f"GET /survivors p99 < {TARGET_P99_MS:g} ms at {TARGET_RPS:g} req/s": None if a.quick or "p99_ms" not in paced
+        else bool(paced["p99_ms"] < TARGET_P99_MS and paced["rps"] >= 0.95 * TARGET_RPS and not paced["non2xx"])}
+    report["targets_note"] = "from the issue; not judged with --quick"
+    report["machine"]["loadavg_1m_end"] = os.getloadavg()[0]
+    return finish(report, a.out, "db.png", plot, summary, t_start)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
