@@ -242,22 +242,27 @@ def reference(known: Known, b: Batch, cfg: MatchConfig):
     return rows, hows, news, reacqs, dists, np.array(pos), np.array(seen), np.array(reacq), enc
 
 
-def test_the_vectorised_match_equals_a_slow_reference():
-    rng = np.random.default_rng(42)
+@pytest.mark.parametrize("seed, span_s, since_s, size", [
+    (42, 60.0, 100.0, 40.0),   # a long batch: a wide search strip, the oldest survivors searched exhaustively
+    (7, 2.0, 300.0, 40.0),     # a short batch: the narrow strip, many far survivors
+    (11, 1.0, 5.0, 15.0),      # everyone recent and crowded: the strip does all the work
+])
+def test_the_vectorised_match_equals_a_slow_reference(seed, span_s, since_s, size):
+    rng = np.random.default_rng(seed)
     S, B = 200, 300
     people = faces(rng, S + 60)  # 200 known, 60 newcomers
     k_enc = people[:S].copy()
     k_enc[rng.random(S) < 0.3] = np.nan
-    known = Known(ids=np.arange(S), pos=rng.uniform(0, 40, (S, 2)), last_seen=rng.uniform(-100, 0, S),
+    known = Known(ids=np.arange(S), pos=rng.uniform(0, size, (S, 2)), last_seen=rng.uniform(-since_s, 0, S),
                   last_reacq=np.zeros(S), encoding=k_enc,
                   tracks={(u, tr): (int(rng.integers(S)), -5.0) for u in range(3) for tr in range(1, 4)})
     known.last_reacq = known.last_seen - rng.uniform(0, 20, S)
     who = rng.integers(0, S + 60, B)
-    pos = np.where(who[:, None] < S, known.pos[np.minimum(who, S - 1)], rng.uniform(0, 40, (B, 2)))
+    pos = np.where(who[:, None] < S, known.pos[np.minimum(who, S - 1)], rng.uniform(0, size, (B, 2)))
     pos = pos + rng.normal(0, 1.0, (B, 2))
     enc = noisy(people[who], rng)
     enc[rng.random(B) < 0.4] = np.nan
-    b = Batch(pos=pos, time_s=np.sort(rng.uniform(0, 60, B)), encoding=enc,
+    b = Batch(pos=pos, time_s=np.sort(rng.uniform(0, span_s, B)), encoding=enc,
               uav_id=rng.integers(0, 3, B), track_id=rng.integers(0, 4, B))
     ref_known = Known(known.ids.copy(), known.pos.copy(), known.last_seen.copy(), known.last_reacq.copy(),
                       known.encoding.copy(), dict(known.tracks))
@@ -267,7 +272,7 @@ def test_the_vectorised_match_equals_a_slow_reference():
     assert m.how.tolist() == hows
     assert m.new.tolist() == news and m.reacquainted.tolist() == reacqs
     np.testing.assert_allclose(m.distance, np.array(dists, np.float32), atol=1e-4)
-    assert all(hows.count(h) >= 10 for h in ("new", "track", "face", "position")), hows
+    assert all(hows.count(h) >= 5 for h in ("new", "track", "face", "position")), hows
     np.testing.assert_array_equal(known.pos, rpos)
     np.testing.assert_array_equal(known.last_seen, rseen)
     np.testing.assert_array_equal(known.last_reacq, rreacq)

@@ -39,7 +39,8 @@ import numpy as np
 from services.common.codec import FACE_ENCODING_DIM
 from services.common.config import ConfigError
 
-_CHUNK = 256  # batch rows per encoding-distance block: memory ~ _CHUNK * (S + B) * 4 bytes
+_CHUNK = 256  # batch rows per encoding-distance block against the far survivors
+_STRIP_CELLS = 4.0  # half-width of the x-strip searched for near survivors (widened for long batches)
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ class Known:
     last_reacq: np.ndarray  # (S,) float64 world time of the last reacquaintance
     encoding: np.ndarray  # (S, 128) float32, NaN rows where no encoding is known yet
     tracks: dict[tuple[int, int], tuple[int, float]] = field(default_factory=dict)  # -> (row, time last seen)
+    enc_sq: np.ndarray | None = None  # (S,) squared norms of the encodings (NaN: none), kept by match
 
     @classmethod
     def empty(cls) -> Known:
@@ -130,20 +132,24 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     assumes world time runs roughly forward across batches).
     """
     S0, B = len(known), len(batch)
-    N = S0 + B  # column space: the old survivors' values, then the batch rows'
+    D = FACE_ENCODING_DIM
+    enc_k = np.asarray(known.encoding, np.float32).reshape(-1, D)
     enc_b = batch.encoding
-    has_b = np.isfinite(enc_b).all(axis=1)
-    has_k0 = np.isfinite(known.encoding).all(axis=1)
-    ecol = np.flatnonzero(np.concatenate([has_k0, has_b]))  # columns that carry an encoding, ascending
-    ecol_of = np.full(N, -1)
-    ecol_of[ecol] = np.arange(len(ecol))
-    E = np.concatenate([known.encoding[has_k0], enc_b[has_b]]).astype(np.float32)
-    E_sq = np.einsum("ij,ij->i", E, E)
+    sq_k = known.enc_sq if known.enc_sq is not None and len(known.enc_sq) == S0 else np.einsum("ij,ij->i", enc_k, enc_k)
+    sq_b = np.einsum("ij,ij->i", enc_b, enc_b)
+    has_k0, has_b = np.isfinite(sq_k), np.isfinite(sq_b)
+    sq_col = np.concatenate([sq_k, sq_b])  # column -> squared norm of its encoding (old survivors, then batch rows)
     col_pos = np.concatenate([np.asarray(known.pos, np.float64).reshape(-1, 2), batch.pos])
     by_x = np.argsort(col_pos[:, 0], kind="stable")  # positions never change per column: a sorted strip
-    xs = col_pos[by_x, 0]
-    brow = np.cumsum(has_b) - 1  # batch row -> its row in E[S_enc:] (valid where has_b)
-    S_enc = int(has_k0.sum())
+    xs, col_y = col_pos[by_x, 0], col_pos[:, 1]
+
+    def encodings(cols: np.ndarray) -> np.ndarray:
+        """The encodings of columns (an old survivor's row, or a batch row), without building one matrix."""
+        out = np.empty((len(cols), D), np.float32)
+        old = cols < S0
+        out[old] = enc_k[cols[old]]
+        out[~old] = enc_b[cols[~old] - S0]
+        return out
 
     # Per-survivor state for up to S0 + B survivors; a survivor's encoding/position is a column index.
     last_seen = np.concatenate([known.last_seen, np.zeros(B)])
@@ -152,7 +158,6 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     pos_src = np.concatenate([ar, np.full(B, -1)])
     enc_src = np.concatenate([np.where(has_k0, ar, -1), np.full(B, -1)])
     pos_owner = pos_src.copy()  # column -> survivor whose current position it is, or -1
-    enc_owner = enc_src.copy()  # column -> survivor whose encoding it is, or -1
 
     row, is_new, reacq = np.empty(B, np.int64), np.zeros(B, bool), np.zeros(B, bool)
     distance = np.full(B, np.nan, np.float32)
@@ -164,42 +169,71 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     times, uavs, tids, has_l = batch.time_s.tolist(), batch.uav_id.tolist(), batch.track_id.tolist(), has_b.tolist()
     n = S0
 
+    # Spatial pruning of the face search (exact): a survivor can only match where it could have walked, so
+    # one whose plausible reach stays under W cells for the whole batch is looked for in an x-strip around
+    # the sighting (by its current position column, like the position rule); the others ("far": seen long
+    # ago, reach > W) are compared by blocks of matrix products, as are all when pruning cannot pay.
+    t_lo, t_hi = (float(batch.time_s.min()), float(batch.time_s.max())) if B else (0.0, 0.0)
+    W = max(_STRIP_CELLS, (walk * (t_hi - t_lo) + slack_m) / cell_m + 1e-6)
+    ls0 = np.asarray(known.last_seen, np.float64)
+    reach0 = (walk * np.maximum.reduce([t_hi - ls0, ls0 - t_lo, np.full(S0, t_hi - t_lo)]) + slack_m) / cell_m
+    far_s = np.flatnonzero(has_k0 & (reach0 > W))  # old survivors with a face searched exhaustively
+    is_far = np.zeros(S0 + B, bool)
+    is_far[far_s] = True
+    enc_far, sq_far = enc_k[far_s], sq_k[far_s]  # an old survivor's encoding column is its own index
+    far_adopted: list[int] = []  # far survivors that adopt a face during the batch (rare): checked one by one
+
     for c0 in range(0, B, _CHUNK):
         c1 = min(B, c0 + _CHUNK)
-        # encoded columns that can own a survivor while this block runs: old ones and batch rows < c1
-        Me = S_enc + int(has_b[:c1].sum())
-        q0 = S_enc + int(has_b[:c0].sum())
-        q = E[q0:Me]
-        d2 = E_sq[q0:Me, None] + E_sq[None, :Me] - 2.0 * (q @ E[:Me].T)
-        np.maximum(d2, 0.0, out=d2)
+        q_rows = np.flatnonzero(has_b[c0:c1]) + c0
+        q_at = np.full(c1 - c0, -1)
+        q_at[q_rows - c0] = np.arange(len(q_rows))
+        d2far = np.maximum(sq_b[q_rows, None] + sq_far[None, :] - 2.0 * (enc_b[q_rows] @ enc_far.T), 0.0)
         for i in range(c0, c1):
             t, has = times[i], has_l[i]
             x, y = batch.pos[i]
-            d2r = d2[brow[i] - (q0 - S_enc)] if has else None
+            if has:
+                qv, qsq = enc_b[i], sq_b[i]
             s, kind, dist = -1, "new", math.nan
             key = (uavs[i], tids[i])
             ent = tracks.get(key) if key[1] != 0 else None
             if ent is not None and abs(t - ent[1]) <= ttl:
                 src = enc_src[ent[0]]
                 if has and src >= 0:
-                    dv = d2r[ecol_of[src]]
+                    dv = max(float(qsq + sq_col[src] - 2.0 * float(encodings(np.array([src]))[0] @ qv)), 0.0)
                     if dv <= maxd2:
                         s, kind, dist = ent[0], "track", math.sqrt(dv)
                 else:
                     s, kind = ent[0], "track"
             if s < 0 and has:
-                cand = np.flatnonzero(d2r < maxd2)
-                own = enc_owner[ecol[cand]]
-                keep = own >= 0
-                cand, own = cand[keep], own[keep]
+                # near: survivors whose current position is in the strip and who have a face
+                strip = by_x[np.searchsorted(xs, x - W, "left"):np.searchsorted(xs, x + W, "right")]
+                strip = strip[np.abs(col_y[strip] - y) <= W]
+                own = pos_owner[strip]
+                own = own[own >= 0]
+                own = own[(enc_src[own] >= 0) & ~is_far[own]]
+                e = enc_src[own]
+                dv = np.maximum(qsq + sq_col[e] - 2.0 * (encodings(e) @ qv), 0.0)
+                keep = dv < maxd2
+                own, dv = own[keep], dv[keep]
+                rf = d2far[q_at[i - c0]]
+                hit = np.flatnonzero(rf < maxd2)
+                if hit.size:  # far: still the owner of their (old) encoding column
+                    own = np.concatenate([own, far_s[hit]])
+                    dv = np.concatenate([dv, rf[hit]])
+                if far_adopted:
+                    fa = np.asarray(far_adopted)
+                    fe = enc_src[fa]
+                    fd = np.maximum(qsq + sq_col[fe] - 2.0 * (encodings(fe) @ qv), 0.0)
+                    own, dv = np.concatenate([own, fa[fd < maxd2]]), np.concatenate([dv, fd[fd < maxd2]])
                 if len(own):
                     dp = col_pos[pos_src[own]] - (x, y)
                     dc = np.sqrt(dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1])
                     ok = dc * cell_m <= walk * np.abs(t - last_seen[own]) + slack_m
                     if ok.any():
-                        cand, own = cand[ok], own[ok]
-                        j = int(np.argmin(d2r[cand]))
-                        s, kind, dist = int(own[j]), "face", math.sqrt(d2r[cand[j]])
+                        own, dv = own[ok], dv[ok]
+                        j = int(np.argmin(dv))  # ties: the first of the strip order, then far order
+                        s, kind, dist = int(own[j]), "face", math.sqrt(float(dv[j]))
             if s < 0:
                 cand = by_x[np.searchsorted(xs, x - po, "left"):np.searchsorted(xs, x + po, "right")]
                 own = pos_owner[cand]
@@ -221,10 +255,13 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
                 pos_src[s], pos_owner[col] = col, s
                 is_new[i] = reacq[i] = True
                 if has:
-                    enc_src[s], enc_owner[col] = col, s
+                    enc_src[s] = col
             else:
                 if has and enc_src[s] < 0:  # a faceless survivor adopts the first face that reaches it
-                    enc_src[s], enc_owner[col] = col, s
+                    enc_src[s] = col
+                    if s < S0 and reach0[s] > W:
+                        is_far[s] = True
+                        far_adopted.append(s)
                 if t > last_seen[s]:
                     last_seen[s] = t
                 if t - last_reacq[s] >= reacq_s:
@@ -241,14 +278,15 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     ids = np.full(k, -1, np.int64) if new_ids is None else np.asarray(new_ids(k), np.int64).reshape(-1)
     if len(ids) != k:
         raise ValueError(f"new_ids({k}) returned {len(ids)} ids")
-    enc = np.full((n, FACE_ENCODING_DIM), np.nan, np.float32)
-    enc[:S0] = known.encoding
-    adopted = np.flatnonzero(enc_src[:n] >= S0)
+    enc = np.concatenate([enc_k, np.full((k, D), np.nan, np.float32)])
+    adopted = np.flatnonzero(enc_src[:n] >= S0)  # new survivors' faces, and old faceless ones that got one
     enc[adopted] = enc_b[enc_src[adopted] - S0]
+    sq = np.concatenate([sq_k, np.full(k, np.nan, np.float32)])
+    sq[adopted] = sq_b[enc_src[adopted] - S0]
     known.ids = np.concatenate([np.asarray(known.ids, np.int64), ids])
     known.pos = col_pos[pos_src[:n]]
     known.last_seen, known.last_reacq = last_seen[:n].copy(), last_reacq[:n].copy()
-    known.encoding = enc
+    known.encoding, known.enc_sq = enc, sq
     if B:
         cutoff = float(batch.time_s.max()) - ttl
         for key in [key for key, (_, ts) in tracks.items() if ts < cutoff]:

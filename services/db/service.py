@@ -44,7 +44,7 @@ class DbServiceConfig:
     cors: tuple = ()  # allowed browser origins; none by default
     bus: bool = True  # False: serve REST from the database only (no ingestion)
     batch_max: int = rng_field(2000, 1, 1_000_000, doc="writes per transaction at most")
-    batch_wait_ms: int = rng_field(20, 0, 60_000, doc="wait this long for a batch to fill")
+    batch_wait_ms: int = rng_field(50, 0, 60_000, doc="wait this long for a batch to fill")
     queue_max: int = rng_field(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
     refresh_s: float = rng_field(2.0, 0.05, 3600.0, doc="re-score priorities this often")
     cache_ms: int = rng_field(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
@@ -267,7 +267,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--cors", nargs="+", default=(), metavar="ORIGIN", help="browser origins allowed (none by default)")
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
     s.add_argument("--batch-max", type=int, default=2000)
-    s.add_argument("--batch-wait-ms", type=int, default=20)
+    s.add_argument("--batch-wait-ms", type=int, default=50)
     s.add_argument("--cache-ms", type=int, default=500, help="serve list responses up to this old (0: never)")
     s.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
