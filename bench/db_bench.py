@@ -167,11 +167,14 @@ def identification(tmp: Path, db: Path) -> dict:
             "matched_by": dict(Counter(r[2] for r in rows))}
 
 
-def wrk(url: str, tmp: Path, seconds: int, connections: int, rate: float | None) -> dict:
+def wrk(url: str, tmp: Path, seconds: int, connections: int, rate: float | None, think_ms: float = 1.0) -> dict:
+    """One wrk run; with ``rate``, each connection waits ``connections / rate - think_ms`` between requests
+    (wrk's ``delay()``), so the whole run offers about ``rate`` requests/s (see :func:`paced`)."""
     if shutil.which("wrk") is None:
         return {"skipped": "wrk is not installed (apt-get install wrk)"}
-    delay = "" if rate is None else f"delay = function() return {connections * 1000.0 / rate - 1.0:.2f} end"
-    script = tmp / f"wrk-{connections}-{rate}.lua"
+    wait = 0.0 if rate is None else max(connections * 1000.0 / rate - think_ms, 0.0)
+    delay = "" if rate is None else f"delay = function() return {wait:.2f} end"
+    script = tmp / f"wrk-{connections}-{rate}-{think_ms:.1f}.lua"
     script.write_text(WRK_LUA % {"paths": ", ".join(f'"{q}"' for q in QUERIES), "token": TOKEN, "delay": delay})
     out = subprocess.run(["wrk", "-t", "1", "-c", str(connections), "-d", f"{seconds}s", "--timeout", "5s",
                           "-s", str(script), url], capture_output=True, text=True, timeout=seconds + 60)
@@ -183,6 +186,15 @@ def wrk(url: str, tmp: Path, seconds: int, connections: int, rate: float | None)
     return {"requests": r["requests"], "rps": round(r["requests"] / (r["duration_us"] / 1e6), 1),
             "errors": r["errors"], "non2xx": r["non2xx"], "connections": connections,
             "paced_rps": rate, "seconds": seconds, **ms, "mean_ms": round(r["mean_us"] / 1000, 2)}
+
+
+def paced(url: str, tmp: Path, seconds: int, rate: float, connections: int = 8) -> dict:
+    """About ``rate`` requests/s: a short calibration run measures the mean latency, then each
+    connection's wait between requests is ``connections / rate`` minus that latency."""
+    probe = wrk(url, tmp, 3, connections, rate)
+    if "skipped" in probe:
+        return probe
+    return {**wrk(url, tmp, seconds, connections, rate, think_ms=probe["mean_ms"]), "calibration": probe}
 
 
 def plot(report: dict, path: Path) -> None:
@@ -277,14 +289,14 @@ def main(argv: list[str] | None = None) -> int:
                                     sightings_in_db=int(m["dreus_db_applied_sighting"]))
             report["identification"] = identification(tmp, tmp / "db.sqlite")
             log.log(f"identification: {report['identification']}")
-            report["rest"]["paced_200"] = wrk(url, tmp, rest_s, 5, TARGET_RPS)
+            report["rest"]["paced_200"] = paced(url, tmp, rest_s, TARGET_RPS)
             background: dict = {}
             bg = threading.Thread(target=lambda: background.update(phase(
-                "ingest during REST", metrics, t0, lambda: feed(endpoint, tmp, "2", int(1000 * (rest_s + 2)), 1000.0,
+                "ingest during REST", metrics, t0, lambda: feed(endpoint, tmp, "2", int(1000 * (rest_s + 6)), 1000.0,
                                                                 people, world_t))))
             bg.start()
             time.sleep(1.0)
-            report["rest"]["paced_200_while_ingesting_1000"] = wrk(url, tmp, rest_s, 5, TARGET_RPS)
+            report["rest"]["paced_200_while_ingesting_1000"] = paced(url, tmp, rest_s, TARGET_RPS)
             bg.join()
             report["rest"]["paced_200_while_ingesting_1000"]["ingest"] = background
             report["rest"]["unpaced_capacity"] = wrk(url, tmp, max(rest_s // 2, 2), 8, None)
@@ -294,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             raw.start(stdout=subprocess.PIPE)
             try:  # a second, REST-only process on the same file, with the list cache off: every request queried
                 raw_url = json.loads(raw.proc.stdout.readline())["http"]
-                report["rest"]["paced_200_no_cache"] = wrk(raw_url, tmp, rest_s, 5, TARGET_RPS)
+                report["rest"]["paced_200_no_cache"] = paced(raw_url, tmp, rest_s, TARGET_RPS)
             finally:
                 raw.stop()
             for k, v in report["rest"].items():
@@ -304,13 +316,13 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             db.stop()
             router.stop()
-    sus, paced = report["ingest"]["sustained"], report["rest"]["paced_200"]
+    sus, rest = report["ingest"]["sustained"], report["rest"]["paced_200"]
     report["targets"] = {
         f"ingest >= {TARGET_INGEST:g} sightings/s sustained": None if a.quick else bool(
             sus["rate"] >= 0.98 * TARGET_INGEST and (sus["applied_per_s"] or 0) >= 0.98 * TARGET_INGEST
             and sus["ack_lag_s"] < 2.0),
-        f"GET /survivors p99 < {TARGET_P99_MS:g} ms at {TARGET_RPS:g} req/s": None if a.quick or "p99_ms" not in paced
-        else bool(paced["p99_ms"] < TARGET_P99_MS and paced["rps"] >= 0.95 * TARGET_RPS and not paced["non2xx"])}
+        f"GET /survivors p99 < {TARGET_P99_MS:g} ms at {TARGET_RPS:g} req/s": None if a.quick or "p99_ms" not in rest
+        else bool(rest["p99_ms"] < TARGET_P99_MS and rest["rps"] >= 0.95 * TARGET_RPS and not rest["non2xx"])}
     report["targets_note"] = "from the issue; not judged with --quick"
     report["machine"]["loadavg_1m_end"] = os.getloadavg()[0]
     return finish(report, a.out, "db.png", plot, summary, t_start)
