@@ -159,7 +159,7 @@ def up(m: Mission, console: Console | None = None) -> int:
     if m.db:  # first, so that the env's outbox finds its receiver
         db_svc, db_url = start_db(m, bus, scen)
         services.append(db_svc)
-        outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
+        outbox = ["--outbox", str(m.out / "env-outbox.sqlite"), "--sightings"]  # simulated perception, for now
         console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.txt'} unless DREUS_DB_TOKENS)")
     if m.aggregator != "none":
         services.append(Service("aggregator", [*CLI, "aggregator", *bus, "--aggregator", m.aggregator,

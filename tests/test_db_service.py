@@ -191,7 +191,8 @@ def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path)
                             stderr=subprocess.DEVNULL)
     try:
         world = subprocess.run([*PY, "env", "--scenario", "tiny", "--episodes", "1", "--router", router, "--mission",
-                                "m5", "--outbox", str(tmp_path / "env-outbox.sqlite"), "--deadline-ms", "500"],
+                                "m5", "--outbox", str(tmp_path / "env-outbox.sqlite"), "--sightings",
+                                "--deadline-ms", "500"],
                                capture_output=True, text=True, timeout=120)
         assert world.returncode == 0, world.stderr[-2000:]
         with sqlite3.connect(tmp_path / "env-outbox.sqlite") as conn:
@@ -203,7 +204,11 @@ def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path)
         with sqlite3.connect(tmp_path / "db.sqlite") as conn:
             assessed = conn.execute("SELECT COUNT(*) FROM damage_assessments").fetchone()[0]
             buildings = conn.execute("SELECT COUNT(*) FROM buildings").fetchone()[0]
+            sightings = conn.execute("SELECT COUNT(*) FROM sightings").fetchone()[0]
+            survivors = conn.execute("SELECT COUNT(*) FROM survivors").fetchone()[0]
         assert assessed == buildings  # each building assessed once (first assessments only)
+        assert 0 < survivors <= sightings  # simulated perception's sightings, identified into survivors
+        assert survivors <= 10 * 1.5  # tiny: 10 people; faceless first sightings may add a few
     finally:
         stop(uavs)
         stop(db)

@@ -121,6 +121,7 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
 
     with sqlite3.connect(out / "dreus.sqlite") as conn:  # the env reported its cells to the swarm database
         assert conn.execute("SELECT COUNT(*) FROM cells").fetchone()[0] > 0
+        assert conn.execute("SELECT COUNT(*) FROM survivors").fetchone()[0] > 0  # from simulated sightings
     with sqlite3.connect(out / "env-outbox.sqlite") as conn:
         assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # and the database acked them
     assert "reader:" in (out / "tokens.txt").read_text() and (out / "tokens.txt").stat().st_mode & 0o077 == 0

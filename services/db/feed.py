@@ -1,9 +1,9 @@
 """``dreus db feed``: a seeded synthetic sighting source, through an outbox, for load and fault tests.
 
-Survivors stand on a grid and walk slowly; each sighting is one of them seen by a random UAV with a
-noisy position, a noisy version of the survivor's face encoding (the same person stays well under
-the 0.6 match distance, different people well over it) and noisy emotion scores around the
-survivor's own. A share of sightings has no face (seen from behind). Everything follows ``seed``.
+Seeded people (``services.env.sim_sightings.Identities``) stand on a grid and walk slowly; each
+sighting is one of them seen by a random UAV, made like the env's simulated perception: a noisy
+position, a noisy version of the person's face encoding, emotion scores around their own mood, and
+for a share of sightings no face. Everything follows ``seed``.
 
 It is what the database benchmark drives at a fixed rate, and what the durability test keeps
 sending while it SIGKILLs the database: every sighting goes through a durable outbox and is resent
@@ -17,7 +17,6 @@ import argparse
 import json
 import threading
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from services.common.config import ConfigError, check, rng_field
 from services.common.keys import check_name
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
+from services.env.sim_sightings import Identities
 
 
 @dataclass(frozen=True)
@@ -55,32 +55,6 @@ class FeedConfig:
             raise ConfigError("outbox: a feed needs an outbox file (--outbox)")
 
 
-class Identities:
-    """Seeded survivors: a face encoding, an emotional state and a position each."""
-
-    def __init__(self, n: int, size: int, seed: int) -> None:
-        rng = np.random.default_rng(seed)
-        self.encoding = rng.normal(0.0, 0.09, (n, codec.FACE_ENCODING_DIM)).astype(np.float32)
-        self.mood = rng.normal(0.0, 1.5, (n, len(codec.EMOTIONS)))
-        self.pos = rng.uniform(0, size, (n, 2))
-        self.size = size
-
-    def sightings(self, who: np.ndarray, t: np.ndarray, uav: np.ndarray, face: np.ndarray,
-                  rng: np.random.Generator, tick: int) -> list[codec.Sighting]:
-        """One sighting of each survivor in ``who`` (they walk a little first)."""
-        self.pos[who] = np.clip(self.pos[who] + rng.normal(0, 0.05, (len(who), 2)), 0, self.size - 1e-3)
-        pos = np.clip(self.pos[who] + rng.normal(0, 0.3, (len(who), 2)), 0, self.size - 1e-3)
-        enc = self.encoding[who] + rng.normal(0, 0.015, (len(who), codec.FACE_ENCODING_DIM)).astype(np.float32)
-        logits = self.mood[who] + rng.normal(0, 0.3, (len(who), len(codec.EMOTIONS)))
-        scores = np.exp(logits - logits.max(1, keepdims=True))
-        scores /= scores.sum(1, keepdims=True)
-        return [codec.Sighting(
-            schema=codec.SCHEMA_VERSION, write_id=uuid.UUID(bytes=rng.bytes(16)).hex, uav_id=int(uav[i]), tick=tick,
-            time_s=float(t[i]), x=float(pos[i, 0]), y=float(pos[i, 1]), confidence=float(0.5 + 0.5 * rng.random()),
-            emotion_scores=scores[i].tolist() if face[i] else [], encoding=enc[i].tolist() if face[i] else [])
-            for i in range(len(who))]
-
-
 def run(bus: Bus, cfg: FeedConfig, stop: threading.Event) -> dict:
     """Send ``cfg.count`` sightings at ``cfg.rate`` through the outbox; wait for their acks."""
     people = Identities(cfg.survivors, cfg.size, cfg.seed)  # the same people for every sender of one seed
@@ -97,7 +71,7 @@ def run(bus: Bus, cfg: FeedConfig, stop: threading.Event) -> dict:
             n = min(cfg.chunk, cfg.count - sent)
             idx = np.arange(sent, sent + n)
             who = rng.integers(0, cfg.survivors, n)
-            batch = people.sightings(who, cfg.t0 + idx * dt, rng.integers(0, cfg.uavs, n),
+            batch = people.sightings(who, people.walk(who, rng), cfg.t0 + idx * dt, rng.integers(0, cfg.uavs, n),
                                      rng.random(n) < cfg.face_share, rng, tick=int(cfg.t0 + sent * dt))
             outbox.put_many((g.write_id, key, codec.encode(g)) for g in batch)
             if truth is not None:

@@ -22,12 +22,13 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import check, rng_field
+from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
 from services.env.actions import HOVER
 from services.env.config import load_scenario
+from services.env.sim_sightings import Identities
 from services.env.world import World, episode_seed
 
 
@@ -40,9 +41,13 @@ class EnvServiceConfig:
     deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions")
     wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
     outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
+    sightings: bool = False  # with outbox: simulated perception's sightings of detected survivors too
+    face_share: float = rng_field(0.8, 0.0, 1.0, doc="simulated sightings that show a face")
 
     def __post_init__(self) -> None:
         check(self)
+        if self.sightings and not self.outbox:
+            raise ConfigError("sightings: simulated sightings go through the outbox (give --outbox)")
 
 
 class EnvService:
@@ -85,7 +90,8 @@ class EnvService:
         if self.cfg.outbox:  # covered cells must not be lost: kept until the database acks them
             self.world.report_cells = True
             sender = bus.outbox_sender({keys.cells("env", 0): codec.CoveredCells,
-                                        keys.damage("env", 0): codec.DamageAssessment})
+                                        keys.damage("env", 0): codec.DamageAssessment,
+                                        keys.sightings("env", 0): codec.Sighting})
             self.outbox = Outbox(self.cfg.outbox, sender, jitter_seed=self.cfg.seed)
             bus.subscribe(keys.acks("env", 0), codec.Ack, lambda k, m: self.outbox.ack(m.write_ids))
         try:
@@ -110,6 +116,11 @@ class EnvService:
             if stop.is_set():
                 break
             obs, _ = self.world.reset(episode_seed(self.cfg.seed, episode))
+            if self.cfg.sightings:  # new people every episode, as the world places new survivors
+                eseed = episode_seed(self.cfg.seed, episode)
+                self.people = Identities(self.world_cfg.survivors, max(self.world_cfg.size_x, self.world_cfg.size_y),
+                                         eseed)
+                self.sight_rng = np.random.default_rng([eseed, 1])
             done = False
             while not done and not stop.is_set():
                 obs, done = self._step(obs, episode)
@@ -175,9 +186,22 @@ class EnvService:
             writes.append((keys.damage("env", 0), codec.DamageAssessment(
                 write_id=uuid.uuid4().hex, building_id=bid, severity=int(b.severity[bid]) + 1, uav_id=by, tick=tick,
                 x=int(b.x0[bid] + b.width[bid] // 2), y=int(b.y0[bid] + b.depth[bid] // 2))))
-        for key, msg in writes:
-            self.outbox.put(key, codec.encode(msg), write_id=msg.write_id)
+        if self.cfg.sightings:
+            writes += [(keys.sightings("env", 0), g) for g in self._sightings(tick, info["detections"])]
+        self.outbox.put_many((msg.write_id, key, codec.encode(msg)) for key, msg in writes)
         self.outbox.pump()
+
+    def _sightings(self, tick: int, det: dict) -> list:
+        """Simulated perception: one sighting per paid detection (a first detection or a reacquaintance),
+        with the detection probability at that distance as its confidence."""
+        paid = det["paid"]
+        if not paid.any():
+            return []
+        who, uav, d = det["survivor"][paid], det["uav"][paid], det["distance"][paid]
+        cfg, rng = self.world_cfg, self.sight_rng
+        conf = cfg.detect_p_max * np.exp(-cfg.detect_decay * (d - 1.0))
+        return self.people.sightings(who, self.world.mobility.pos[who], np.full(len(who), tick * cfg.step_s), uav,
+                                     rng.random(len(who)) < self.cfg.face_share, rng, tick, confidence=conf)
 
 
 def main(bus_cfg: BusConfig, cfg: EnvServiceConfig, stop: threading.Event | None = None) -> int:
@@ -199,8 +223,10 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadline-ms", type=int, default=200)
     p.add_argument("--wait-uavs", type=float, default=30.0)
     p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
+    p.add_argument("--sightings", action="store_true",
+                   help="with --outbox: also send simulated perception's sightings of detected survivors")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
                          episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs,
-                         outbox=a.outbox)))
+                         outbox=a.outbox, sightings=a.sightings)))
