@@ -361,3 +361,22 @@ def test_database_failures_are_503_never_500(tmp_path):
         assert r.status_code == 503 and r.json()["ready"] is False and r.json()["reason"]
         r = httpx.get(url2 + "/survivors", headers=bearer(READER_TOKEN))
         assert r.status_code == 503 and r.json() == {"detail": "internal error: RuntimeError"}
+
+
+def test_the_api_serves_the_same_contract_from_postgresql(postgres_db):
+    """The REST side on a real PostgreSQL server: filters, pages, the alert state machine."""
+    engine, sessions = open_db(postgres_db)
+    data = populate(sessions, "m1", 300, 900, seed=5)
+    try:
+        with serve(create_app(sessions, "m1", AUTH, cache_s=0)) as url:
+            c = httpx.Client(base_url=url, headers=bearer(READER_TOKEN))
+            page = c.get("/survivors", params={"min_priority": 0.5, "limit": 500}).json()
+            want = sorted((s for s in data.survivors if s["priority"] >= 0.5), key=lambda s: (-s["priority"], s["id"]))
+            assert [s["id"] for s in page["items"]] == [s["id"] for s in want] and page["total"] == len(want)
+            alert = next(a for a in data.alerts if a["state"] == "open")
+            r = httpx.post(f"{url}/alerts/{alert['id']}/resolve", headers=bearer(RESPONDER_TOKEN))
+            assert r.status_code == 200 and r.json()["state"] == "resolved"
+            assert httpx.post(f"{url}/alerts/{alert['id']}/resolve", headers=bearer(RESPONDER_TOKEN)).status_code == 409
+            assert c.get("/coverage").json()["size_x"] == data.mission["size_x"]
+    finally:
+        engine.dispose()
