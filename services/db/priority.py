@@ -26,14 +26,13 @@ A score at or above ``alert_threshold`` raises an alert. With the default weight
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
 
 from services.common.codec import EMOTIONS
-from services.common.config import ConfigError
+from services.common.config import ConfigError, check, rng_field
 
 DISTRESS = MappingProxyType({"angry": 0.6, "disgust": 0.5, "fear": 1.0, "happy": 0.0, "neutral": 0.1,
                              "sad": 0.8, "surprise": 0.4})
@@ -45,30 +44,19 @@ _CHUNK_PAIRS = 1 << 20  # survivor x building pairs per block in nearest_severe
 class PriorityConfig:
     """Weights and scales of the priority score; see the module docstring for the formula."""
 
-    w_emotion: float = 0.45
-    w_stale: float = 0.2
-    w_immobile: float = 0.2
-    w_damage: float = 0.15
-    stale_scale_s: float = 300.0  # time since last seen: 1 - exp(-since / scale)
-    damage_scale_cells: float = 5.0  # nearness to severe damage: exp(-d / scale)
-    immobile_after_s: float = 60.0  # seen over at least this long ...
-    immobile_radius_cells: float = 1.0  # ... without moving farther than this from the first position
-    alert_threshold: float = 0.5  # priority at or above this raises an alert
-    emotion_smoothing: float = 0.5  # EMA factor of reacquainted sightings' emotion scores
+    w_emotion: float = rng_field(0.45, 0.0, 1.0)
+    w_stale: float = rng_field(0.2, 0.0, 1.0)
+    w_immobile: float = rng_field(0.2, 0.0, 1.0)
+    w_damage: float = rng_field(0.15, 0.0, 1.0)
+    stale_scale_s: float = rng_field(300.0, 1e-6, 1e9, doc="time since last seen: 1 - exp(-since / scale)")
+    damage_scale_cells: float = rng_field(5.0, 1e-6, 1e9, doc="nearness to severe damage: exp(-d / scale)")
+    immobile_after_s: float = rng_field(60.0, 0.0, 1e9, doc="seen over at least this long ...")
+    immobile_radius_cells: float = rng_field(1.0, 0.0, 1e9, doc="... within this of the first position")
+    alert_threshold: float = rng_field(0.5, 0.0, 1.0, doc="priority at or above this raises an alert")
+    emotion_smoothing: float = rng_field(0.5, 1e-6, 1.0, doc="EMA factor of reacquainted emotion scores")
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{f.name}: must be a finite number, got {v!r}")
-            if f.name in ("stale_scale_s", "damage_scale_cells") and v <= 0:
-                raise ConfigError(f"{f.name}: must be > 0, got {v!r}")
-            if v < 0:
-                raise ConfigError(f"{f.name}: must be >= 0, got {v!r}")
-        if self.alert_threshold > 1:
-            raise ConfigError(f"alert_threshold: must be in [0, 1], got {self.alert_threshold!r}")
-        if not 0 < self.emotion_smoothing <= 1:
-            raise ConfigError(f"emotion_smoothing: must be in (0, 1], got {self.emotion_smoothing!r}")
+        check(self)
         total = self.w_emotion + self.w_stale + self.w_immobile + self.w_damage
         if abs(total - 1.0) > 1e-6:
             raise ConfigError(f"w_emotion + w_stale + w_immobile + w_damage: must sum to 1, got {total!r}")
