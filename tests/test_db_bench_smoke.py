@@ -19,7 +19,7 @@ def test_db_bench_quick(tmp_path: Path) -> None:
     assert {"date", "machine", "config", "ingest", "identification", "rest", "targets", "series"} <= report.keys()
     sus, peak = report["ingest"]["sustained"], report["ingest"]["peak"]
     assert sus["sent"] == sus["acked"] == sus["applied"] == 3000 and sus["pending"] == 0
-    assert peak["applied"] == 1000 and peak["applied_per_s"] > 0
+    assert peak["applied"] == 1000 and (peak["applied_per_s"] is None or peak["applied_per_s"] > 0)  # None: 1 commit
     ident = report["identification"]
     assert ident["sightings"] == 4000 and ident["people_seen"] == 200 and ident["purity"] > 0.9
     for run_ in report["rest"].values():

@@ -292,3 +292,95 @@ def test_a_batch_with_ragged_fields_is_rejected():
     with pytest.raises(ValueError, match="same number of rows"):
         Batch(pos=np.zeros((2, 2)), time_s=np.zeros(3), encoding=np.zeros((2, FACE_ENCODING_DIM)),
               uav_id=np.zeros(2), track_id=np.zeros(2))
+
+
+def reference_by_rows(known: Known, b: Batch, cfg: MatchConfig):
+    """The same rules as ``reference``, one sighting at a time but numpy across survivors: fast enough for
+    thousands of sightings (distances in float64, ties to the lowest row)."""
+    S, B, n = len(known), len(b), len(known)
+    pos, seen, reacq = np.zeros((S + B, 2)), np.zeros(S + B), np.zeros(S + B)
+    pos[:S], seen[:S], reacq[:S] = known.pos, known.last_seen, known.last_reacq
+    enc = np.full((S + B, FACE_ENCODING_DIM), np.nan)
+    enc[:S] = known.encoding
+    has = ~np.isnan(enc).any(axis=1)
+    tracks = dict(known.tracks)
+    rows, hows, news, reacqs, dists = [], [], [], [], []
+    for i in range(B):
+        p, t, e = b.pos[i], b.time_s[i], b.encoding[i].astype(np.float64)
+        e_has = not np.isnan(e).any()
+        key = (int(b.uav_id[i]), int(b.track_id[i]))
+        s, how, dist = -1, "new", math.nan
+        if key[1] and key in tracks and abs(t - tracks[key][1]) <= cfg.track_ttl_s:
+            r = tracks[key][0]
+            d = np.linalg.norm(e - enc[r])
+            if not (e_has and has[r]):
+                s, how = r, "track"
+            elif d <= cfg.max_distance:
+                s, how, dist = r, "track", d
+        dc = np.hypot(pos[:n, 0] - p[0], pos[:n, 1] - p[1])
+        plausible = dc * cfg.cell_m <= cfg.walk_speed_mps * np.abs(t - seen[:n]) + cfg.slack_cells * cfg.cell_m
+        if s < 0 and e_has:
+            d = np.linalg.norm(enc[:n] - e, axis=1)
+            ok = has[:n] & (d < cfg.max_distance) & plausible
+            if ok.any():
+                s = int(np.argmin(np.where(ok, d, np.inf)))
+                how, dist = "face", d[s]
+        if s < 0:
+            ok = (dc <= cfg.position_only_cells) & plausible & ~(has[:n] & e_has)
+            if ok.any():
+                s, how = int(np.argmin(np.where(ok, dc, np.inf))), "position"
+        if s < 0:
+            s, n = n, n + 1
+            pos[s], seen[s], reacq[s], enc[s], has[s] = p, t, t, e, e_has
+            news.append(True)
+            reacqs.append(True)
+        else:
+            news.append(False)
+            if not has[s] and e_has:
+                enc[s], has[s] = e, True
+            seen[s] = max(seen[s], t)
+            reacqs.append(t - reacq[s] >= cfg.reacquaintance_s)
+            if reacqs[-1]:
+                pos[s], reacq[s] = p, t
+        if key[1]:
+            tracks[key] = (s, t)
+        rows.append(s)
+        hows.append(how)
+        dists.append(dist)
+    return rows, hows, news, reacqs, dists, pos[:n], seen[:n], reacq[:n], enc[:n].astype(np.float32), tracks
+
+
+@pytest.mark.parametrize("seed, span_s", [(3, 3.0), (5, 40.0)])
+def test_a_large_batch_equals_the_row_by_row_reference(seed, span_s):
+    """2,000 known (some seen long ago: the far path; some faceless: adoption), 3,000 sightings with tracks."""
+    rng = np.random.default_rng(seed)
+    S, B, size = 2000, 3000, 60.0
+    people = faces(rng, S + 300)
+    k_enc = people[:S].copy()
+    k_enc[rng.random(S) < 0.3] = np.nan
+    seen = np.where(rng.random(S) < 0.5, rng.uniform(-5, 0, S), rng.uniform(-600, -20, S))
+    known = Known(ids=np.arange(S), pos=rng.uniform(0, size, (S, 2)), last_seen=seen,
+                  last_reacq=seen - rng.uniform(0, 20, S), encoding=k_enc,
+                  tracks={(u, tr): (int(rng.integers(S)), -5.0) for u in range(5) for tr in range(1, 6)})
+    who = rng.integers(0, S + 300, B)
+    pos = np.where(who[:, None] < S, known.pos[np.minimum(who, S - 1)], rng.uniform(0, size, (B, 2)))
+    pos = pos + rng.normal(0, 0.7, (B, 2))
+    enc = noisy(people[who], rng)
+    enc[rng.random(B) < 0.3] = np.nan
+    b = Batch(pos=pos, time_s=np.sort(rng.uniform(0, span_s, B)), encoding=enc,
+              uav_id=rng.integers(0, 5, B), track_id=rng.integers(0, 6, B))
+    ref_known = Known(known.ids.copy(), known.pos.copy(), known.last_seen.copy(), known.last_reacq.copy(),
+                      known.encoding.copy(), dict(known.tracks))
+    rows, hows, news, reacqs, dists, rpos, rseen, rreacq, renc, rtracks = reference_by_rows(ref_known, b, CFG)
+    m = match(known, b, CFG)
+    assert all(hows.count(h) >= 50 for h in ("new", "track", "face", "position")), hows
+    assert m.row.tolist() == rows
+    assert m.how.tolist() == hows
+    assert m.new.tolist() == news and m.reacquainted.tolist() == reacqs
+    np.testing.assert_allclose(m.distance, np.array(dists, np.float32), atol=1e-5)
+    np.testing.assert_array_equal(known.pos, rpos)
+    np.testing.assert_array_equal(known.last_seen, rseen)
+    np.testing.assert_array_equal(known.last_reacq, rreacq)
+    np.testing.assert_array_equal(known.encoding, renc)
+    cutoff = b.time_s.max() - CFG.track_ttl_s
+    assert known.tracks == {k: v for k, v in rtracks.items() if v[1] >= cutoff}

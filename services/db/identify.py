@@ -22,8 +22,10 @@ first seen without a face adopts the first encoding that reaches it.
 A matched survivor's ``last_seen`` advances; its position (and, in the caller, its emotion) only moves at
 *reacquaintance*, at most once per ``reacquaintance_s``, which bounds the database writes per person.
 
-Speed: a batch's encodings are compared with all known ones in blocks of matrix products and positions are
-looked up in an x-sorted strip, so the per-sighting Python work is a few ``flatnonzero``/``argmin`` calls.
+Speed: the rules are sequential (each sighting sees the survivors created, moved or given a face by the
+earlier ones), so they run as one compiled loop (``identify_kernel.py``, numba) at a few microseconds per
+sighting; numpy call overhead per row made the same loop ten times slower. Around it, what vectorises is
+prepared here: positions in an x-sorted strip, and far survivors preselected by blocks of matrix products.
 This stays exact for survivors created or moved within the batch because a survivor's encoding and position
 are always one of the columns (an old survivor's initial value or a batch row's); only ownership changes.
 """
@@ -38,9 +40,11 @@ import numpy as np
 
 from services.common.codec import FACE_ENCODING_DIM
 from services.common.config import ConfigError
+from services.db.identify_kernel import HOW, resolve
 
 _CHUNK = 256  # batch rows per encoding-distance block against the far survivors
 _STRIP_CELLS = 4.0  # half-width of the x-strip searched for near survivors (widened for long batches)
+_PRESELECT_MARGIN = 1e-3  # relative slack of the float32 far preselection (its rounding is ~1e-6)
 
 
 @dataclass(frozen=True)
@@ -133,146 +137,46 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     """
     S0, B = len(known), len(batch)
     D = FACE_ENCODING_DIM
-    enc_k = np.asarray(known.encoding, np.float32).reshape(-1, D)
-    enc_b = batch.encoding
+    enc_k = np.ascontiguousarray(known.encoding, np.float32).reshape(-1, D)
+    enc_b, times = np.ascontiguousarray(batch.encoding), np.ascontiguousarray(batch.time_s)
     sq_k = known.enc_sq if known.enc_sq is not None and len(known.enc_sq) == S0 else np.einsum("ij,ij->i", enc_k, enc_k)
     sq_b = np.einsum("ij,ij->i", enc_b, enc_b)
     has_k0, has_b = np.isfinite(sq_k), np.isfinite(sq_b)
-    sq_col = np.concatenate([sq_k, sq_b])  # column -> squared norm of its encoding (old survivors, then batch rows)
-    col_pos = np.concatenate([np.asarray(known.pos, np.float64).reshape(-1, 2), batch.pos])
+    col_pos = np.concatenate([np.asarray(known.pos, np.float64).reshape(-1, 2), batch.pos])  # old rows, then batch
     by_x = np.argsort(col_pos[:, 0], kind="stable")  # positions never change per column: a sorted strip
-    xs, col_y = col_pos[by_x, 0], col_pos[:, 1]
-
-    def encodings(cols: np.ndarray) -> np.ndarray:
-        """The encodings of columns (an old survivor's row, or a batch row), without building one matrix."""
-        out = np.empty((len(cols), D), np.float32)
-        old = cols < S0
-        out[old] = enc_k[cols[old]]
-        out[~old] = enc_b[cols[~old] - S0]
-        return out
+    xs, ys = np.ascontiguousarray(col_pos[by_x, 0]), np.ascontiguousarray(col_pos[by_x, 1])
 
     # Per-survivor state for up to S0 + B survivors; a survivor's encoding/position is a column index.
-    last_seen = np.concatenate([known.last_seen, np.zeros(B)])
-    last_reacq = np.concatenate([known.last_reacq, np.zeros(B)])
-    ar = np.arange(S0)
-    pos_src = np.concatenate([ar, np.full(B, -1)])
-    enc_src = np.concatenate([np.where(has_k0, ar, -1), np.full(B, -1)])
+    last_seen = np.concatenate([np.asarray(known.last_seen, np.float64), np.zeros(B)])
+    last_reacq = np.concatenate([np.asarray(known.last_reacq, np.float64), np.zeros(B)])
+    ar = np.arange(S0, dtype=np.int64)
+    pos_src = np.concatenate([ar, np.full(B, -1, np.int64)])
+    enc_src = np.concatenate([np.where(has_k0, ar, -1), np.full(B, -1, np.int64)])
     pos_owner = pos_src.copy()  # column -> survivor whose current position it is, or -1
-
-    row, is_new, reacq = np.empty(B, np.int64), np.zeros(B, bool), np.zeros(B, bool)
-    distance = np.full(B, np.nan, np.float32)
-    how: list[str] = []
-    maxd2 = np.float32(cfg.max_distance) ** 2
-    po = cfg.position_only_cells
-    walk, slack_m, cell_m = cfg.walk_speed_mps, cfg.slack_cells * cfg.cell_m, cfg.cell_m
-    ttl, reacq_s, tracks = cfg.track_ttl_s, cfg.reacquaintance_s, dict(known.tracks)  # known stays intact on error
-    times, uavs, tids, has_l = batch.time_s.tolist(), batch.uav_id.tolist(), batch.track_id.tolist(), has_b.tolist()
-    n = S0
+    track_of, tr_keys, tr_row, tr_time = _track_slots(known.tracks, batch)
 
     # Spatial pruning of the face search (exact): a survivor can only match where it could have walked, so
     # one whose plausible reach stays under W cells for the whole batch is looked for in an x-strip around
     # the sighting (by its current position column, like the position rule); the others ("far": seen long
-    # ago, reach > W) are compared by blocks of matrix products, as are all when pruning cannot pay.
+    # ago, reach > W) are preselected by blocks of matrix products.
+    walk, slack_m, cell_m = cfg.walk_speed_mps, cfg.slack_cells * cfg.cell_m, cfg.cell_m
     t_lo, t_hi = (float(batch.time_s.min()), float(batch.time_s.max())) if B else (0.0, 0.0)
     W = max(_STRIP_CELLS, (walk * (t_hi - t_lo) + slack_m) / cell_m + 1e-6)
-    ls0 = np.asarray(known.last_seen, np.float64)
+    ls0 = last_seen[:S0]
     reach0 = (walk * np.maximum.reduce([t_hi - ls0, ls0 - t_lo, np.full(S0, t_hi - t_lo)]) + slack_m) / cell_m
     far_s = np.flatnonzero(has_k0 & (reach0 > W))  # old survivors with a face searched exhaustively
     is_far = np.zeros(S0 + B, bool)
     is_far[far_s] = True
-    enc_far, sq_far = enc_k[far_s], sq_k[far_s]  # an old survivor's encoding column is its own index
-    far_adopted: list[int] = []  # far survivors that adopt a face during the batch (rare): checked one by one
+    far_ptr, far_idx = _far_candidates(enc_b, sq_b, enc_k[far_s], sq_k[far_s], far_s, cfg.max_distance)
 
-    for c0 in range(0, B, _CHUNK):
-        c1 = min(B, c0 + _CHUNK)
-        q_rows = np.flatnonzero(has_b[c0:c1]) + c0
-        q_at = np.full(c1 - c0, -1)
-        q_at[q_rows - c0] = np.arange(len(q_rows))
-        d2far = np.maximum(sq_b[q_rows, None] + sq_far[None, :] - 2.0 * (enc_b[q_rows] @ enc_far.T), 0.0)
-        for i in range(c0, c1):
-            t, has = times[i], has_l[i]
-            x, y = batch.pos[i]
-            if has:
-                qv, qsq = enc_b[i], sq_b[i]
-            s, kind, dist = -1, "new", math.nan
-            key = (uavs[i], tids[i])
-            ent = tracks.get(key) if key[1] != 0 else None
-            if ent is not None and abs(t - ent[1]) <= ttl:
-                src = enc_src[ent[0]]
-                if has and src >= 0:
-                    dv = max(float(qsq + sq_col[src] - 2.0 * float(encodings(np.array([src]))[0] @ qv)), 0.0)
-                    if dv <= maxd2:
-                        s, kind, dist = ent[0], "track", math.sqrt(dv)
-                else:
-                    s, kind = ent[0], "track"
-            if s < 0 and has:
-                # near: survivors whose current position is in the strip and who have a face
-                strip = by_x[np.searchsorted(xs, x - W, "left"):np.searchsorted(xs, x + W, "right")]
-                strip = strip[np.abs(col_y[strip] - y) <= W]
-                own = pos_owner[strip]
-                own = own[own >= 0]
-                own = own[(enc_src[own] >= 0) & ~is_far[own]]
-                e = enc_src[own]
-                dv = np.maximum(qsq + sq_col[e] - 2.0 * (encodings(e) @ qv), 0.0)
-                keep = dv < maxd2
-                own, dv = own[keep], dv[keep]
-                rf = d2far[q_at[i - c0]]
-                hit = np.flatnonzero(rf < maxd2)
-                if hit.size:  # far: still the owner of their (old) encoding column
-                    own = np.concatenate([own, far_s[hit]])
-                    dv = np.concatenate([dv, rf[hit]])
-                if far_adopted:
-                    fa = np.asarray(far_adopted)
-                    fe = enc_src[fa]
-                    fd = np.maximum(qsq + sq_col[fe] - 2.0 * (encodings(fe) @ qv), 0.0)
-                    own, dv = np.concatenate([own, fa[fd < maxd2]]), np.concatenate([dv, fd[fd < maxd2]])
-                if len(own):
-                    dp = col_pos[pos_src[own]] - (x, y)
-                    dc = np.sqrt(dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1])
-                    ok = dc * cell_m <= walk * np.abs(t - last_seen[own]) + slack_m
-                    if ok.any():
-                        own, dv = own[ok], dv[ok]
-                        j = int(np.argmin(dv))  # ties: the first of the strip order, then far order
-                        s, kind, dist = int(own[j]), "face", math.sqrt(float(dv[j]))
-            if s < 0:
-                cand = by_x[np.searchsorted(xs, x - po, "left"):np.searchsorted(xs, x + po, "right")]
-                own = pos_owner[cand]
-                keep = own >= 0
-                if has:
-                    keep &= enc_src[np.maximum(own, 0)] < 0
-                cand, own = cand[keep], own[keep]
-                if len(own):
-                    dp = col_pos[cand] - (x, y)
-                    dc = np.sqrt(dp[:, 0] * dp[:, 0] + dp[:, 1] * dp[:, 1])
-                    ok = (dc <= po) & (dc * cell_m <= walk * np.abs(t - last_seen[own]) + slack_m)
-                    if ok.any():
-                        j = int(np.argmin(np.where(ok, dc, np.inf)))
-                        s, kind = int(own[j]), "position"
-            col = S0 + i
-            if s < 0:
-                s, n = n, n + 1
-                last_seen[s] = last_reacq[s] = t
-                pos_src[s], pos_owner[col] = col, s
-                is_new[i] = reacq[i] = True
-                if has:
-                    enc_src[s] = col
-            else:
-                if has and enc_src[s] < 0:  # a faceless survivor adopts the first face that reaches it
-                    enc_src[s] = col
-                    if s < S0 and reach0[s] > W:
-                        is_far[s] = True
-                        far_adopted.append(s)
-                if t > last_seen[s]:
-                    last_seen[s] = t
-                if t - last_reacq[s] >= reacq_s:
-                    reacq[i] = True
-                    last_reacq[s] = t
-                    pos_owner[pos_src[s]] = -1
-                    pos_src[s], pos_owner[col] = col, s
-            if key[1] != 0:
-                tracks[key] = (s, t)
-            row[i], distance[i] = s, dist
-            how.append(kind)
+    row, is_new, reacq = np.empty(B, np.int64), np.zeros(B, bool), np.zeros(B, bool)
+    distance = np.full(B, np.nan, np.float32)
+    how = np.zeros(B, np.int8)
+    n = resolve(enc_k, enc_b, has_b, col_pos, by_x, xs, ys, times, track_of, tr_row, tr_time,
+                far_ptr, far_idx, reach0 > W, last_seen, last_reacq, pos_src, enc_src, pos_owner, is_far,
+                float(cfg.max_distance) ** 2, float(cfg.position_only_cells), float(walk), float(slack_m),
+                float(cell_m), float(cfg.track_ttl_s), float(cfg.reacquaintance_s), float(W),
+                row, is_new, reacq, distance, how)
 
     k = n - S0
     ids = np.full(k, -1, np.int64) if new_ids is None else np.asarray(new_ids(k), np.int64).reshape(-1)
@@ -287,9 +191,55 @@ def match(known: Known, batch: Batch, cfg: MatchConfig,
     known.pos = col_pos[pos_src[:n]]
     known.last_seen, known.last_reacq = last_seen[:n].copy(), last_reacq[:n].copy()
     known.encoding, known.enc_sq = enc, sq
+    tracks = dict(known.tracks)
+    for key, r, ts in zip(tr_keys, tr_row.tolist(), tr_time.tolist(), strict=True):
+        if r >= 0:
+            tracks[key] = (r, ts)
     if B:
-        cutoff = float(batch.time_s.max()) - ttl
+        cutoff = t_hi - cfg.track_ttl_s
         for key in [key for key, (_, ts) in tracks.items() if ts < cutoff]:
             del tracks[key]
     known.tracks = tracks
-    return Matches(row, is_new, reacq, distance, np.array(how, dtype=object))
+    return Matches(row, is_new, reacq, distance, HOW[how])
+
+
+def _track_slots(tracks: dict[tuple[int, int], tuple[int, float]], batch: Batch):
+    """The batch's (uav_id, track_id) pairs as small integers, for the compiled loop.
+
+    Returns ``track_of`` (per row: its slot, -1 without a track), the slots' keys, and per slot the known
+    survivor row (-1: none) and time last seen, which the loop updates.
+    """
+    slot: dict[tuple[int, int], int] = {}
+    track_of = np.full(len(batch), -1, np.int64)
+    for i, key in enumerate(zip(batch.uav_id.tolist(), batch.track_id.tolist(), strict=True)):
+        if key[1] != 0:
+            track_of[i] = slot.setdefault(key, len(slot))
+    ents = [tracks.get(key, (-1, math.nan)) for key in slot]
+    tr_row = np.array([e[0] for e in ents], np.int64)
+    tr_time = np.array([e[1] for e in ents], np.float64)
+    return track_of, list(slot), tr_row, tr_time
+
+
+def _far_candidates(enc_b: np.ndarray, sq_b: np.ndarray, enc_far: np.ndarray, sq_far: np.ndarray,
+                    far_s: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per batch row, the far survivors whose encoding may be nearer than ``max_distance``, in far order.
+
+    A CSR pair: row ``i``'s candidates are ``far_idx[far_ptr[i]:far_ptr[i + 1]]``. The float32 products
+    only preselect, with a margin well above their rounding error; the compiled loop recomputes every
+    candidate's distance exactly.
+    """
+    B = len(enc_b)
+    rows, cols = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    if len(far_s):
+        lim, keep = np.float32(max_distance) ** 2, np.float32(1.0 - _PRESELECT_MARGIN)
+        for c0 in range(0, B, _CHUNK):
+            q = np.flatnonzero(np.isfinite(sq_b[c0:c0 + _CHUNK])) + c0
+            g = enc_b[q] @ enc_far.T  # in place from here: d2 - margin * (|q|^2 + |f|^2) = keep * (...) - 2 q.f
+            g *= -2.0
+            g += keep * sq_b[q, None]
+            g += keep * sq_far[None, :]
+            r, c = np.nonzero(g < lim)  # row-major: rows ascending, then far order
+            rows.append(q[r])
+            cols.append(far_s[c])
+    far_ptr = np.concatenate([[0], np.cumsum(np.bincount(np.concatenate(rows), minlength=B))]).astype(np.int64)
+    return far_ptr, np.concatenate(cols).astype(np.int64)
