@@ -206,10 +206,11 @@ def plot(report: dict, path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.2))
     series = report["series"]
     a.plot([r["t"] for r in series], [r["applied"] for r in series], color="C0", label="sightings applied")
-    for name, color in (("sustained", "C1"), ("peak", "C2"), ("rest_under_ingest", "C3")):
-        ph = report["ingest"].get(name) or report["rest"].get(name, {}).get("ingest")
+    phases = (("sustained", report["ingest"].get("sustained"), "C1"), ("peak", report["ingest"].get("peak"), "C2"),
+              ("1000/s during REST", report["rest"].get("paced_200_while_ingesting_1000", {}).get("ingest"), "C3"))
+    for name, ph, color in phases:
         if ph and "start_s" in ph:
-            a.axvspan(ph["start_s"], ph["end_s"], color=color, alpha=0.15, label=name.replace("_", " "))
+            a.axvspan(ph["start_s"], ph["end_s"], color=color, alpha=0.15, label=name)
     a.set_xlabel("time (s)")
     a.set_ylabel("sightings applied (cumulative)")
     a.set_title(f"ingest: sustained {report['ingest']['sustained'].get('applied_per_s')}/s, "
@@ -220,7 +221,9 @@ def plot(report: dict, path: Path) -> None:
     for i, q in enumerate(("p50_ms", "p90_ms", "p99_ms")):
         b.bar([j + (i - 1) * 0.25 for j in x], [runs[k][q] for k in labels], width=0.25, label=q[:-3])
     b.axhline(TARGET_P99_MS, color="red", ls="--", lw=1, label=f"target p99 {TARGET_P99_MS:g} ms")
-    b.set_xticks(list(x), [f"{k.replace('_', ' ')}\n{runs[k]['rps']:.0f} req/s" for k in labels], fontsize=8)
+    short = {"paced_200": "paced 200/s", "paced_200_while_ingesting_1000": "paced 200/s\n+ ingest 1000/s",
+             "unpaced_capacity": "unpaced", "paced_200_no_cache": "paced 200/s\nno cache"}
+    b.set_xticks(list(x), [f"{short.get(k, k)}\n{runs[k]['rps']:.0f} req/s" for k in labels], fontsize=8)
     b.set_ylabel("GET /survivors latency (ms)")
     b.set_yscale("log")
     b.set_title(f"REST (wrk), {report['config']['survivors_in_db']} survivors, "
