@@ -160,7 +160,13 @@ def identification(tmp: Path, db: Path) -> dict:
         by_survivor[sid][truth_of[w]] += 1
         by_person[truth_of[w]][sid] += 1
     n = len(rows)
-    return {"sightings": n, "people_seen": len(by_person), "survivors_made": len(by_survivor),
+    owner = {sid: c.most_common(1)[0][0] for sid, c in by_survivor.items()}  # a survivor's majority person
+    right: Counter = Counter()
+    for w, sid, how in rows:
+        right[how] += truth_of[w] == owner[sid]
+    by_how = Counter(r[2] for r in rows)
+    return {"sightings": n, "purity_by_match": {h: round(right[h] / k, 4) for h, k in by_how.items()},
+            "people_seen": len(by_person), "survivors_made": len(by_survivor),
             "survivors_per_person": round(len(by_survivor) / max(len(by_person), 1), 4),
             "purity": round(sum(c.most_common(1)[0][1] for c in by_survivor.values()) / n, 4),
             "completeness": round(sum(c.most_common(1)[0][1] for c in by_person.values()) / n, 4),
