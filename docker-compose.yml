@@ -143,11 +143,12 @@ services:
       start_period: 20s
 
   # The world: starts its episodes once every UAV is on the bus, exits 0 when they are done. Covered
-  # cells and damage assessments go through its outbox (on the runs volume) until the db acks them.
+  # cells, damage assessments and (until perception runs here) simulated sightings go through its
+  # outbox (on the runs volume) until the db acks them.
   env:
     <<: *dreus
     command: ["env", "--scenario", "small", "--episodes", "12", "--deadline-ms", "500",
-              "--wait-uavs", "120", "--outbox", "/data/env-outbox.sqlite"]
+              "--wait-uavs", "120", "--outbox", "/data/env-outbox.sqlite", "--sightings"]
     environment: *client-env
     volumes:
       - dreus-data:/data
