@@ -110,13 +110,15 @@ def start_db(m: Mission, bus: list[str], scen: list[str]) -> tuple[Service, str]
     env, _ = db_tokens(m.out)
     svc = Service("db", [*CLI, "db", "serve", *bus, "--scenario", scen[1], "--db",
                          f"sqlite:///{(m.out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
-                  restartable=False, log=m.out / "db.log")
+                  restartable=True, log=m.out / "db.log")
     svc.env = {**os.environ, **env}
     svc.start(stdout=subprocess.PIPE)
     line = svc.proc.stdout.readline()
     if not line:
         raise RuntimeError(f"db: did not start (see {m.out / 'db.log'})")
-    return svc, json.loads(line)["http"]
+    url = json.loads(line)["http"]
+    svc.argv[svc.argv.index("--port") + 1] = url.rsplit(":", 1)[1]  # a restart listens where it did
+    return svc, url
 
 
 def db_counts(url: str) -> str:

@@ -10,6 +10,7 @@ import sys
 import time
 
 import pytest
+from conftest import wait_for
 
 PY = [sys.executable, "-m", "services.cli"]
 SMALL_REPLAY = ["--buffer-size", "200", "--srmb-size", "100"]
@@ -202,3 +203,31 @@ def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_out
     assert damage  # first assessments of buildings went through the same outbox
     with Outbox(tmp_path / "env-outbox.sqlite", lambda *a: None) as left:
         assert left.pending() == 0
+
+
+def test_dreus_up_restarts_a_killed_database_on_its_port_and_loses_nothing(tmp_path):
+    out = tmp_path / "up"
+    up = subprocess.Popen([*PY, "up", "--scenario", "tiny", "--episodes", "4", "--per-process", "3", "--k", "0",
+                           "--aggregator", "none", "--deadline-ms", "1000", "--out", str(out)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        db_file = out / "dreus.sqlite"
+
+        def db_pid() -> int | None:
+            found = subprocess.run(["pgrep", "-f", f"db serve .*{db_file}"], capture_output=True, text=True)
+            return int(found.stdout.split()[0]) if found.stdout.strip() else None
+
+        assert wait_for(lambda: (out / "env.log").exists() and db_pid() is not None, timeout=60)
+        time.sleep(3.0)  # the mission is under way
+        first = db_pid()
+        os.kill(first, signal.SIGKILL)
+        output, _ = up.communicate(timeout=240)
+        assert up.returncode == 0, output
+    finally:
+        stop(up)
+    log = (out / "db.log").read_text()
+    assert log.count('"on the bus"') == 2  # started, killed, started again
+    import sqlite3
+
+    with sqlite3.connect(out / "env-outbox.sqlite") as conn:
+        assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # the new process acked the rest
