@@ -1,0 +1,1 @@
+"""Perception on the drones: faces, face encodings and emotions in camera frames."""
