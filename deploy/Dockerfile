@@ -13,18 +13,19 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 
 # Pinned requirements first, in their own layers, so that a code change does not reinstall them.
-# - torch==2.13.0 is a CPU wheel: on the build machines it comes from a local wheel folder; in a
-#   container it comes from the index. It is installed from PyTorch's CPU index (2.13.0+cpu, no
-#   CUDA libraries: about 200 MB instead of several GB); the lock's `torch==2.13.0` then counts as
+# - torch and torchvision come from PyTorch's CPU index (2.14.1+cpu and 0.29.1+cpu, no CUDA
+#   libraries: about 200 MB instead of several GB); the lock's `torch==2.14.1` then counts as
 #   satisfied (PEP 440 ignores the local label `+cpu`), so the rest comes from PyPI at the pins.
+#   The lock's nvidia-*, cuda-* and triton pins belong to the CUDA build the project's machines
+#   install from their disk; they are left out here.
 # - Only the runtime part of requirements.lock is installed: everything from its `# dev` line on
 #   (pytest, ruff, grpcio-tools, compose-go, check-jsonschema, ...) stays out of the image.
 # - opencv stays out: no pin starting with `opencv` is ever installed here (the perception chain
 #   brings its own image with its issue).
 COPY requirements.lock ./
 RUN pip install --no-deps --index-url https://download.pytorch.org/whl/cpu \
-        "$(grep -E '^torch==' requirements.lock)" \
- && sed '/^# dev/,$d' requirements.lock | grep -viE '^opencv' > /tmp/requirements.txt \
+        "$(grep -E '^torch==' requirements.lock)" "$(grep -E '^torchvision==' requirements.lock)" \
+ && sed '/^# dev/,$d' requirements.lock | grep -viE '^(opencv|nvidia-|cuda-|triton)' > /tmp/requirements.txt \
  && pip install -r /tmp/requirements.txt \
  && rm /tmp/requirements.txt
 
