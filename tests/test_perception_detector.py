@@ -1,0 +1,189 @@
+"""PersonDetector / Tracks / decode_jpeg on real photos shipped inside the ultralytics wheel."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.perception.detector import DetectorConfig, PersonDetector, Persons, Tracks, check_image, decode_jpeg
+
+# find_spec locates the package without importing it, so the detector's offline env is set before the import.
+ASSETS = Path(importlib.util.find_spec("ultralytics").origin).parent / "assets"
+NOSE = 0
+
+
+def _read(name: str) -> np.ndarray:
+    image = cv2.imread(str(ASSETS / name))
+    assert image is not None, name
+    return image
+
+
+@pytest.fixture(scope="module")
+def detector() -> PersonDetector:
+    return PersonDetector(DetectorConfig(threads=2))
+
+
+@pytest.fixture(scope="module")
+def bus() -> np.ndarray:
+    return _read("bus.jpg")
+
+
+@pytest.fixture(scope="module")
+def zidane() -> np.ndarray:
+    return _read("zidane.jpg")
+
+
+def _shift(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(image, m, (image.shape[1], image.shape[0]), borderMode=cv2.BORDER_CONSTANT)
+
+
+def test_import_is_cheap() -> None:
+    # The module must not import ultralytics/torch itself (only PersonDetector does, lazily).
+    import services.perception.detector as mod
+
+    assert "ultralytics" not in vars(mod) and "torch" not in vars(mod)
+
+
+@pytest.mark.parametrize(("name", "count"), [("bus.jpg", 4), ("zidane.jpg", 2)])
+def test_detects_the_people(detector: PersonDetector, name: str, count: int) -> None:
+    image = _read(name)
+    h, w = image.shape[:2]
+    p = detector.detect(image)
+    assert len(p) == count
+    assert p.boxes.shape == (count, 4) and p.boxes.dtype == np.float32
+    assert p.keypoints.shape == (count, 17, 3) and p.keypoints.dtype == np.float32
+    assert p.track_id.dtype == np.int64 and not p.track_id.any()
+    assert np.all((p.confidence > 0) & (p.confidence <= 1))
+    assert np.all(p.boxes[:, [0, 1]] >= 0) and np.all(p.boxes[:, 2] <= w) and np.all(p.boxes[:, 3] <= h)
+    assert np.all(p.boxes[:, 2] > p.boxes[:, 0]) and np.all(p.boxes[:, 3] > p.boxes[:, 1])
+
+
+def test_ultralytics_kept_offline(detector: PersonDetector) -> None:
+    from ultralytics.utils import USER_CONFIG_DIR
+
+    assert os.environ["YOLO_OFFLINE"] == "1"
+    assert Path(USER_CONFIG_DIR).is_relative_to(os.environ["YOLO_CONFIG_DIR"])  # not ~/.config/Ultralytics
+
+
+def test_detect_many_matches_detect(detector: PersonDetector, bus: np.ndarray, zidane: np.ndarray) -> None:
+    many = detector.detect_many([bus, zidane])
+    assert detector.detect_many([]) == []
+    for image, batched in zip([bus, zidane], many, strict=True):
+        single = detector.detect(image)
+        assert len(batched) == len(single)
+        order_b, order_s = np.argsort(batched.boxes[:, 0]), np.argsort(single.boxes[:, 0])
+        np.testing.assert_allclose(batched.boxes[order_b], single.boxes[order_s], atol=1.0)
+
+
+def test_blank_frame_has_nobody(detector: PersonDetector) -> None:
+    p = detector.detect(np.zeros((240, 320, 3), np.uint8))
+    assert len(p) == 0 and p.keypoints.shape == (0, 17, 3)
+
+
+def _centre(box: np.ndarray) -> np.ndarray:
+    return np.array([box[0] + box[2], box[1] + box[3]]) / 2
+
+
+def _nose_inside(p: Persons) -> None:
+    for box, kps in zip(p.boxes, p.keypoints, strict=True):
+        if kps[NOSE, 2] >= 0.5:
+            x, y = kps[NOSE, :2]
+            assert box[0] <= x <= box[2] and box[1] <= y <= box[3]
+
+
+def test_tracking_keeps_ids_per_uav(detector: PersonDetector, bus: np.ndarray, zidane: np.ndarray) -> None:
+    tracks = Tracks()
+    frames = [detector.detect(_shift(bus, 0, 2 * k)) for k in range(5)]  # the edge person is lost on x shifts
+    history = [tracks.update(1, f) for f in frames]
+    assert not history[0].track_id.any()  # ByteTrack confirms a track on its 2nd frame: 0 until then
+    first = dict(zip(history[1].track_id.tolist(), history[1].boxes, strict=True))
+    assert len(first) == 4 and 0 not in first
+    for p, f in zip(history[1:], frames[1:], strict=True):
+        assert set(p.track_id.tolist()) == set(first)
+        assert p.keypoints is f.keypoints and p.boxes is f.boxes  # rows untouched: ids written back by index
+        _nose_inside(p)
+        for tid, box in zip(p.track_id.tolist(), p.boxes, strict=True):  # each id stays on the same person
+            nearest = min(first, key=lambda t, b=box: float(np.abs(_centre(first[t]) - _centre(b)).sum()))
+            assert nearest == tid
+
+    # Reordered input: ids follow their boxes (and keypoints), not the row position.
+    rev = Persons(frames[4].boxes[::-1], frames[4].confidence[::-1], frames[4].keypoints[::-1], frames[4].track_id)
+    got = tracks.update(1, rev)
+    np.testing.assert_array_equal(got.track_id, history[4].track_id[::-1])
+    _nose_inside(got)
+
+    # A second UAV has its own tracker and id space; it does not disturb UAV 1.
+    z = [tracks.update(2, detector.detect(_shift(zidane, 2 * k, 0))) for k in range(3)]
+    assert set(z[-1].track_id.tolist()) == {1, 2}
+    assert set(tracks.update(1, frames[4]).track_id.tolist()) == set(first)
+
+    tracks.forget(1)
+    tracks.forget(99)  # unknown UAV: no error
+    assert not tracks.update(1, frames[0]).track_id.any()
+    assert set(tracks.update(1, frames[1]).track_id.tolist()) == {1, 2, 3, 4}
+
+
+def test_tracks_empty_frame() -> None:
+    got = Tracks().update(7, Persons.empty())
+    assert len(got) == 0 and got.track_id.dtype == np.int64
+
+
+def test_decode_jpeg_round_trip(bus: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".jpg", bus)
+    assert ok
+    image = decode_jpeg(buf.tobytes())
+    assert image.shape == bus.shape and image.dtype == np.uint8
+    assert np.abs(image.astype(int) - bus.astype(int)).mean() < 5
+    assert decode_jpeg((ASSETS / "zidane.jpg").read_bytes()).shape == (720, 1280, 3)
+
+
+@pytest.mark.parametrize("data", [b"", b"not a jpeg at all", b"\xff\xd8\xff\xe0" + bytes(100), "str"])
+def test_decode_jpeg_rejects_garbage(data: object) -> None:
+    with pytest.raises(ValueError):
+        decode_jpeg(data)  # type: ignore[arg-type]
+
+
+def test_decode_jpeg_truncated(bus: np.ndarray) -> None:
+    buf = cv2.imencode(".jpg", bus)[1].tobytes()
+    with pytest.raises(ValueError):
+        decode_jpeg(buf[:20])
+
+
+@pytest.mark.parametrize(
+    ("image", "reason"),
+    [
+        (np.zeros((0, 10, 3), np.uint8), "empty"),
+        (np.zeros((10, 10), np.uint8), "shape"),
+        (np.zeros((10, 10, 4), np.uint8), "shape"),
+        (np.zeros((10, 10, 3), np.float32), "uint8"),
+        (np.zeros((8193, 1, 3), np.uint8), "exceeds"),
+        ([[0, 0, 0]], "numpy"),
+    ],
+)
+def test_bad_arrays(detector: PersonDetector, image: object, reason: str) -> None:
+    with pytest.raises(ValueError, match=reason):
+        check_image(image)
+    with pytest.raises(ValueError, match=reason):
+        detector.detect(image)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=reason):
+        detector.detect_many([np.zeros((32, 32, 3), np.uint8), image])  # type: ignore[list-item]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("imgsz", 100), ("imgsz", 0), ("conf", 0.0), ("conf", 1.5), ("iou", -1.0), ("threads", 0), ("max_det", 0)],
+)
+def test_config_validation(field: str, value: float) -> None:
+    with pytest.raises(ValueError, match=field):
+        DetectorConfig(**{field: value})
+
+
+def test_missing_weights(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="weights"):
+        PersonDetector(weights=tmp_path / "nope.pt")
