@@ -140,7 +140,9 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
             "uav": ("services.uav.service", "fly UAV agents (own DQN + SRMB each) as a service on the bus"),
             "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus"),
             "db": ("services.db.service", "the shared swarm database: serve (bus + REST), migrate, token"),
-            "up": ("services.launch", "start the whole swarm as separate processes and follow the mission")}
+            "up": ("services.launch", "start the whole swarm as separate processes and follow the mission"),
+            "perceive": ("services.perception.perceive",
+                         "run the perception chain on an image or video: annotated copy + JSON")}
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
