@@ -6,6 +6,7 @@ Grace Hopper), so the counts and emotions below are what the shipped models real
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -15,7 +16,6 @@ import cv2
 import imageio.v3 as iio
 import numpy as np
 import pytest
-import ultralytics
 from matplotlib import cbook
 from skimage import data
 
@@ -23,7 +23,8 @@ from services.common.codec import EMOTIONS
 from services.perception.chain import Chain, ChainConfig, Person, annotate
 from services.perception.detector import DetectorConfig
 
-ASSETS = Path(ultralytics.__file__).parent / "assets"
+# found without importing ultralytics: the detector sets its offline environment before that import
+ASSETS = Path(importlib.util.find_spec("ultralytics").submodule_search_locations[0]) / "assets"
 ROOT = Path(__file__).resolve().parents[1]
 
 
