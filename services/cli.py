@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.common.config import ConfigError, parse_override
+from services.common.config import ConfigError, parse_override, positive_int
 
 
 class _Parser(argparse.ArgumentParser):
@@ -168,7 +168,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="evaluate a baseline policy: metrics table + JSON/CSV")
     scenario_args(ev)
     ev.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
-    ev.add_argument("--episodes", type=_positive, default=3)
+    ev.add_argument("--episodes", type=positive_int, default=3)
     ev.add_argument("--out", help="output folder (default runs/evaluate-POLICY-SCENARIO-sSEED)")
     ev.add_argument("--picture", action="store_true", help="also render the first episode (PNG + GIF)")
     ev.add_argument("--checkpoint", help="a trained swarm (model.pt): epsilon 0, beside the baselines")
@@ -179,7 +179,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     scenario_args(rd)
     rd.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
     rd.add_argument("--out", default="episode.gif")
-    rd.add_argument("--every", type=_positive, default=1, help="keep one frame in EVERY steps")
+    rd.add_argument("--every", type=positive_int, default=1, help="keep one frame in EVERY steps")
     rd.set_defaults(func=cmd_render)
 
     tr = sub.add_parser("train", help="train the swarm (per-UAV DQN + SRMB, federated) in one process")
@@ -187,11 +187,11 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     tr.add_argument("--uavs", type=int)
     tr.add_argument("--rpr", type=float)
-    tr.add_argument("--episodes", type=_positive)
+    tr.add_argument("--episodes", type=positive_int)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--out")
     tr.add_argument("--resume", metavar="RESUME_PT", help="continue a run exactly (optionally to --episodes)")
-    tr.add_argument("--checkpoint-every", type=_positive, default=10)
+    tr.add_argument("--checkpoint-every", type=positive_int, default=10)
     tr.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg")
     tr.add_argument("--k", type=int, default=6, help="aggregate every K episodes")
     tr.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
@@ -233,16 +233,6 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     scenario_args(sc)
     sc.set_defaults(func=cmd_scenario)
     return p
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
-    return value
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,3 +99,16 @@ def parse_override(text: str) -> tuple[str, Any]:
         return key.strip(), yaml.safe_load(raw)
     except yaml.YAMLError:
         raise ConfigError(f"{key}: cannot parse value {raw!r}") from None
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type`` for counts: an integer of at least 1, else a one-line usage error."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
+    return value

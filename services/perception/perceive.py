@@ -18,21 +18,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.common.config import ConfigError
+from services.common.config import ConfigError, positive_int
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png"}
 VIDEO_EXTS = {".mp4", ".avi", ".gif"}
 STREAM = 0  # the one UAV stream a video stands for
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
-    return value
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
@@ -40,8 +30,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("path", help="an image (jpg, png) or a video (mp4, avi, gif)")
     p.add_argument("--out", default="runs/perceive", help="output folder (default runs/perceive)")
     p.add_argument("--no-encode", action="store_true", help="skip the 128-d face encodings (the slowest stage)")
-    p.add_argument("--threads", type=_positive, default=2, help="torch CPU threads")
-    p.add_argument("--every", type=_positive, default=1, help="video: process one frame in EVERY")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads")
+    p.add_argument("--every", type=positive_int, default=1, help="video: process one frame in EVERY")
     p.set_defaults(func=cmd_perceive)
 
 
