@@ -89,25 +89,25 @@ def start_router(logs: Path) -> tuple[Service, str]:
     return svc, json.loads(line)["endpoints"][0]
 
 
-def db_tokens(out: Path) -> tuple[dict[str, str], str]:
+def db_tokens(out: Path) -> dict[str, str]:
     """API tokens for this run's database: ``DREUS_DB_TOKENS`` if set, else fresh ones written to
-    ``out/tokens.txt`` (mode 0600). Returns the environment for the db process and a reader token."""
+    ``out/tokens.txt`` (mode 0600). Returns what to add to the db process's environment."""
     import os
     import secrets
 
     if os.environ.get("DREUS_DB_TOKENS"):
-        return {}, ""
+        return {}
     tokens = {role: secrets.token_urlsafe(24) for role in ("admin", "responder", "reader")}
     path = out / "tokens.txt"
     path.touch(mode=0o600)
     path.write_text("".join(f"{role}: {tok}\n" for role, tok in tokens.items()))
-    return {"DREUS_DB_TOKENS": ",".join(f"{role}:{role}:{tok}" for role, tok in tokens.items())}, tokens["reader"]
+    return {"DREUS_DB_TOKENS": ",".join(f"{role}:{role}:{tok}" for role, tok in tokens.items())}
 
 
 def start_db(m: Mission, bus: list[str], scen: list[str]) -> tuple[Service, str]:
     import os
 
-    env, _ = db_tokens(m.out)
+    env = db_tokens(m.out)
     svc = Service("db", [*CLI, "db", "serve", *bus, "--scenario", scen[1], "--db",
                          f"sqlite:///{(m.out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
                   restartable=True, log=m.out / "db.log")

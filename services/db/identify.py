@@ -34,12 +34,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.common.codec import FACE_ENCODING_DIM
-from services.common.config import ConfigError
+from services.common.config import check, rng_field
 from services.db.identify_kernel import HOW, resolve
 
 _CHUNK = 256  # batch rows per encoding-distance block against the far survivors
@@ -51,23 +51,16 @@ _PRESELECT_MARGIN = 1e-3  # relative slack of the float32 far preselection (its 
 class MatchConfig:
     """Thresholds of :func:`match`; see the module docstring for the rules they feed."""
 
-    max_distance: float = 0.6  # encoding distance under which two faces are one person (dlib's convention)
-    walk_speed_mps: float = 1.5  # fastest plausible walk of a survivor
-    cell_m: float = 10.0  # metres per grid cell
-    slack_cells: float = 1.5  # ground-projection error of one sighting, in cells
-    position_only_cells: float = 2.0  # a faceless sighting matches a survivor only this close, whatever the gap
-    track_ttl_s: float = 30.0  # a (uav_id, track_id) pair names the same survivor this long after its last sighting
-    reacquaintance_s: float = 10.0  # seen again this long after the last reacquaintance: update position/emotion
+    max_distance: float = rng_field(0.6, 1e-9, 1e9, doc="encodings nearer than this are one person (dlib's 0.6)")
+    walk_speed_mps: float = rng_field(1.5, 0.0, 1e9, doc="fastest plausible walk of a survivor")
+    cell_m: float = rng_field(10.0, 1e-9, 1e9, doc="metres per grid cell")
+    slack_cells: float = rng_field(1.5, 0.0, 1e9, doc="ground-projection error of one sighting, in cells")
+    position_only_cells: float = rng_field(2.0, 0.0, 1e9, doc="a faceless sighting matches only this close")
+    track_ttl_s: float = rng_field(30.0, 0.0, 1e9, doc="a (uav, track) pair names one survivor this long")
+    reacquaintance_s: float = rng_field(10.0, 0.0, 1e9, doc="seen again this long after: update position/emotion")
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"{f.name}: must be a finite number, got {v!r}")
-            if f.name in ("max_distance", "cell_m") and v <= 0:
-                raise ConfigError(f"{f.name}: must be > 0, got {v!r}")
-            if v < 0:
-                raise ConfigError(f"{f.name}: must be >= 0, got {v!r}")
+        check(self)
 
 
 @dataclass

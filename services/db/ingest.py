@@ -38,7 +38,7 @@ from services.common.logs import event
 from services.db import models as m
 from services.db.identify import Known, MatchConfig
 from services.db.priority import PriorityConfig
-from services.db.survivors import Survivors
+from services.db.survivors import IN_CHUNK, Survivors
 
 log = logging.getLogger("dreus.db.ingest")
 
@@ -46,7 +46,6 @@ KINDS = ("sighting", "cells", "damage", "state")
 _SEVERITY = {codec.DamageAssessment.MINOR: "minor", codec.DamageAssessment.MODERATE: "moderate",
              codec.DamageAssessment.SEVERE: "severe"}
 _STATUS = {codec.UavState.FLYING: "flying", codec.UavState.HOVERING: "hovering", codec.UavState.LOST: "lost"}
-_CHUNK = 500  # ids per IN (...) query: under SQLite's bound-parameter limit
 
 
 @dataclass(frozen=True)
@@ -175,9 +174,9 @@ class Ingestor:
     def _fresh(self, s: Session, writes: list[Write]) -> list[Write]:
         ids = list({w.write_id for w in writes if w.write_id})
         done: set[str] = set()
-        for lo in range(0, len(ids), _CHUNK):
+        for lo in range(0, len(ids), IN_CHUNK):
             done.update(s.execute(select(m.AppliedWrite.write_id).where(
-                m.AppliedWrite.write_id.in_(ids[lo:lo + _CHUNK]))).scalars())
+                m.AppliedWrite.write_id.in_(ids[lo:lo + IN_CHUNK]))).scalars())
         out = []
         for w in writes:
             if w.write_id:

@@ -37,7 +37,7 @@ from services.db.identify import Batch, Known, MatchConfig, match
 from services.db.priority import PriorityConfig
 
 log = logging.getLogger("dreus.db.survivors")
-_CHUNK = 500  # ids per IN (...) query: under SQLite's bound-parameter limit
+IN_CHUNK = 500  # ids per IN (...) query: under SQLite's bound-parameter limit
 
 
 @dataclass
@@ -246,8 +246,8 @@ class Survivors:
             return 0
         ids = [int(i) for i in self.known.ids[due]]
         busy: set[int] = set()
-        for lo in range(0, len(ids), _CHUNK):
-            part = ids[lo:lo + _CHUNK]
+        for lo in range(0, len(ids), IN_CHUNK):
+            part = ids[lo:lo + IN_CHUNK]
             busy.update(s.execute(select(m.Alert.survivor_id).where(
                 m.Alert.survivor_id.in_(part), m.Alert.state.in_(("open", "acknowledged")))).scalars())
             busy.update(s.execute(select(m.Survivor.id).where(
