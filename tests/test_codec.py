@@ -30,11 +30,17 @@ from services.common.pb.dreus.v1 import db_pb2, fl_pb2, perception_pb2, world_pb
 
 REPO = Path(__file__).resolve().parents[1]
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(40))  # only the start-of-image marker is checked
-PARTS = {"dreus.v1.Tensor", "dreus.v1.KnownSurvivor"}  # top-level messages that travel only inside payloads
+# top-level messages that travel only inside payloads
+PARTS = {"dreus.v1.Tensor", "dreus.v1.KnownSurvivor", "dreus.v1.Described"}
 
 
 def _tensor(name: str = "w", shape: tuple[int, ...] = (2, 3)) -> fl_pb2.Tensor:
     return codec.tensors_to_msgs({name: torch.arange(float(np.prod(shape))).reshape(shape)})[0]
+
+
+def _frame() -> world_pb2.CameraFrame:
+    return world_pb2.CameraFrame(schema=1, tick=9, uav_id=4, jpeg=JPEG, x=1.5, y=2.5, z=3.0, width=64, height=48,
+                                 cell_m=2.0, time_s=90.0, view_cells=3.0)
 
 
 def _last(msg: Message) -> Message:
@@ -51,8 +57,9 @@ SAMPLES: dict[str, Callable[[], Message]] = {
     "dreus.v1.UavState": lambda: world_pb2.UavState(
         schema=1, tick=9, episode=2, uav_id=4, x=-1, y=5, z=3, collisions=2, reward=-0.5,
         status=world_pb2.UavState.HOVERING, encounter=True),
-    "dreus.v1.CameraFrame": lambda: world_pb2.CameraFrame(
-        schema=1, tick=9, uav_id=4, jpeg=JPEG, x=1.5, y=2.5, z=3.0, width=64, height=48, cell_m=2.0),
+    "dreus.v1.CameraFrame": lambda: _frame(),
+    "dreus.v1.CameraTruth": lambda: world_pb2.CameraTruth(
+        schema=1, tick=9, uav_id=4, survivor_ids=[3, 8], boxes=[1, 2, 10, 20, 5, 5, 9, 9], face=[True, False]),
     "dreus.v1.PersonBoxes": lambda: perception_pb2.PersonBoxes(
         schema=1, tick=9, uav_id=4, persons=[
             perception_pb2.PersonBoxes.Person(track_id=7, x0=1, y0=2, x1=10, y1=20, confidence=0.9,
@@ -60,7 +67,21 @@ SAMPLES: dict[str, Callable[[], Message]] = {
     "dreus.v1.FaceCrops": lambda: perception_pb2.FaceCrops(
         schema=1, tick=9, uav_id=4, faces=[
             perception_pb2.FaceCrops.Face(track_id=7, jpeg=JPEG, x0=1, y0=2, x1=5, y1=6,
-                                          ground_x=3.25, ground_y=8.75)]),
+                                          ground_x=3.25, ground_y=8.75, crop_x0=0.5, crop_y0=1.5,
+                                          encode=True, confidence=0.75)]),
+    "dreus.v1.PerceptionJob": lambda: perception_pb2.PerceptionJob(
+        schema=1, job_id=12, stage="face", frame=_frame(), persons=SAMPLES["dreus.v1.PersonBoxes"](),
+        faces=SAMPLES["dreus.v1.FaceCrops"]()),
+    "dreus.v1.PerceptionResult": lambda: perception_pb2.PerceptionResult(
+        schema=1, job_id=12, stage="describe", replica=2, persons=SAMPLES["dreus.v1.PersonBoxes"](),
+        faces=SAMPLES["dreus.v1.FaceCrops"](), described=[perception_pb2.Described(
+            track_id=7, emotion_scores=[0.1, 0.0, 0.2, 0.3, 0.2, 0.1, 0.1], encoding=[i / 128 for i in range(128)])],
+        busy_ms=3.5, error="corrupt"),
+    "dreus.v1.WorkerReady": lambda: perception_pb2.WorkerReady(schema=1, stage="detect", replica=1, credits=2),
+    "dreus.v1.PerceptionStats": lambda: perception_pb2.PerceptionStats(
+        schema=1, frames_in=10, sightings=4, bad_frames=1, stages=[perception_pb2.PerceptionStats.Stage(
+            stage="detect", depth=3, replicas=1, in_flight=2, done=8, dropped=1, failed=1, requeued=1,
+            wait_p50_ms=1.5, wait_p99_ms=9.0, busy_p50_ms=60.0, busy_p99_ms=90.0)]),
     "dreus.v1.Sighting": lambda: db_pb2.Sighting(
         schema=1, write_id="w-1", uav_id=4, tick=9, time_s=4.5, x=3.25, y=8.75, confidence=0.8,
         emotion_scores=[0.1, 0.0, 0.2, 0.3, 0.2, 0.1, 0.1], encoding=[i / 128 for i in range(128)],
@@ -267,6 +288,15 @@ INVALID = {
     "state status": (_with("dreus.v1.UavState", status=0), "status unspecified"),
     "camera jpeg": (_with("dreus.v1.CameraFrame", jpeg=b"\x89PNG...."), "not a JPEG"),
     "camera size": (_with("dreus.v1.CameraFrame", width=0), "frame size"),
+    "camera view": (_with("dreus.v1.CameraFrame", view_cells=float("nan")), "view_cells"),
+    "truth boxes": (_with("dreus.v1.CameraTruth", boxes=[1.0, 2.0]), "box values"),
+    "job stage": (_with("dreus.v1.PerceptionJob", stage="paint"), "stage 'paint'"),
+    "job frame": (lambda: perception_pb2.PerceptionJob(schema=1, job_id=1, stage="detect"), "without a frame"),
+    "job bad frame": (lambda: perception_pb2.PerceptionJob(schema=1, job_id=1, stage="detect", frame=_frame().__class__(
+        schema=1, jpeg=b"PNG", width=4, height=4, cell_m=1.0)), "not a JPEG"),
+    "result emotions": (lambda: perception_pb2.PerceptionResult(schema=1, stage="describe", described=[
+        perception_pb2.Described(track_id=1, emotion_scores=[0.5] * 3)]), "3 emotion scores"),
+    "ready stage": (_with("dreus.v1.WorkerReady", stage=""), "stage ''"),
     "person box": (_bad_person(x0=50.0), "out of order"),
     "person confidence": (_bad_person(confidence=1.5), "confidence 1.5"),
     "person keypoints": (_bad_person(keypoints=[1.0, 2.0]), "triples"),

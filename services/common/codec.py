@@ -60,8 +60,14 @@ Observation = world_pb2.Observation
 Action = world_pb2.Action
 UavState = world_pb2.UavState
 CameraFrame = world_pb2.CameraFrame
+CameraTruth = world_pb2.CameraTruth
 PersonBoxes = perception_pb2.PersonBoxes
 FaceCrops = perception_pb2.FaceCrops
+PerceptionJob = perception_pb2.PerceptionJob
+PerceptionResult = perception_pb2.PerceptionResult
+Described = perception_pb2.Described
+WorkerReady = perception_pb2.WorkerReady
+PerceptionStats = perception_pb2.PerceptionStats
 Sighting = db_pb2.Sighting
 CoveredCells = db_pb2.CoveredCells
 DamageAssessment = db_pb2.DamageAssessment
@@ -237,7 +243,50 @@ def _camera_frame(m: Any) -> str | None:
         return f"frame size {m.width}x{m.height}"
     if not (math.isfinite(m.cell_m) and m.cell_m > 0):
         return f"cell_m {m.cell_m} is not a positive size"
-    return None if _finite(m.x, m.y, m.z) else "pose is not finite"
+    if not (math.isfinite(m.view_cells) and m.view_cells >= 0):
+        return f"view_cells {m.view_cells} is not a size"
+    return None if _finite(m.x, m.y, m.z, m.time_s) else "pose is not finite"
+
+
+@validator(CameraTruth)
+def _camera_truth(m: Any) -> str | None:
+    n = len(m.survivor_ids)
+    if len(m.boxes) != 4 * n or len(m.face) != n:
+        return f"{n} survivors with {len(m.boxes)} box values and {len(m.face)} face flags (needs {4 * n} and {n})"
+    return None if _finite(*m.boxes) else "a non-finite box"
+
+
+PERCEPTION_STAGES = ("detect", "face", "describe")
+
+
+@validator(PerceptionJob)
+def _perception_job(m: Any) -> str | None:
+    if m.stage not in PERCEPTION_STAGES:
+        return f"stage {m.stage!r} is not one of {', '.join(PERCEPTION_STAGES)}"
+    if m.stage in ("detect", "face") and not m.HasField("frame"):
+        return f"a {m.stage} job without a frame"
+    parts = [p for p in (m.frame, m.persons, m.faces) if p.ByteSize()]
+    return next((r for r in map(problem, parts) if r is not None), None)
+
+
+@validator(PerceptionResult)
+def _perception_result(m: Any) -> str | None:
+    if m.stage not in PERCEPTION_STAGES:
+        return f"stage {m.stage!r} is not one of {', '.join(PERCEPTION_STAGES)}"
+    for d in m.described:
+        if len(d.emotion_scores) not in (0, len(EMOTIONS)):
+            return f"track {d.track_id}: {len(d.emotion_scores)} emotion scores (needs 0 or {len(EMOTIONS)})"
+        if len(d.encoding) not in (0, FACE_ENCODING_DIM):
+            return f"track {d.track_id}: encoding of length {len(d.encoding)} (needs 0 or {FACE_ENCODING_DIM})"
+        if not _finite(*d.emotion_scores, *d.encoding):
+            return f"track {d.track_id}: a non-finite number"
+    parts = [p for p in (m.persons, m.faces) if p.ByteSize()]
+    return next((r for r in map(problem, parts) if r is not None), None)
+
+
+@validator(WorkerReady)
+def _worker_ready(m: Any) -> str | None:
+    return None if m.stage in PERCEPTION_STAGES else f"stage {m.stage!r} is not one of {', '.join(PERCEPTION_STAGES)}"
 
 
 @validator(PersonBoxes)

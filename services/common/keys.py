@@ -5,9 +5,14 @@ dreus/{m}/world/tick                env -> all        tick number, world time
 dreus/{m}/uav/{id}/obs              env -> uav        observation for one UAV
 dreus/{m}/uav/{id}/action           uav -> env        chosen action (a late or missing action = hover)
 dreus/{m}/uav/{id}/state            env -> db, any    position, collisions, status
-dreus/{m}/uav/{id}/camera           env -> detector   JPEG frame + pose
-dreus/{m}/perception/persons        detector -> face  person boxes with track ids
-dreus/{m}/perception/faces          face -> emotion   face crops
+dreus/{m}/uav/{id}/camera           env -> perception JPEG frame + pose
+dreus/{m}/uav/{id}/truth            env -> evaluation who is really in the frame (never perception's input)
+dreus/{m}/perception/work/{stage}/{r}   manager -> worker   a job for replica r of a stage
+dreus/{m}/perception/done/{stage}/{r}   worker -> manager   its result (returns a credit)
+dreus/{m}/perception/ready/{stage}/{r}  worker -> manager   up, with this many credits
+dreus/{m}/perception/persons        manager -> any    tracked person boxes of each frame
+dreus/{m}/perception/faces          manager -> any    face crops of each frame
+dreus/{m}/perception/stats          manager -> any    queue depth, latency, drops per stage
 dreus/{m}/sightings/{role}/{id}     emotion -> db     survivor sighting
 dreus/{m}/cells/{role}/{id}         env/uav -> db     covered cells
 dreus/{m}/damage/{role}/{id}        env -> db         damage assessments
@@ -60,8 +65,8 @@ class Keys:
         return f"{self.root}/world/tick"
 
     def uav(self, uav_id: int | str, channel: str) -> str:
-        """``obs``, ``action``, ``state`` or ``camera`` of one UAV; ``uav_id='*'`` for all of them."""
-        if channel not in ("obs", "action", "state", "camera"):
+        """``obs``, ``action``, ``state``, ``camera`` or ``truth`` of one UAV; ``uav_id='*'`` for all of them."""
+        if channel not in ("obs", "action", "state", "camera", "truth"):
             raise ValueError(f"channel: {channel!r} is not a UAV channel")
         chunk = "*" if uav_id == "*" else check_name("uav id", uav_id)
         return f"{self.root}/uav/{chunk}/{channel}"
@@ -73,6 +78,18 @@ class Keys:
     @property
     def faces(self) -> str:
         return f"{self.root}/perception/faces"
+
+    def perception(self, channel: str, stage: str = "*", replica: int | str = "*") -> str:
+        """``work``, ``done`` or ``ready`` of a perception stage's replica (``'*'``: all of them)."""
+        if channel not in ("work", "done", "ready"):
+            raise ValueError(f"channel: {channel!r} is not a perception channel")
+        st = "*" if stage == "*" else check_name("stage", stage)
+        r = "*" if replica == "*" else check_name("replica", replica)
+        return f"{self.root}/perception/{channel}/{st}/{r}"
+
+    @property
+    def perception_stats(self) -> str:
+        return f"{self.root}/perception/stats"
 
     def _sender(self, what: str, role: str, sender: int | str) -> str:
         r = "*" if role == "*" else check_name("role", role)

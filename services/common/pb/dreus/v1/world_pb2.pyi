@@ -1,6 +1,8 @@
+from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -90,7 +92,7 @@ class UavState(_message.Message):
     def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., uav_id: _Optional[int] = ..., x: _Optional[int] = ..., y: _Optional[int] = ..., z: _Optional[int] = ..., collisions: _Optional[int] = ..., reward: _Optional[float] = ..., status: _Optional[_Union[UavState.Status, str]] = ..., encounter: _Optional[bool] = ...) -> None: ...
 
 class CameraFrame(_message.Message):
-    __slots__ = ("schema", "tick", "uav_id", "jpeg", "x", "y", "z", "width", "height", "cell_m")
+    __slots__ = ("schema", "tick", "uav_id", "jpeg", "x", "y", "z", "width", "height", "cell_m", "time_s", "view_cells")
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     UAV_ID_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +103,8 @@ class CameraFrame(_message.Message):
     WIDTH_FIELD_NUMBER: _ClassVar[int]
     HEIGHT_FIELD_NUMBER: _ClassVar[int]
     CELL_M_FIELD_NUMBER: _ClassVar[int]
+    TIME_S_FIELD_NUMBER: _ClassVar[int]
+    VIEW_CELLS_FIELD_NUMBER: _ClassVar[int]
     schema: int
     tick: int
     uav_id: int
@@ -111,4 +115,22 @@ class CameraFrame(_message.Message):
     width: int
     height: int
     cell_m: float
-    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., jpeg: _Optional[bytes] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., cell_m: _Optional[float] = ...) -> None: ...
+    time_s: float
+    view_cells: float
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., jpeg: _Optional[bytes] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., cell_m: _Optional[float] = ..., time_s: _Optional[float] = ..., view_cells: _Optional[float] = ...) -> None: ...
+
+class CameraTruth(_message.Message):
+    __slots__ = ("schema", "tick", "uav_id", "survivor_ids", "boxes", "face")
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    TICK_FIELD_NUMBER: _ClassVar[int]
+    UAV_ID_FIELD_NUMBER: _ClassVar[int]
+    SURVIVOR_IDS_FIELD_NUMBER: _ClassVar[int]
+    BOXES_FIELD_NUMBER: _ClassVar[int]
+    FACE_FIELD_NUMBER: _ClassVar[int]
+    schema: int
+    tick: int
+    uav_id: int
+    survivor_ids: _containers.RepeatedScalarFieldContainer[int]
+    boxes: _containers.RepeatedScalarFieldContainer[float]
+    face: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, schema: _Optional[int] = ..., tick: _Optional[int] = ..., uav_id: _Optional[int] = ..., survivor_ids: _Optional[_Iterable[int]] = ..., boxes: _Optional[_Iterable[float]] = ..., face: _Optional[_Iterable[bool]] = ...) -> None: ...
