@@ -38,6 +38,11 @@ class WorldView:
         return self.world.mobility.cells[self.world.survivor_env == self.e].copy()
 
     @property
+    def survivor_positions(self) -> np.ndarray:
+        """(S, 2) float64 continuous survivor positions in cells (a copy), for the camera renderer."""
+        return self.world.mobility.pos[self.world.survivor_env == self.e].astype(np.float64, copy=False)
+
+    @property
     def detected(self) -> np.ndarray:
         return self.world.detected[self.world.survivor_env == self.e]
 

@@ -391,6 +391,10 @@ class World:
     def survivor_cells(self) -> np.ndarray:
         return self.env(0).survivor_cells
 
+    @property
+    def survivor_positions(self) -> np.ndarray:
+        return self.env(0).survivor_positions
+
     def reward_map(self, e: int = 0) -> np.ndarray:
         """World e's shared ground reward map (X, Y) as float32; NaN on buildings."""
         value = self.t - self.geo.interior_ground(self.stamp)[e]
