@@ -32,6 +32,7 @@ bench: install
 	$(BIN)/python -m bench.train_bench --out bench/results/train.json
 	$(BIN)/python -m bench.bus_bench --out bench/results/bus.json
 	$(BIN)/python -m bench.db_bench --out bench/results/db.json
+	$(BIN)/python -m bench.perception_bench --out bench/results/perception.json
 
 lint: install
 	$(BIN)/ruff check services tests bench

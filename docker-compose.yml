@@ -13,7 +13,9 @@
 #
 #   DREUS_DB_TOKENS="ops:admin:$(dreus db token),team:reader:$(dreus db token)" docker compose up ...
 #
-# Perception (detector, face, emotion) arrives with its issue.
+# Perception: the env renders every UAV's camera; perception (the queue manager) hands the frames to
+# the stage workers and sends the sightings to the db through its outbox. `detector` may be scaled
+# (`docker compose up --scale detector=2`): its `--replica auto` gives each replica its own number (from its host name).
 #
 # UAVs: the small preset flies 10 UAVs, split over two processes, uav-a (ids 0-4) and uav-b (ids
 # 5-9). Every UAV process needs its own id range, so they are separate services, not replicas of one
@@ -142,13 +144,68 @@ services:
       retries: 6
       start_period: 20s
 
+  # The perception chain's queue manager: per-UAV bounded queues, least-loaded dispatch to the stage
+  # workers, tracking, and sightings through its outbox (on the runs volume) until the db acks them.
+  perception:
+    <<: *dreus
+    command: ["perception", "manager", "--outbox", "/data/perception-outbox.sqlite"]
+    environment: *client-env
+    volumes:
+      - dreus-data:/data
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      db:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", *probe, "perception", "0"]
+      interval: 10s
+      timeout: 10s
+      retries: 6
+      start_period: 30s
+
+  # Stage workers (models load in a few seconds; they announce themselves to the manager).
+  detector:
+    <<: *dreus
+    command: ["perception", "worker", "--stage", "detect", "--replica", "auto", "--threads", "2"]
+    environment: *client-env
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      perception:
+        condition: service_healthy
+
+  face:
+    <<: *dreus
+    command: ["perception", "worker", "--stage", "face", "--replica", "0", "--threads", "1"]
+    environment: *client-env
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      perception:
+        condition: service_healthy
+
+  emotion:
+    <<: *dreus
+    command: ["perception", "worker", "--stage", "describe", "--replica", "0", "--threads", "1"]
+    environment: *client-env
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      perception:
+        condition: service_healthy
+
   # The world: starts its episodes once every UAV is on the bus, exits 0 when they are done. Covered
-  # cells, damage assessments and (until perception runs here) simulated sightings go through its
-  # outbox (on the runs volume) until the db acks them.
+  # cells and damage assessments go through its outbox (on the runs volume) until the db acks them;
+  # every UAV's camera frame goes to perception.
   env:
     <<: *dreus
     command: ["env", "--scenario", "small", "--episodes", "12", "--deadline-ms", "500",
-              "--wait-uavs", "120", "--outbox", "/data/env-outbox.sqlite", "--sightings"]
+              "--wait-uavs", "120", "--outbox", "/data/env-outbox.sqlite", "--camera"]
     environment: *client-env
     volumes:
       - dreus-data:/data
@@ -158,6 +215,8 @@ services:
         condition: service_healthy
       db:
         condition: service_healthy
+      perception:
+        condition: service_healthy
       aggregator:
         condition: service_healthy
       uav-a:
@@ -166,5 +225,5 @@ services:
         condition: service_healthy
 
 volumes:
-  # Runs volume: the aggregator's state (/data/aggregator.pt), the database file and the env's outbox.
+  # Runs volume: the aggregator's state (/data/aggregator.pt), the database file and the outboxes.
   dreus-data:

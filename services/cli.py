@@ -123,7 +123,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     from services.common import router
 
     users = [u.strip() for u in args.swarm_users.split(",") if u.strip()] if args.swarm_users else None
-    return router.main(router.router_config(Path(args.config), args.listen, args.connect, args.credentials, users))
+    return router.main(router.router_config(Path(args.config), args.listen, args.connect, args.credentials, users),
+                       close_timeout_s=3.0)
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
@@ -141,6 +142,8 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
             "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus"),
             "db": ("services.db.service", "the shared swarm database: serve (bus + REST), migrate, token"),
             "up": ("services.launch", "start the whole swarm as separate processes and follow the mission"),
+            "perception": ("services.perception.service",
+                           "the perception chain on the bus: the queue manager and stage workers"),
             "perceive": ("services.perception.perceive",
                          "run the perception chain on an image or video: annotated copy + JSON")}
 

@@ -2,22 +2,27 @@
 
 Starts a router (unless one is given), the swarm database (REST API, tokens in ``OUT/tokens.txt``
 unless ``DREUS_DB_TOKENS`` is set; the env reports covered cells and damage to it through an
-outbox), the aggregator, the UAV processes (``--per-process`` UAVs each) and the env, then follows
-the mission: a progress bar fed by the env's one-line-per-episode output, a UAV or aggregator
-process that dies is restarted (up to ``--restarts`` times each), and at the mission's end every
-process is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
+outbox), the perception chain (``--perception real``: the env renders every UAV's camera, a queue
+manager and one worker per stage, ``--detectors`` of them for detection, turn the frames into
+sightings; ``sim``: the env's simulated sightings; ``off``), the aggregator, the UAV processes
+(``--per-process`` UAVs each) and the env, then follows the mission: a progress bar fed by the env's
+one-line-per-episode output and the perception manager's stats, a UAV, aggregator, database or
+perception process that dies is restarted (up to ``--restarts`` times each), and at the mission's
+end every process is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
 and could not be restarted, 130 on Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,11 +41,17 @@ class Service:
     restarts: int = 0
     log: Path | None = None
     env: dict | None = None
+    on_line: Callable[[str], None] | None = None  # each stdout line, read on a thread (survives restarts)
 
     def start(self, stdout: int | None = None) -> None:
         err = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 - lives with the process
+        if self.on_line is not None:
+            stdout = subprocess.PIPE
         self.proc = subprocess.Popen(self.argv, stdout=stdout if stdout is not None else subprocess.DEVNULL,
                                      stderr=err, text=stdout is not None, env=self.env)
+        if self.on_line is not None:
+            out, sink = self.proc.stdout, self.on_line
+            threading.Thread(target=lambda: [sink(line) for line in out], daemon=True).start()
 
     def stop(self, timeout: float = 5.0) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -68,6 +79,9 @@ class Mission:
     restarts: int = 2
     db: bool = True
     db_port: int = 0
+    perception: str = ""  # real, sim or off; "" = real with the database, off without
+    detectors: int = 1
+    camera_every: int = 1
     out: Path = field(default_factory=lambda: Path("runs/up"))
 
 
@@ -135,6 +149,55 @@ def db_counts(url: str) -> str:
             f"  alerts {int(float(found.get('dreus_db_alerts_raised', 0)))}")
 
 
+class PerceptionProgress:
+    """The perception manager's stats lines, turned into the progress bar's ``perception ... fps`` text."""
+
+    def __init__(self) -> None:
+        self.last: dict = {}
+        self._rate: tuple[float, int] | None = None  # (time, detect done) at the previous text
+        self.fps = 0.0
+
+    def line(self, text: str) -> None:
+        with contextlib.suppress(ValueError, AttributeError):  # a stray non-JSON line: keep the last stats
+            self.last = json.loads(text).get("perception", self.last)
+
+    def ready(self) -> bool:
+        """Every stage has a replica on the manager's books."""
+        stages = self.last.get("stages", [])
+        return bool(stages) and all(st["replicas"] > 0 for st in stages)
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while not self.ready() and time.monotonic() < end:
+            time.sleep(0.2)
+        return self.ready()
+
+    def text(self) -> str:
+        stages = {st["stage"]: st for st in self.last.get("stages", [])}
+        if not stages:
+            return ""
+        done, now = stages["detect"]["done"], time.monotonic()
+        if self._rate is not None and now - self._rate[0] >= 2.0:
+            self.fps = max(0.0, (done - self._rate[1]) / (now - self._rate[0]))
+            self._rate = (now, done)
+        elif self._rate is None:
+            self._rate = (now, done)
+        dropped = sum(st["dropped"] for st in stages.values())
+        return f"  perception {self.fps:.1f} fps, dropped {dropped}, sightings {self.last.get('sightings', 0)}"
+
+
+def perception_services(m: Mission, bus: list[str], sink: Callable[[str], None]) -> list[Service]:
+    """The queue manager and one worker per stage (``m.detectors`` detectors), one torch thread each: the
+    machine also runs the swarm."""
+    manager = Service("perception manager", [*CLI, "perception", "manager", *bus, "--outbox",
+                                             str(m.out / "perception-outbox.sqlite"), "--stats-s", "1"],
+                      True, log=m.out / "perception.log", on_line=sink)
+    stages = [("detect", r) for r in range(m.detectors)] + [("face", 0), ("describe", 0)]
+    return [manager, *(Service(f"perception {st} {r}", [*CLI, "perception", "worker", *bus, "--stage", st,
+                                                        "--replica", str(r), "--threads", "1"],
+                               True, log=m.out / f"perception-{st}-{r}.log") for st, r in stages)]
+
+
 def up(m: Mission, console: Console | None = None) -> int:
     from services.common.config import ConfigError
     from services.common.keys import check_name
@@ -144,9 +207,14 @@ def up(m: Mission, console: Console | None = None) -> int:
     check_name("mission", m.mission)
     if m.router:
         check_endpoint(m.router)
-    for name in ("episodes", "per_process"):
+    for name in ("episodes", "per_process", "detectors", "camera_every"):
         if getattr(m, name) < 1:
             raise ConfigError(f"{name}: {getattr(m, name)} must be at least 1")
+    m.perception = m.perception or ("real" if m.db else "off")
+    if m.perception not in ("real", "sim", "off"):
+        raise ConfigError(f"perception: {m.perception!r} is not one of real, sim, off")
+    if m.perception != "off" and not m.db:
+        raise ConfigError(f"perception: {m.perception} sends sightings to the database (drop --no-db)")
     console = console or Console()
     world = load_scenario(m.scenario, **({"uavs": m.uavs} if m.uavs else {}))
     m.out.mkdir(parents=True, exist_ok=True)
@@ -157,12 +225,17 @@ def up(m: Mission, console: Console | None = None) -> int:
         services.append(router_svc)
     bus = ["--router", m.router, "--mission", m.mission]
     scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
-    db_url, outbox = "", []
+    db_url, outbox, seen = "", [], PerceptionProgress()
     if m.db:  # first, so that the env's outbox finds its receiver
         db_svc, db_url = start_db(m, bus, scen)
         services.append(db_svc)
-        outbox = ["--outbox", str(m.out / "env-outbox.sqlite"), "--sightings"]  # simulated perception, for now
+        outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
         console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.txt'} unless DREUS_DB_TOKENS)")
+    if m.perception == "sim":
+        outbox.append("--sightings")
+    elif m.perception == "real":
+        outbox += ["--camera", "--camera-every", str(m.camera_every)]
+        services += perception_services(m, bus, seen.line)
     if m.aggregator != "none":
         services.append(Service("aggregator", [*CLI, "aggregator", *bus, "--aggregator", m.aggregator,
                                                "--state", str(m.out / "aggregator.pt")], True,
@@ -177,6 +250,10 @@ def up(m: Mission, console: Console | None = None) -> int:
     for s in services:
         if s.proc is None:
             s.start()
+    if m.perception == "real":  # frames sent before the models are loaded would only be dropped
+        with console.status("perception: loading the models"):
+            if not seen.wait_ready(timeout_s=120.0):
+                console.print("perception: not every stage is up after 120 s; starting the mission anyway")
     env.start(stdout=subprocess.PIPE)
     services.append(env)
     rows: list[dict] = []
@@ -195,7 +272,7 @@ def up(m: Mission, console: Console | None = None) -> int:
                     progress.update(task, completed=len(rows), last=(
                         f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"
                         f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"
-                        f"{db_counts(db_url) if db_url else ''}"))
+                        f"{db_counts(db_url) if db_url else ''}{seen.text()}"))
                 for s in services[:-1]:
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
@@ -237,7 +314,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/up")
     p.add_argument("--no-db", action="store_true", help="fly without the swarm database")
     p.add_argument("--db-port", type=int, default=0, help="REST port of the database (0: any free port)")
+    p.add_argument("--perception", choices=("real", "sim", "off"), default="",
+                   help="real: rendered cameras through the perception workers (default with the database); "
+                        "sim: the env's simulated sightings; off")
+    p.add_argument("--detectors", type=int, default=1, help="detector worker replicas (--perception real)")
+    p.add_argument("--camera-every", type=int, default=1, help="render the cameras every N ticks")
     p.set_defaults(func=lambda a: up(Mission(
         scenario=a.scenario, uavs=a.uavs, episodes=a.episodes, per_process=a.per_process, aggregator=a.aggregator,
         k=a.k, mission=a.mission, seed=a.seed, deadline_ms=a.deadline_ms, checkpoint=a.checkpoint, router=a.router,
-        db=not a.no_db, db_port=a.db_port, out=Path(a.out))))
+        db=not a.no_db, db_port=a.db_port, perception=a.perception, detectors=a.detectors,
+        camera_every=a.camera_every, out=Path(a.out))))

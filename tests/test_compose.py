@@ -26,7 +26,7 @@ from services.uav.service import parse_ids
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "deploy" / "Dockerfile"
-CLIENTS = ("aggregator", "env", "uav", "db")  # dreus subcommands that are clients of the router
+CLIENTS = ("aggregator", "env", "uav", "db", "perception")  # dreus subcommands that are clients of the router
 TOKENS = {"DREUS_DB_TOKENS": "ops:admin:compose-check-token-0123"}  # compose refuses to run the db without
 
 
@@ -123,7 +123,7 @@ def test_compose_go_resolves_the_same_services_and_environment(services):
 # ---------------------------------------------------------------------- structure
 def test_the_swarm_services_exist(services):
     assert {"router", "aggregator", "env"} <= set(services)
-    assert {svc["command"][0] for svc in services.values()} == {"router", "aggregator", "env", "uav", "db"}
+    assert {svc["command"][0] for svc in services.values()} == {"router", *CLIENTS}
     assert len(uav_services(services)) >= 2
     assert all("entrypoint" not in svc for svc in services.values())  # the image's ENTRYPOINT is `dreus`
 
@@ -131,7 +131,7 @@ def test_the_swarm_services_exist(services):
 def test_every_command_parses_with_the_real_dreus_parser(services):
     for name, svc in services.items():
         argv = [str(a) for a in svc["command"]]
-        assert argv[0] in {"router", "aggregator", "env", "uav", "db"}, f"{name}: {argv[0]} is not a dreus service"
+        assert argv[0] in {"router", *CLIENTS}, f"{name}: {argv[0]} is not a dreus service"
         args = parse(argv)
         assert args.command == argv[0] and callable(args.func), name
     # files the commands name are in the image (WORKDIR /app is the repository root)
@@ -203,6 +203,17 @@ def test_the_database_service(services):
     assert "dreus-data:/data" in db["volumes"]
     env = services["env"]
     assert flag(env["command"], "--outbox").startswith("/data/") and "dreus-data:/data" in env["volumes"]
+
+
+def test_the_perception_chain(services):
+    roles = {n: s["command"][1] for n, s in services.items() if s["command"][0] == "perception"}
+    (manager,) = (n for n, r in roles.items() if r == "manager")
+    assert flag(services[manager]["command"], "--outbox").startswith("/data/")  # on the runs volume
+    stages = {flag(services[n]["command"], "--stage") for n, r in roles.items() if r == "worker"}
+    assert stages == {"detect", "face", "describe"}
+    env = services["env"]
+    assert "--camera" in env["command"] and "--sightings" not in env["command"]  # real perception, not simulated
+    assert env["depends_on"][manager]["condition"] == "service_healthy"
 
 
 def test_compose_refuses_a_database_without_api_tokens():

@@ -4,13 +4,27 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from services.perception.detector import DetectorConfig, PersonDetector, Persons, Tracks, check_image, decode_jpeg
+from services.perception.detector import (
+    DetectorConfig,
+    PersonDetector,
+    Persons,
+    Tracks,
+    cache_dir,
+    check_image,
+    decode_jpeg,
+    default_weights,
+    exported_onnx,
+    sha256_file,
+)
 
 # find_spec locates the package without importing it, so the detector's offline env is set before the import.
 ASSETS = Path(importlib.util.find_spec("ultralytics").origin).parent / "assets"
@@ -187,3 +201,110 @@ def test_config_validation(field: str, value: float) -> None:
 def test_missing_weights(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="weights"):
         PersonDetector(weights=tmp_path / "nope.pt")
+
+
+# --- ONNX Runtime backend -------------------------------------------------------------------------------------------
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) IoU of xyxy boxes."""
+    lo, hi = np.maximum(a[:, None, :2], b[None, :, :2]), np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=2)
+    area = lambda x: np.prod(x[:, 2:] - x[:, :2], axis=1)  # noqa: E731
+    return inter / (area(a)[:, None] + area(b)[None, :] - inter)
+
+
+@pytest.fixture(scope="module")
+def torch_detector() -> PersonDetector:
+    return PersonDetector(DetectorConfig(threads=2, backend="torch"))
+
+
+@pytest.fixture(scope="module")
+def onnx_detector() -> PersonDetector:
+    return PersonDetector(DetectorConfig(threads=2, backend="onnx"))
+
+
+@pytest.mark.parametrize(("name", "count"), [("bus.jpg", 4), ("zidane.jpg", 2)])
+def test_onnx_matches_torch(torch_detector: PersonDetector, onnx_detector: PersonDetector, name: str,
+                            count: int) -> None:
+    image = _read(name)
+    ref, got = torch_detector.detect(image), onnx_detector.detect(image)
+    assert len(ref) == len(got) == count
+    iou = _iou(ref.boxes, got.boxes)
+    assert (iou.max(axis=1) > 0.9).all() and len(set(iou.argmax(axis=1).tolist())) == count  # one-to-one
+    order = iou.argmax(axis=1)
+    np.testing.assert_allclose(got.boxes[order], ref.boxes, atol=3.0)
+    np.testing.assert_allclose(got.confidence[order], ref.confidence, atol=0.02)
+    assert got.keypoints.shape == (count, 17, 3) and got.keypoints.dtype == np.float32
+    np.testing.assert_allclose(got.keypoints[order][..., :2], ref.keypoints[..., :2], atol=3.0)
+
+
+def test_onnx_backend_is_set_up(onnx_detector: PersonDetector, bus: np.ndarray, zidane: np.ndarray) -> None:
+    import torch
+
+    assert onnx_detector.model_file.suffix == ".onnx" and onnx_detector.model_file.is_file()
+    sha = sha256_file(onnx_detector.weights)[:16]
+    assert onnx_detector.model_file.name.endswith(f"-{sha}-640.onnx")
+    session = onnx_detector.model.predictor.model.backend.session
+    assert session.get_session_options().intra_op_num_threads == 2
+    one = PersonDetector(DetectorConfig(threads=1, backend="onnx"))
+    assert one.model.predictor.model.backend.session.get_session_options().intra_op_num_threads == 1
+    assert torch.get_num_threads() == 1  # Ultralytics' own reset to cores-1 is undone after its set-up
+    torch.set_num_threads(2)
+    many = onnx_detector.detect_many([bus, zidane])  # a fixed batch-1 graph: Ultralytics runs the batch in turn
+    assert [len(p) for p in many] == [4, 2]
+
+
+def test_torch_threads_survive_ultralytics_setup() -> None:
+    import torch
+
+    PersonDetector(DetectorConfig(threads=2, backend="torch"))
+    assert torch.get_num_threads() == 2
+
+
+def test_export_is_cached_by_sha_and_size(tmp_path: Path) -> None:
+    weights = default_weights()
+    first = exported_onnx(weights, 320, cache=tmp_path)
+    assert first.parent == tmp_path and first.stat().st_size > 1_000_000
+    assert first.name == f"{weights.stem}-{sha256_file(weights)[:16]}-320.onnx"
+    mtime = first.stat().st_mtime_ns
+    assert exported_onnx(weights, 320, cache=tmp_path) == first and first.stat().st_mtime_ns == mtime  # reused
+    assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no temp folder or half file left behind
+    small = PersonDetector(DetectorConfig(imgsz=320, backend="onnx"), weights=weights)
+    assert small.model_file.name.endswith("-320.onnx")
+    assert len(small.detect(_read("zidane.jpg"))) == 2
+
+
+def test_cache_dir_follows_dreus_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DREUS_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "cache"
+    monkeypatch.delenv("DREUS_HOME")
+    assert cache_dir().parent == Path(tempfile.gettempdir())
+
+
+def test_concurrent_exports_never_share_a_half_file(tmp_path: Path) -> None:
+    """Two processes exporting into one empty cache at once: both get a complete, loadable graph."""
+    code = ("import sys; from pathlib import Path; from services.perception.detector import default_weights, "
+            "exported_onnx; print(exported_onnx(default_weights(), 256, cache=Path(sys.argv[1])))")
+    root = Path(__file__).resolve().parents[1]
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], cwd=root, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err[-2000:] for _, err in outs]
+    paths = {Path(out.strip().splitlines()[-1]) for out, _ in outs}
+    assert len(paths) == 1 and [p.name for p in tmp_path.iterdir()] == [next(iter(paths)).name]
+    import onnx
+
+    onnx.checker.check_model(str(next(iter(paths))))
+
+
+@pytest.mark.parametrize("backend", ["tensorrt", "", "ONNX", None])
+def test_bad_backend(backend: object) -> None:
+    with pytest.raises(ValueError, match="backend"):
+        DetectorConfig(backend=backend)  # type: ignore[arg-type]
+
+
+def test_rect_needs_torch() -> None:
+    assert DetectorConfig(rect=True, backend="torch").rect
+    with pytest.raises(ValueError, match="rect"):
+        DetectorConfig(rect=True, backend="onnx")

@@ -144,6 +144,14 @@ def test_keypoints_at_the_face_find_it(astronaut: np.ndarray, astro_face: np.nda
     assert iou(face, astro_face) > 0.8
 
 
+def test_a_face_under_min_face_px_is_not_reported(astronaut: np.ndarray, astro_face: np.ndarray) -> None:
+    person = np.array([[0.0, 0.0, 512.0, 512.0]])
+    side = int(min(astro_face[2] - astro_face[0], astro_face[3] - astro_face[1]))
+    kps = face_keypoints(astro_face)[None]
+    assert FaceDetector(FaceConfig(min_face_px=side)).in_people(astronaut, person, kps)[0] is not None
+    assert FaceDetector(FaceConfig(min_face_px=side + 40)).in_people(astronaut, person, kps) == [None]
+
+
 def test_unconfident_head_keypoints_give_no_face(
     astronaut: np.ndarray, astro_face: np.ndarray, detector: FaceDetector
 ) -> None:

@@ -111,7 +111,8 @@ def test_bad_service_arguments_exit_2_with_one_line(args, needle):
 def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
     out = tmp_path / "up"
     result = subprocess.run([*PY, "up", "--scenario", "tiny", "--episodes", "2", "--per-process", "2", "--k", "1",
-                             "--deadline-ms", "1000", "--out", str(out)], capture_output=True, text=True, timeout=300)
+                             "--deadline-ms", "1000", "--perception", "sim", "--out", str(out)], capture_output=True,
+                            text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "mission m1 complete: 2 episodes" in result.stdout
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
@@ -126,6 +127,23 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
     with sqlite3.connect(out / "env-outbox.sqlite") as conn:
         assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # and the database acked them
     assert "reader:" in (out / "tokens.txt").read_text() and (out / "tokens.txt").stat().st_mode & 0o077 == 0
+
+
+def test_dreus_up_with_real_perception_fills_the_database_from_camera_frames(tmp_path):
+    """The whole chain in `dreus up`: rendered cameras -> manager -> stage workers -> sightings in the database."""
+    out = tmp_path / "up"
+    result = subprocess.run([*PY, "up", "--scenario", "tiny", "--episodes", "2", "--per-process", "3", "--k", "0",
+                             "--aggregator", "none", "--deadline-ms", "300", "--perception", "real", "--out", str(out)],
+                            capture_output=True, text=True, timeout=400)
+    assert result.returncode == 0, result.stdout + result.stderr
+    import sqlite3
+
+    with sqlite3.connect(out / "dreus.sqlite") as conn:
+        found = conn.execute("SELECT COUNT(*), COUNT(DISTINCT survivor_id) FROM sightings").fetchone()
+    assert found[0] > 0 and found[1] > 0, found  # survivors seen through the real models
+    with sqlite3.connect(out / "perception-outbox.sqlite") as conn:
+        assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # every sighting acked
+    assert '"worker done"' in (out / "perception-detect-0.log").read_text()  # stopped cleanly by SIGTERM
 
 
 def test_dreus_up_refuses_bad_arguments():
@@ -208,7 +226,7 @@ def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_out
 def test_dreus_up_restarts_a_killed_database_on_its_port_and_loses_nothing(tmp_path):
     out = tmp_path / "up"
     up = subprocess.Popen([*PY, "up", "--scenario", "tiny", "--episodes", "4", "--per-process", "3", "--k", "0",
-                           "--aggregator", "none", "--deadline-ms", "1000", "--out", str(out)],
+                           "--aggregator", "none", "--deadline-ms", "1000", "--perception", "sim", "--out", str(out)],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         db_file = out / "dreus.sqlite"

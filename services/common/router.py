@@ -8,6 +8,7 @@ There is no zenohd binary on any registry these machines reach, so the router is
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 from pathlib import Path
@@ -94,12 +95,26 @@ def locators(session: zenoh.Session) -> list[str]:
     return []
 
 
-def main(conf: zenoh.Config, stop: threading.Event | None = None) -> int:
-    """Run a router until ``stop`` is set; prints its endpoints as one JSON line first."""
+def main(conf: zenoh.Config, stop: threading.Event | None = None, close_timeout_s: float | None = None) -> int:
+    """Run a router until ``stop`` is set; prints its endpoints as one JSON line first.
+
+    ``close_timeout_s`` (the CLI's): closing the session can hang for many seconds while Zenoh waits on a
+    link to a client that was SIGKILLed; a router being stopped has nothing left to deliver, so after that
+    long the process exits anyway (``os._exit``; only for a process that is the router alone)."""
     stop = stop or shutdown_event()
-    with zenoh.open(conf) as session:
-        print(json.dumps({"router": str(session.info.zid()), "endpoints": locators(session)}), flush=True)
-        stop.wait()
+    session = zenoh.open(conf)
+    print(json.dumps({"router": str(session.info.zid()), "endpoints": locators(session)}), flush=True)
+    stop.wait()
+    if close_timeout_s is None:
+        session.close()
+        return 0
+    closer = threading.Thread(target=session.close, daemon=True)
+    closer.start()
+    closer.join(close_timeout_s)
+    if closer.is_alive():
+        sys.stderr.write(f"router: session did not close within {close_timeout_s:g} s; exiting\n")
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -43,11 +43,16 @@ class EnvServiceConfig:
     outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
     sightings: bool = False  # with outbox: simulated perception's sightings of detected survivors too
     face_share: float = rng_field(0.8, 0.0, 1.0, doc="simulated sightings that show a face")
+    camera: bool = False  # publish each UAV's rendered camera frame (and its ground truth) for perception
+    camera_every: int = rng_field(1, 1, 1_000_000, doc="render the cameras every this many ticks")
+    camera_px: int = rng_field(640, 32, 8192, doc="side of a camera frame in px")
 
     def __post_init__(self) -> None:
         check(self)
         if self.sightings and not self.outbox:
             raise ConfigError("sightings: simulated sightings go through the outbox (give --outbox)")
+        if self.sightings and self.camera:
+            raise ConfigError("camera: real perception makes the sightings; drop --sightings (simulated ones)")
 
 
 class EnvService:
@@ -56,6 +61,11 @@ class EnvService:
         self.cfg = cfg
         self.world_cfg = load_scenario(cfg.scenario, **cfg.overrides)
         self.world = World(self.world_cfg)
+        self.camera = None
+        if cfg.camera:
+            from services.env.camera import Camera, CameraConfig
+
+            self.camera = Camera(CameraConfig(width=cfg.camera_px, height=cfg.camera_px), self.world_cfg, cfg.seed)
         self._cond = threading.Condition()
         self._actions: dict[int, tuple[int, int]] = {}  # uav id -> (tick, action)
         self._alive: set[int] = set()
@@ -116,6 +126,8 @@ class EnvService:
             if stop.is_set():
                 break
             obs, _ = self.world.reset(episode_seed(self.cfg.seed, episode))
+            if self.camera is not None:  # new survivors, new faces
+                self.camera.reset(episode_seed(self.cfg.seed, episode))
             if self.cfg.sightings:  # new people every episode, as the world places new survivors
                 eseed = episode_seed(self.cfg.seed, episode)
                 self.people = Identities(self.world_cfg.survivors, max(self.world_cfg.size_x, self.world_cfg.size_y),
@@ -166,6 +178,8 @@ class EnvService:
         obs, rewards, _, truncated, info = self.world.step(actions)
         if self.outbox is not None:
             self._report(tick, episode, info)
+        if self.camera is not None and tick % cfg.camera_every == 0:
+            self._film(tick)
         encounter = (info["collisions"] > 0) | (info["strikes"] > 0)
         encounter[info["detections"]["uav"][info["detections"]["paid"]]] = True
         status = np.where(actions == HOVER, codec.UavState.HOVERING, codec.UavState.FLYING)
@@ -176,6 +190,21 @@ class EnvService:
                 collisions=int(info["collisions"][i] > 0), status=int(status[i]), encounter=bool(encounter[i])))
         return obs, bool(truncated.all())
 
+
+    def _film(self, tick: int) -> None:
+        """Every UAV's camera frame, and apart from it what is really in view (for evaluation only). Frames go
+        out with Zenoh's DROP congestion control: the newest view is what matters, and a slow perception chain
+        must never hold up the tick."""
+        keys, cell_m, t = self.bus.keys, self.world_cfg.cell_m, tick * self.world_cfg.step_s
+        for i in range(self.world.n_agents):
+            image, truth, view = self.camera.render(self.world, i)
+            x, y, z = (int(v) for v in self.world.pos[i])
+            self.bus.publish(keys.uav(i, "camera"), codec.CameraFrame(
+                tick=tick, uav_id=i, jpeg=self.camera.encode(image), x=x, y=y, z=z, width=view.width,
+                height=view.height, cell_m=cell_m, time_s=t, view_cells=view.view_cells), drop_when_congested=True)
+            self.bus.publish(keys.uav(i, "truth"), codec.CameraTruth(
+                tick=tick, uav_id=i, survivor_ids=truth.ids.tolist(), boxes=truth.boxes.ravel().tolist(),
+                face=truth.face.tolist()), drop_when_congested=True)
 
     def _report(self, tick: int, episode: int, info: dict) -> None:
         """Covered cells and first damage assessments of this step, through the outbox to the database."""
@@ -225,8 +254,12 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
     p.add_argument("--sightings", action="store_true",
                    help="with --outbox: also send simulated perception's sightings of detected survivors")
+    p.add_argument("--camera", action="store_true", help="publish every UAV's rendered camera frame (perception)")
+    p.add_argument("--camera-every", type=int, default=1, help="render the cameras every N ticks")
+    p.add_argument("--camera-px", type=int, default=640, help="side of a camera frame in px")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
                          episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs,
-                         outbox=a.outbox, sightings=a.sightings)))
+                         outbox=a.outbox, sightings=a.sightings, camera=a.camera, camera_every=a.camera_every,
+                         camera_px=a.camera_px)))

@@ -9,6 +9,7 @@ the CLI can report where a frame's time goes without re-running anything.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -24,15 +25,35 @@ from services.perception.detector import DetectorConfig, PersonDetector, Persons
 class ChainConfig:
     """``threads``: torch CPU threads for the detector and the emotion net (one process-wide setting);
     ``encode``: compute 128-d face encodings (dlib, ~0.1 s a face, the slowest stage: off when only
-    counting people); ``detector``: YOLO settings (its own ``threads`` is overridden by ``threads``)."""
+    counting people); ``detector``: YOLO settings (its own ``threads`` is overridden by ``threads``).
+    ``encode_refresh``, ``encode_grow``, ``encode_tracks``: the per-track encoding cache of a stream (see
+    ``TrackEncodings``: re-encode a tracked face after that many frames, or when it is seen that many times larger;
+    at most that many tracks kept). Lower refresh: faster recovery from a tracker's id switch, more dlib time.
+    ``encode_min_px``: faces narrower than this (px, geometric mean of the box sides) get emotion scores but no
+    encoding. The face stage finds faces down to ~10 px (it enlarges small head regions for the cascade), but dlib
+    aligns a 150 px chip: from under 24 px (the cascade's own smallest window) it is mostly interpolation, matches
+    nobody reliably, and still costs the full ~90 ms; on the rendered frames every face seen from the lowest
+    altitude is 32-46 px and every one from higher up 10-15 px, so 24 px loses no useful encoding. 0 encodes all."""
 
     threads: int = 2
     encode: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
+    encode_refresh: int = 30
+    encode_grow: float = 1.3
+    encode_tracks: int = 4096
+    encode_min_px: float = 24.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in [1, 256], got {self.threads}")
+        if self.encode_refresh < 1:
+            raise ValueError(f"encode_refresh must be >= 1 frame, got {self.encode_refresh}")
+        if not (math.isfinite(self.encode_grow) and self.encode_grow >= 1.0):
+            raise ValueError(f"encode_grow must be a finite number >= 1, got {self.encode_grow}")
+        if self.encode_tracks < 1:
+            raise ValueError(f"encode_tracks must be >= 1, got {self.encode_tracks}")
+        if not (math.isfinite(self.encode_min_px) and self.encode_min_px >= 0):
+            raise ValueError(f"encode_min_px must be a finite number >= 0, got {self.encode_min_px}")
 
 
 @dataclass
@@ -66,20 +87,26 @@ class Chain:
         self.detector = PersonDetector(replace(cfg.detector, threads=cfg.threads))
         self.faces = FaceDetector()
         self.emotions = EmotionClassifier(EmotionConfig(threads=cfg.threads))
+        from services.perception.encodings import TrackEncodings
+
         self.encoder = None
         if cfg.encode:
             from services.perception.encodings import FaceEncoder
 
             self.encoder = FaceEncoder()
         self.tracks = Tracks()
+        self.encodings = TrackEncodings(cfg.encode_refresh, cfg.encode_grow, cfg.encode_tracks)
         self.timings_ms: dict[str, float] = {}
+        #: faces encoded by dlib, given a tracked face's cached encoding, or left without one (under
+        #: ``encode_min_px``), since construction
+        self.encode_counts: dict[str, int] = {"encoded": 0, "reused": 0, "too_small": 0}
 
     def _timed(self, stage: str, t0: float) -> float:
         now = time.perf_counter()
         self.timings_ms[stage] = round((now - t0) * 1e3, 2)
         return now
 
-    def _describe(self, image: np.ndarray, persons: list[Person], t: float) -> list[Person]:
+    def _describe(self, image: np.ndarray, persons: list[Person], t: float, uav_id: int | None = None) -> list[Person]:
         """Fill emotion (and encoding) for the persons that have a face; time both stages."""
         from services.perception.emotion import crop_face
 
@@ -94,17 +121,43 @@ class Chain:
         t = self._timed("emotion", t)
         if self.encoder is not None:
             if with_face:
-                vectors = self.encoder.encode(image, np.array([p.face for p in with_face]))
-                for p, v in zip(with_face, vectors, strict=True):
-                    p.encoding = [round(float(x), 6) for x in v]
+                self._encode(image, with_face, uav_id)
             self._timed("encoding", t)
         return persons
+
+    def _encode(self, image: np.ndarray, with_face: list[Person], uav_id: int | None) -> None:
+        """Encodings for faced persons of at least ``encode_min_px``: all of them for a photo; on a stream
+        (``uav_id``) only the tracked faces the cache says need it (new, clearly larger, or due for a refresh), the
+        rest from the cache. One dlib call for all faces to encode."""
+        assert self.encoder is not None
+        sides = [math.sqrt(max(p.face[2] - p.face[0], 0) * max(p.face[3] - p.face[1], 0)) for p in with_face]
+        big = [i for i, s in enumerate(sides) if s >= self.cfg.encode_min_px]
+        self.encode_counts["too_small"] += len(sides) - len(big)
+        with_face, sides = [with_face[i] for i in big], [sides[i] for i in big]
+        keys = [(uav_id, p.track_id) for p in with_face]
+        todo = [i for i in range(len(with_face)) if uav_id is None or self.encodings.need(keys[i], sides[i])]
+        if todo:
+            vectors = self.encoder.encode(image, np.array([with_face[i].face for i in todo]))
+            for i, v in zip(todo, vectors, strict=True):
+                with_face[i].encoding = [round(float(x), 6) for x in v]
+                if uav_id is not None:
+                    self.encodings.put(keys[i], v, sides[i])
+        done = set(todo)
+        for i in range(len(with_face)):
+            if i not in done:
+                cached = self.encodings.get(keys[i])
+                assert cached is not None  # need() is False only for a cached key
+                with_face[i].encoding = [round(float(x), 6) for x in cached]
+        self.encode_counts["encoded"] += len(todo)
+        self.encode_counts["reused"] += len(with_face) - len(todo)
 
     def run(self, image: np.ndarray, uav_id: int | None = None) -> list[Person]:
         """The persons in one BGR uint8 frame, with face, emotion and encoding where a face was found.
 
         With ``uav_id`` the detections go through that UAV's ByteTrack, so a clip's frames passed in order
-        keep their track ids; without it every ``track_id`` is 0 (a single photo has nothing to track).
+        keep their track ids, and a tracked face is encoded once and then reused (``TrackEncodings``): what keeps a
+        stream with faces in view at >= 10 frames/s. Without it every ``track_id`` is 0 (a single photo has nothing
+        to track) and every face is encoded.
         """
         check_image(image)
         self.timings_ms = {}
@@ -113,7 +166,8 @@ class Chain:
         if uav_id is not None:
             found = self.tracks.update(uav_id, found)
         t = self._timed("detect", t)
-        return self._describe(image, self._with_faces(image, found), t)
+        persons = self._with_faces(image, found)
+        return self._describe(image, persons, time.perf_counter(), uav_id)
 
     def _with_faces(self, image: np.ndarray, found: Persons) -> list[Person]:
         t = time.perf_counter()
@@ -141,8 +195,10 @@ class Chain:
         return self._describe(image, persons, t)
 
     def forget(self, uav_id: int) -> None:
-        """Drop a stream's tracker (next clip starts with fresh ids)."""
+        """Drop a stream's tracker (next clip starts with fresh ids) and its cached encodings (those ids will
+        name other people)."""
         self.tracks.forget(uav_id)
+        self.encodings.forget(uav_id)
 
 
 def annotate(image: np.ndarray, persons: list[Person]) -> np.ndarray:

@@ -12,6 +12,9 @@ just as well for the descriptor (which only needs eye corners and nose).
 from __future__ import annotations
 
 import importlib.util
+import math
+from collections import OrderedDict
+from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,3 +127,89 @@ def distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if a.shape[-1] != ENCODING_DIM or b.shape[-1] != ENCODING_DIM:
         raise ValueError(f"encodings must end in {ENCODING_DIM}, got {a.shape} and {b.shape}")
     return np.linalg.norm(a - b, axis=-1)
+
+
+class TrackEncodings:
+    """Encode a tracked face once, again only when a clearly better (larger) view of it comes, or after ``refresh``
+    frames.
+
+    Why: the dlib encoding (~0.1 s a face on these CPUs) is the chain's slowest stage; with three faces in view
+    it alone would hold a stream under 4 frames/s. A face that ByteTrack keeps under one track id is the same
+    person from frame to frame, so its encoding is reused. What it trades: a cached vector comes from an earlier,
+    slightly different view; a larger view (``face_side_px >= grow`` x the side it was encoded at: more pixels
+    for the 150x150 chip) re-encodes because re-identification gets better with it, and every ``refresh`` frames
+    of a track re-encode anyway, so an id switch (the tracker moving an id onto someone else) is corrected within
+    ``refresh`` frames instead of never.
+
+    Keys are ``(uav_id, track_id)``; a ``track_id`` of 0 (untracked, ``key[-1] == 0``) is never cached, so
+    ``need`` is always True for it and ``put`` ignores it. Frame counting is folded into ``need``: each call for a
+    cached key is one more frame of that track (call it once per face per frame; there is no separate ``tick``).
+    At most ``max_tracks`` keys are kept, the least recently used dropped first (tracks that ended are never
+    asked for again and age out). Not thread-safe, like the chain that owns it.
+    """
+
+    def __init__(self, refresh: int = 30, grow: float = 1.3, max_tracks: int = 4096) -> None:
+        if not isinstance(refresh, (int, np.integer)) or refresh < 1:
+            raise ValueError(f"refresh must be an int >= 1 (frames), got {refresh!r}")
+        if not (isinstance(grow, (int, float, np.integer, np.floating)) and math.isfinite(grow) and grow >= 1.0):
+            raise ValueError(f"grow must be a finite number >= 1, got {grow!r}")
+        if not isinstance(max_tracks, (int, np.integer)) or max_tracks < 1:
+            raise ValueError(f"max_tracks must be an int >= 1, got {max_tracks!r}")
+        self.refresh, self.grow, self.max_tracks = int(refresh), float(grow), int(max_tracks)
+        # key -> [encoding (128,) float32, side it was encoded at (px), frames since]
+        self._entries: OrderedDict[Hashable, list] = OrderedDict()
+
+    @staticmethod
+    def _untracked(key: Hashable) -> bool:
+        return isinstance(key, tuple) and len(key) > 0 and key[-1] == 0
+
+    @staticmethod
+    def _side(face_side_px: float) -> float:
+        side = float(face_side_px)
+        if not (math.isfinite(side) and side >= 0):
+            raise ValueError(f"face_side_px must be a finite number >= 0, got {face_side_px!r}")
+        return side
+
+    def need(self, key: Hashable, face_side_px: float) -> bool:
+        """Whether this face must be encoded now: untracked, never encoded, ``refresh`` frames since its
+        encoding, or seen ``grow`` times larger than then. Counts one frame for a cached key."""
+        side = self._side(face_side_px)
+        if self._untracked(key) or key not in self._entries:
+            return True
+        entry = self._entries[key]
+        self._entries.move_to_end(key)
+        entry[2] += 1
+        return entry[2] >= self.refresh or side >= self.grow * entry[1]
+
+    def put(self, key: Hashable, encoding: np.ndarray, face_side_px: float) -> None:
+        """Store a fresh encoding of the face, seen ``face_side_px`` across; it replaces the old one (a
+        refresh's newer, maybe smaller, view wins: after an id switch the newer face is the right one)."""
+        side = self._side(face_side_px)
+        vector = np.asarray(encoding, dtype=np.float32)
+        if vector.shape != (ENCODING_DIM,):
+            raise ValueError(f"encoding must be ({ENCODING_DIM},), got shape {vector.shape}")
+        if self._untracked(key):
+            return
+        self._entries[key] = [vector.copy(), side, 0]
+        self._entries.move_to_end(key)
+        while len(self._entries) > self.max_tracks:
+            self._entries.popitem(last=False)
+
+    def get(self, key: Hashable) -> np.ndarray | None:
+        """The cached (128,) encoding of this track, or None (untracked, never encoded, or evicted)."""
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        self._entries.move_to_end(key)
+        return entry[0]
+
+    def forget(self, uav_id: Hashable) -> int:
+        """Drop every track of one UAV (its tracker restarted: its ids will be reused for other people);
+        returns how many were dropped."""
+        gone = [k for k in self._entries if isinstance(k, tuple) and len(k) > 1 and k[0] == uav_id]
+        for k in gone:
+            del self._entries[k]
+        return len(gone)
+
+    def __len__(self) -> int:
+        return len(self._entries)

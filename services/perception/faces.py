@@ -38,6 +38,10 @@ class FaceConfig:
     small scales that cost most of its time and give most of its false hits. ``equalize``: histogram
     equalisation before the cascade finds faces in very dark frames (night, smoke: 0.15x brightness)
     that it misses otherwise, at about twice the time on a whole image and more hits on flat texture.
+    ``min_face_px``: faces found narrower than this (after the upscaling) are not reported. On the
+    rendered frames, 10-15 px "faces" from 3-cell views were all false (precision 0: blur and texture
+    upscaled), while real faces there are 32-46 px; dlib and the emotion net give nothing useful below
+    ~20 px either.
     """
 
     scale_factor: float = 1.1
@@ -48,6 +52,7 @@ class FaceConfig:
     upscale_below: int = 96
     min_face_frac: float = 0.4
     equalize: bool = True
+    min_face_px: int = 20
 
     def __post_init__(self) -> None:
         if self.scale_factor <= 1.0:
@@ -224,5 +229,7 @@ class FaceDetector:
                 else:
                     min_face = self.cfg.min_face_frac * face_width(box, kps, kps[:, 2] >= self.cfg.keypoint_conf)
                     face = pick_face(self._in_region(grey, region, min_face), kps, self.cfg)
+            if face is not None and min(face[2] - face[0], face[3] - face[1]) < self.cfg.min_face_px:
+                face = None
             out.append(None if face is None else np.rint(face).astype(np.int64))
         return out

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from services.common.config import ConfigError, positive_int
+from services.perception.detector import BACKENDS, DetectorConfig
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png"}
 VIDEO_EXTS = {".mp4", ".avi", ".gif"}
@@ -32,6 +33,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-encode", action="store_true", help="skip the 128-d face encodings (the slowest stage)")
     p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads")
     p.add_argument("--every", type=positive_int, default=1, help="video: process one frame in EVERY")
+    p.add_argument("--backend", choices=BACKENDS, default=DetectorConfig().backend,
+                   help="person detector runtime (default %(default)s; onnx exports the weights once, then caches)")
     p.set_defaults(func=cmd_perceive)
 
 
@@ -115,7 +118,8 @@ def cmd_perceive(args: argparse.Namespace) -> int:
     console = Console()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    chain = Chain(ChainConfig(threads=args.threads, encode=not args.no_encode))
+    chain = Chain(ChainConfig(threads=args.threads, encode=not args.no_encode,
+                              detector=DetectorConfig(backend=args.backend)))
     if image is not None:
         persons = chain.run_photo(image)
         cv2.imwrite(str(out / f"{path.stem}.annotated.jpg"), annotate(image, persons))

@@ -1,0 +1,248 @@
+"""The perception services on the bus: ``dreus perception manager`` and ``dreus perception worker``.
+
+The manager subscribes to every UAV's camera, runs the :class:`~services.perception.pipeline.Pipeline`
+(queues, least-loaded dispatch, tracking, sighting assembly) and sends the sightings through an
+outbox, so that none is lost while the database is away. Workers (``--stage detect|face|describe``,
+any number of ``--replica`` each) hold one stage's models: they announce their credits on
+``perception/ready/{stage}/{r}`` every ``announce_s`` (a restarted manager learns of them within that
+time), take jobs from ``perception/work/{stage}/{r}`` and answer on ``perception/done/{stage}/{r}``. A
+worker's liveliness token (role ``perception-{stage}``) going away makes the manager queue its jobs
+again.
+
+Zenoh callbacks only touch the pipeline under a lock; publishing jobs, writing the outbox and the
+stats happen in the ``run`` loop, woken by the callbacks. The manager prints one JSON line of stats
+every ``stats_s`` (the launcher's progress) and publishes them on ``perception/stats``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+from services.common import codec
+from services.common.bus import Bus, BusConfig
+from services.common.config import ConfigError, check, positive_int, rng_field
+from services.common.logs import event
+from services.common.outbox import Outbox
+from services.common.process import shutdown_event
+from services.perception.pipeline import STAGES, Pipeline, PipelineConfig
+
+MANAGER_ROLE = "perception"
+
+
+def worker_role(stage: str) -> str:
+    return f"perception-{stage}"
+
+
+@dataclass(frozen=True)
+class ManagerConfig:
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    outbox: str = rng_field("", doc="SQLite file: sightings wait there until the database acks them")
+    stats_s: float = rng_field(1.0, 0.05, 3600.0, doc="print and publish the stats this often")
+
+    def __post_init__(self) -> None:
+        check(self)
+        if not self.outbox:
+            raise ConfigError("outbox: sightings go through an outbox (give --outbox FILE)")
+
+
+class Manager:
+    def __init__(self, cfg: ManagerConfig) -> None:
+        self.cfg = cfg
+        self.pipeline = Pipeline(cfg.pipeline)
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._sightings: list[codec.Sighting] = []
+        self._observed: list[tuple[str, object]] = []  # (key, PersonBoxes | FaceCrops) for observers
+
+    def _on_frame(self, key: str, msg: codec.CameraFrame) -> None:
+        with self._lock:
+            self.pipeline.frame(msg)
+        self._wake.set()
+
+    def _on_done(self, key: str, msg: codec.PerceptionResult) -> None:
+        with self._lock:
+            self._sightings += self.pipeline.result(msg)
+            if not msg.error and msg.stage in ("detect", "face"):
+                keys = self.bus.keys
+                self._observed.append((keys.persons, msg.persons) if msg.stage == "detect" else (keys.faces, msg.faces))
+        self._wake.set()
+
+    def _on_ready(self, key: str, msg: codec.WorkerReady) -> None:
+        with self._lock:
+            self.pipeline.ready(msg.stage, str(msg.replica), msg.credits)
+        self._wake.set()
+
+    def _on_alive(self, stage: str, replica: str, up: bool) -> None:
+        if not up:
+            with self._lock:
+                self.pipeline.gone(stage, replica)
+            self._wake.set()
+
+    def run(self, bus: Bus, stop: threading.Event) -> None:
+        self.bus, keys = bus, bus.keys
+        self.outbox = Outbox(self.cfg.outbox, bus.outbox_sender(codec.Sighting), jitter_seed=0)
+        bus.subscribe(keys.acks(MANAGER_ROLE, 0), codec.Ack, lambda k, m: self.outbox.ack(m.write_ids))
+        bus.subscribe(keys.uav("*", "camera"), codec.CameraFrame, self._on_frame)
+        bus.subscribe(keys.perception("done"), codec.PerceptionResult, self._on_done)
+        bus.subscribe(keys.perception("ready"), codec.WorkerReady, self._on_ready)
+        for stage in STAGES:
+            bus.watch_alive(worker_role(stage), lambda r, up, s=stage: self._on_alive(s, r, up))
+        next_stats = time.monotonic() + self.cfg.stats_s
+        try:
+            while not stop.is_set():
+                self._wake.wait(0.05)
+                self._wake.clear()
+                with self._lock:
+                    self.pipeline.expire()
+                    jobs = self.pipeline.dispatch()
+                    sightings, self._sightings = self._sightings, []
+                    observed, self._observed = self._observed, []
+                for stage, replica, job in jobs:
+                    bus.publish(keys.perception("work", stage, replica), job)
+                for key, msg in observed:
+                    bus.publish(key, msg, drop_when_congested=True)
+                if sightings:
+                    self.outbox.put_many((s.write_id, keys.sightings(MANAGER_ROLE, 0), codec.encode(s))
+                                         for s in sightings)
+                self.outbox.pump()
+                if time.monotonic() >= next_stats:
+                    next_stats += self.cfg.stats_s
+                    self._report()
+        finally:
+            self._report()
+            end = time.monotonic() + 3.0  # a short drain; what is unacked stays in the file for the next start
+            while self.outbox.pending() and time.monotonic() < end:
+                self.outbox.pump()
+                time.sleep(0.05)
+            event(bus.log, "outbox closed", **self.outbox.stats())
+            self.outbox.close()
+
+    def _report(self) -> None:
+        with self._lock:
+            stats = self.pipeline.stats()
+        stats.bad_frames += self.bus.counts[f"dropped:{self.bus.keys.uav('*', 'camera')}"]
+        self.bus.publish(self.bus.keys.perception_stats, stats, drop_when_congested=True)
+        print(json.dumps({"perception": stats_dict(stats), "outbox_pending": self.outbox.pending()}), flush=True)
+
+
+def stats_dict(stats: codec.PerceptionStats) -> dict:
+    """The stats as plain JSON numbers (for the launcher and logs; protobuf's own JSON writes uint64 as strings)."""
+    def plain(m) -> dict:
+        return {f.name: getattr(m, f.name) for f in m.DESCRIPTOR.fields if f.type != f.TYPE_MESSAGE}
+
+    return {**plain(stats), "stages": [{k: round(v, 2) if isinstance(v, float) else v for k, v in plain(s).items()}
+                                       for s in stats.stages]}
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    stage: str = rng_field("detect", choices=STAGES)
+    replica: int = rng_field(0, 0, 9999)
+    credits: int = rng_field(2, 1, 64, doc="jobs this worker holds at once (one running, the rest waiting)")
+    threads: int = rng_field(2, 1, 256, doc="torch CPU threads")
+    announce_s: float = rng_field(2.0, 0.05, 3600.0, doc="announce the credits again this often")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def run_worker(bus: Bus, cfg: WorkerConfig, stop: threading.Event) -> dict:
+    """Take jobs until ``stop``; the counts of what was done."""
+    from services.perception.stages import StageWorker
+
+    handler = StageWorker(cfg.stage, cfg.threads)  # models load before the worker announces itself
+    keys, jobs = bus.keys, queue.Queue(maxsize=cfg.credits * 4)
+    counts = {"done": 0, "errors": 0, "overflow": 0}
+
+    def on_job(key: str, job: codec.PerceptionJob) -> None:
+        try:
+            jobs.put_nowait(job)
+        except queue.Full:  # the manager sent more than the credits: its timeout queues the job again
+            counts["overflow"] += 1
+
+    bus.subscribe(keys.perception("work", cfg.stage, cfg.replica), codec.PerceptionJob, on_job)
+    ready = codec.WorkerReady(stage=cfg.stage, replica=cfg.replica, credits=cfg.credits)
+    next_announce = 0.0
+    while not stop.is_set():
+        if time.monotonic() >= next_announce:
+            bus.publish(keys.perception("ready", cfg.stage, cfg.replica), ready)
+            next_announce = time.monotonic() + cfg.announce_s
+        try:
+            job = jobs.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        result = handler.handle(job, cfg.replica)
+        counts["errors" if result.error else "done"] += 1
+        if result.error:
+            event(bus.log, "refused a job", stage=cfg.stage, job=job.job_id, error=result.error)
+        bus.publish(keys.perception("done", cfg.stage, cfg.replica), result)
+    return counts
+
+
+def replica_arg(text: str) -> int:
+    """``--replica``: a number 0-9999, or ``auto`` for one derived from the host name and pid (replicas of a
+    scaled container service share their command line, so they cannot be numbered there)."""
+    import os
+    import socket
+    import zlib
+
+    if text == "auto":
+        return zlib.crc32(f"{socket.gethostname()}/{os.getpid()}".encode()) % 10_000
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither a number nor 'auto'") from None
+
+
+def main_manager(bus_cfg: BusConfig, cfg: ManagerConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or shutdown_event()
+    manager = Manager(cfg)
+    with Bus(bus_cfg, MANAGER_ROLE, 0) as bus:
+        manager.run(bus, stop)
+    return 0
+
+
+def main_worker(bus_cfg: BusConfig, cfg: WorkerConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or shutdown_event()
+    with Bus(bus_cfg, worker_role(cfg.stage), cfg.replica) as bus:
+        event(bus.log, "worker done", **run_worker(bus, cfg, stop))
+    return 0
+
+
+def add_cli(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("perception", help="the perception chain on the bus: the queue manager and stage workers")
+    ps = p.add_subparsers(dest="role", required=True, parser_class=type(p))
+
+    def bus_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--mission", default=None)
+        sp.add_argument("--router", nargs="+", metavar="ENDPOINT")
+
+    def bus_cfg(a: argparse.Namespace) -> BusConfig:
+        return BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None)
+
+    m = ps.add_parser("manager", help="queues, dispatch, tracking and sightings (through an outbox)")
+    bus_args(m)
+    m.add_argument("--outbox", required=True, help="SQLite file for the sightings until the database acks them")
+    m.add_argument("--per-uav", type=positive_int, default=2, help="frames of one UAV waiting at a stage")
+    m.add_argument("--total", type=positive_int, default=64, help="frames waiting at a stage in all")
+    m.add_argument("--resend-s", type=float, default=30.0, help="world seconds before a track is reported again")
+    m.add_argument("--stats-s", type=float, default=1.0)
+    m.set_defaults(func=lambda a: main_manager(bus_cfg(a), ManagerConfig(
+        pipeline=PipelineConfig(per_uav=a.per_uav, total=a.total, resend_s=a.resend_s), outbox=a.outbox,
+        stats_s=a.stats_s)))
+
+    w = ps.add_parser("worker", help="one replica of one stage's models")
+    bus_args(w)
+    w.add_argument("--stage", choices=STAGES, required=True)
+    w.add_argument("--replica", type=replica_arg, default=0,
+                   help="this worker's number within its stage, or 'auto' (from the host name and pid: for scaled "
+                        "containers)")
+    w.add_argument("--credits", type=positive_int, default=2)
+    w.add_argument("--threads", type=positive_int, default=2)
+    w.set_defaults(func=lambda a: main_worker(bus_cfg(a), WorkerConfig(
+        stage=a.stage, replica=a.replica, credits=a.credits, threads=a.threads)))

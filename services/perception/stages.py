@@ -1,0 +1,141 @@
+"""What one perception worker does with a job: the model side of a stage, message in, message out.
+
+A worker process holds the models of one stage and nothing about any UAV (the manager keeps the
+trackers and the encoding cache, see ``pipeline.py``), so any replica can take any job. Bad input
+(a corrupt or empty JPEG, a frame whose size is not what its header says, a frame over
+``MAX_SIDE``) never raises out of :meth:`StageWorker.handle`: the result carries the reason in
+``error``, the manager counts it and the worker goes on with the next job.
+
+Face crops travel to the describe stage with a margin around the face (``CROP_MARGIN`` of its side):
+the emotion net was trained on loose crops (fer adds 10 px) and dlib's landmarks look just outside
+the box, so a tight crop would change both results.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from services.common import codec
+from services.perception.detector import N_KEYPOINTS, DetectorConfig, decode_jpeg
+
+CROP_MARGIN = 0.5  # of the face side, on each side of the face in a crop
+CROP_JPEG_QUALITY = 92
+
+
+class StageWorker:
+    """The models of one stage (loaded once, ~1-3 s) and the job -> result function."""
+
+    def __init__(self, stage: str, threads: int = 2, detector: DetectorConfig | None = None) -> None:
+        if stage not in codec.PERCEPTION_STAGES:
+            raise ValueError(f"stage: {stage!r} is not one of {', '.join(codec.PERCEPTION_STAGES)}")
+        self.stage = stage
+        if stage == "detect":
+            from dataclasses import replace
+
+            from services.perception.detector import PersonDetector
+
+            self.detector = PersonDetector(replace(detector or DetectorConfig(), threads=threads))
+        elif stage == "face":
+            from services.perception.faces import FaceDetector
+
+            self.faces = FaceDetector()
+        else:
+            from services.perception.emotion import EmotionClassifier, EmotionConfig
+            from services.perception.encodings import FaceEncoder
+
+            self.emotions = EmotionClassifier(EmotionConfig(threads=threads))
+            self.encoder = FaceEncoder()
+
+    def handle(self, job: codec.PerceptionJob, replica: int = 0) -> codec.PerceptionResult:
+        t0 = time.perf_counter()
+        out = codec.PerceptionResult(schema=codec.SCHEMA_VERSION, job_id=job.job_id, stage=self.stage, replica=replica)
+        if job.stage != self.stage:
+            out.error = f"a {job.stage} job sent to a {self.stage} worker"
+            return out
+        try:
+            if self.stage == "detect":
+                out.persons.CopyFrom(self._detect(job.frame))
+            elif self.stage == "face":
+                out.faces.CopyFrom(self._face(job.frame, job.persons))
+            else:
+                out.described.extend(self._describe(job.faces))
+        except ValueError as err:  # bad input: reported, counted by the manager; the worker goes on
+            out.error = str(err)[:500]
+        out.busy_ms = (time.perf_counter() - t0) * 1e3
+        return out
+
+    # ------------------------------------------------------------------ stages
+    def _detect(self, frame: codec.CameraFrame) -> codec.PersonBoxes:
+        image = frame_image(frame)
+        found = self.detector.detect(image)
+        return codec.PersonBoxes(schema=codec.SCHEMA_VERSION, tick=frame.tick, uav_id=frame.uav_id, persons=[
+            codec.PersonBoxes.Person(x0=b[0], y0=b[1], x1=b[2], y1=b[3], confidence=c, keypoints=k.ravel().tolist())
+            for b, c, k in zip(found.boxes.tolist(), found.confidence.tolist(), found.keypoints, strict=True)])
+
+    def _face(self, frame: codec.CameraFrame, persons: codec.PersonBoxes) -> codec.FaceCrops:
+        image = frame_image(frame)
+        out = codec.FaceCrops(schema=codec.SCHEMA_VERSION, tick=frame.tick, uav_id=frame.uav_id)
+        if not persons.persons:
+            return out
+        boxes = np.array([[p.x0, p.y0, p.x1, p.y1] for p in persons.persons], np.float64)
+        kps = np.array([person_keypoints(p.keypoints) for p in persons.persons], np.float64)
+        for p, face in zip(persons.persons, self.faces.in_people(image, boxes, kps), strict=True):
+            if face is None:
+                continue
+            crop, (cx, cy) = crop_with_margin(image, face)
+            ok, jpeg = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, CROP_JPEG_QUALITY])
+            if not ok:
+                raise ValueError(f"track {p.track_id}: the face crop could not be encoded")
+            out.faces.append(codec.FaceCrops.Face(track_id=p.track_id, jpeg=jpeg.tobytes(), x0=face[0], y0=face[1],
+                                                  x1=face[2], y1=face[3], crop_x0=cx, crop_y0=cy,
+                                                  confidence=p.confidence))
+        return out
+
+    def _describe(self, faces: codec.FaceCrops) -> list[codec.Described]:
+        from services.perception.emotion import crop_face
+
+        crops, boxes = [], []
+        for f in faces.faces:
+            crop = decode_jpeg(f.jpeg)
+            x0, y0 = round(f.x0 - f.crop_x0), round(f.y0 - f.crop_y0)
+            box = np.array([x0, y0, x0 + round(f.x1 - f.x0), y0 + round(f.y1 - f.y0)], np.int64)
+            if box[2] <= box[0] or box[3] <= box[1]:
+                raise ValueError(f"track {f.track_id}: empty face box")
+            crops.append(crop)
+            boxes.append(box)
+        probs = self.emotions.predict([crop_face(c, (b[0], b[1], b[2] - b[0], b[3] - b[1]))
+                                       for c, b in zip(crops, boxes, strict=True)])
+        out = []
+        for f, c, b, p in zip(faces.faces, crops, boxes, probs, strict=True):
+            d = codec.Described(track_id=f.track_id, emotion_scores=p.tolist())
+            if f.encode:
+                d.encoding.extend(self.encoder.encode(c, b[None])[0].tolist())
+            out.append(d)
+        return out
+
+
+def frame_image(frame: codec.CameraFrame) -> np.ndarray:
+    """The frame's BGR image; ValueError when the JPEG is corrupt or not the size the header says."""
+    image = decode_jpeg(frame.jpeg)
+    if image.shape[:2] != (frame.height, frame.width):
+        raise ValueError(f"frame is {image.shape[1]}x{image.shape[0]} px, its header says {frame.width}x{frame.height}")
+    return image
+
+
+def crop_with_margin(image: np.ndarray, face: Any) -> tuple[np.ndarray, tuple[int, int]]:
+    """The face with ``CROP_MARGIN`` around it (clipped to the image) and the crop's top-left corner."""
+    x0, y0, x1, y1 = (int(v) for v in face)
+    m = int(round(CROP_MARGIN * max(x1 - x0, y1 - y0)))
+    h, w = image.shape[:2]
+    cx0, cy0, cx1, cy1 = max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m)
+    return image[cy0:cy1, cx0:cx1], (cx0, cy0)
+
+
+def person_keypoints(flat: Any) -> np.ndarray:
+    """(17, 3) keypoints from a ``PersonBoxes.Person``'s flat list (zeros, i.e. unknown, when it has none)."""
+    a = np.asarray(flat, np.float64)
+    return a.reshape(N_KEYPOINTS, 3) if a.size == N_KEYPOINTS * 3 else np.zeros((N_KEYPOINTS, 3))
