@@ -142,6 +142,7 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
             "aggregator": ("services.aggregator.service", "federated aggregation as a service on the bus"),
             "db": ("services.db.service", "the shared swarm database: serve (bus + REST), migrate, token"),
             "up": ("services.launch", "start the whole swarm as separate processes and follow the mission"),
+            "chaos": ("services.chaos.run", "a mission under a fault profile beside a fault-free run: report"),
             "perception": ("services.perception.service",
                            "the perception chain on the bus: the queue manager and stage workers"),
             "perceive": ("services.perception.perceive",

@@ -42,6 +42,7 @@ class Service:
     log: Path | None = None
     env: dict | None = None
     on_line: Callable[[str], None] | None = None  # each stdout line, read on a thread (survives restarts)
+    alive: tuple[str, str] | None = None  # (role, id) of its liveliness token, for whoever watches it come back
 
     def start(self, stdout: int | None = None) -> None:
         err = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 - lives with the process
@@ -95,12 +96,15 @@ def last_round(log: Path) -> int:
 
 
 def start_router(logs: Path) -> tuple[Service, str]:
-    svc = Service("router", [*CLI, "router", "--listen", "tcp/127.0.0.1:0"], restartable=False, log=logs / "router.log")
+    """A router on a free loopback port; restartable on that same port (the clients reconnect by themselves)."""
+    svc = Service("router", [*CLI, "router", "--listen", "tcp/127.0.0.1:0"], restartable=True, log=logs / "router.log")
     svc.start(stdout=subprocess.PIPE)
     line = svc.proc.stdout.readline()
     if not line:
         raise RuntimeError("router: did not start (see its log)")
-    return svc, json.loads(line)["endpoints"][0]
+    endpoint = json.loads(line)["endpoints"][0]
+    svc.argv[svc.argv.index("--listen") + 1] = endpoint
+    return svc, endpoint
 
 
 def db_tokens(out: Path) -> dict[str, str]:
@@ -124,7 +128,7 @@ def start_db(m: Mission, bus: list[str], scen: list[str]) -> tuple[Service, str]
     env = db_tokens(m.out)
     svc = Service("db", [*CLI, "db", "serve", *bus, "--scenario", scen[1], "--db",
                          f"sqlite:///{(m.out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
-                  restartable=True, log=m.out / "db.log")
+                  restartable=True, log=m.out / "db.log", alive=("db", "0"))
     svc.env = {**os.environ, **env}
     svc.start(stdout=subprocess.PIPE)
     line = svc.proc.stdout.readline()
@@ -191,14 +195,44 @@ def perception_services(m: Mission, bus: list[str], sink: Callable[[str], None])
     machine also runs the swarm."""
     manager = Service("perception manager", [*CLI, "perception", "manager", *bus, "--outbox",
                                              str(m.out / "perception-outbox.sqlite"), "--stats-s", "1"],
-                      True, log=m.out / "perception.log", on_line=sink)
+                      True, log=m.out / "perception.log", on_line=sink, alive=("perception", "0"))
     stages = [("detect", r) for r in range(m.detectors)] + [("face", 0), ("describe", 0)]
     return [manager, *(Service(f"perception {st} {r}", [*CLI, "perception", "worker", *bus, "--stage", st,
                                                         "--replica", str(r), "--threads", "1"],
-                               True, log=m.out / f"perception-{st}-{r}.log") for st, r in stages)]
+                               True, log=m.out / f"perception-{st}-{r}.log", alive=(f"perception-{st}", str(r)))
+                       for st, r in stages)]
 
 
-def up(m: Mission, console: Console | None = None) -> int:
+class LaunchHook:
+    """What the fault harness (``dreus chaos``) plugs into a mission; every method is a no-op here.
+
+    ``router_started`` may return another endpoint for the ground station (the database and the
+    aggregator), e.g. a proxy in front of the router that can cut them off; ``started`` gets the
+    services by name (and the database's URL) once they run; ``step`` is called about five times a
+    second while the mission runs, from the launcher's own loop (which restarts what dies);
+    ``finished`` before everything is stopped, ``closed`` after."""
+
+    def router_started(self, endpoint: str) -> str:
+        return endpoint
+
+    def command(self, name: str, argv: list[str]) -> list[str]:
+        """The command line a service is started (and restarted) with: e.g. wrapped into a network namespace."""
+        return argv
+
+    def started(self, services: dict[str, Service], db_url: str) -> None:
+        pass
+
+    def step(self) -> None:
+        pass
+
+    def finished(self) -> None:
+        pass
+
+    def closed(self) -> None:
+        """Every service has stopped."""
+
+
+def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = None) -> int:
     from services.common.config import ConfigError
     from services.common.keys import check_name
     from services.common.process import check_endpoint
@@ -224,10 +258,11 @@ def up(m: Mission, console: Console | None = None) -> int:
         router_svc, m.router = start_router(m.out)
         services.append(router_svc)
     bus = ["--router", m.router, "--mission", m.mission]
+    ground = ["--router", hook.router_started(m.router) if hook else m.router, "--mission", m.mission]
     scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
     db_url, outbox, seen = "", [], PerceptionProgress()
     if m.db:  # first, so that the env's outbox finds its receiver
-        db_svc, db_url = start_db(m, bus, scen)
+        db_svc, db_url = start_db(m, ground, scen)
         services.append(db_svc)
         outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
         console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.txt'} unless DREUS_DB_TOKENS)")
@@ -237,19 +272,25 @@ def up(m: Mission, console: Console | None = None) -> int:
         outbox += ["--camera", "--camera-every", str(m.camera_every)]
         services += perception_services(m, bus, seen.line)
     if m.aggregator != "none":
-        services.append(Service("aggregator", [*CLI, "aggregator", *bus, "--aggregator", m.aggregator,
+        services.append(Service("aggregator", [*CLI, "aggregator", *ground, "--aggregator", m.aggregator,
                                                "--state", str(m.out / "aggregator.pt")], True,
-                                log=m.out / "aggregator.log"))
+                                log=m.out / "aggregator.log", alive=("aggregator", "0")))
     for lo in range(0, world.uavs, m.per_process):
         ids = f"{lo}-{min(lo + m.per_process, world.uavs) - 1}"
         extra = ["--checkpoint", m.checkpoint] if m.checkpoint else []
         services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
-                                               "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log"))
+                                               "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log",
+                                alive=("uavproc", ids)))
     env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
-                          "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log")
+                          "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log",
+                  alive=("env", "0"))
+    for s in [*services, env] if hook else []:
+        s.argv = hook.command(s.name, s.argv)
     for s in services:
         if s.proc is None:
             s.start()
+    if hook:
+        hook.started({s.name: s for s in [*services, env]}, db_url)
     if m.perception == "real":  # frames sent before the models are loaded would only be dropped
         with console.status("perception: loading the models"):
             if not seen.wait_ready(timeout_s=120.0):
@@ -267,6 +308,8 @@ def up(m: Mission, console: Console | None = None) -> int:
                                      last="starting")
             while env.proc.poll() is None and failed is None:
                 time.sleep(0.2)
+                if hook:
+                    hook.step()
                 if rows:
                     r = rows[-1]
                     progress.update(task, completed=len(rows), last=(
@@ -285,8 +328,12 @@ def up(m: Mission, console: Console | None = None) -> int:
     except KeyboardInterrupt:
         failed = "interrupted"
     finally:
+        if hook:
+            hook.finished()
         for s in reversed(services):
             s.stop()
+        if hook:
+            hook.closed()
     (m.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if failed == "interrupted":
         return 130

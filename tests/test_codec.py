@@ -26,7 +26,7 @@ from services.common.codec import (
     encode,
     encoding_of,
 )
-from services.common.pb.dreus.v1 import db_pb2, fl_pb2, perception_pb2, world_pb2
+from services.common.pb.dreus.v1 import chaos_pb2, db_pb2, fl_pb2, perception_pb2, world_pb2
 
 REPO = Path(__file__).resolve().parents[1]
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(40))  # only the start-of-image marker is checked
@@ -77,6 +77,9 @@ SAMPLES: dict[str, Callable[[], Message]] = {
         faces=SAMPLES["dreus.v1.FaceCrops"](), described=[perception_pb2.Described(
             track_id=7, emotion_scores=[0.1, 0.0, 0.2, 0.3, 0.2, 0.1, 0.1], encoding=[i / 128 for i in range(128)])],
         busy_ms=3.5, error="corrupt"),
+    "dreus.v1.LinkRules": lambda: chaos_pb2.LinkRules(schema=1, version=3, rules=[chaos_pb2.LinkRules.Rule(
+        role="uav", pattern="dreus/m1/uav/**", drop=0.3, delay_ms=200, jitter_ms=100, stall=True, cut=True,
+        keep_order=True)]),
     "dreus.v1.WorkerReady": lambda: perception_pb2.WorkerReady(schema=1, stage="detect", replica=1, credits=2),
     "dreus.v1.PerceptionStats": lambda: perception_pb2.PerceptionStats(
         schema=1, frames_in=10, sightings=4, bad_frames=1, stages=[perception_pb2.PerceptionStats.Stage(
@@ -109,7 +112,7 @@ SAMPLES: dict[str, Callable[[], Message]] = {
 
 def test_every_payload_is_registered_with_schema_as_field_one() -> None:
     assert set(MESSAGES) == set(SAMPLES)
-    for module in (world_pb2, perception_pb2, db_pb2, fl_pb2):
+    for module in (world_pb2, perception_pb2, db_pb2, fl_pb2, chaos_pb2):
         for desc in module.DESCRIPTOR.message_types_by_name.values():
             if desc.full_name in PARTS:
                 assert "schema" not in desc.fields_by_name
@@ -297,6 +300,12 @@ INVALID = {
     "result emotions": (lambda: perception_pb2.PerceptionResult(schema=1, stage="describe", described=[
         perception_pb2.Described(track_id=1, emotion_scores=[0.5] * 3)]), "3 emotion scores"),
     "ready stage": (_with("dreus.v1.WorkerReady", stage=""), "stage ''"),
+    "link rule drop": (lambda: chaos_pb2.LinkRules(schema=1, rules=[chaos_pb2.LinkRules.Rule(
+        role="uav", pattern="dreus/**", drop=1.5)]), "drop: must be in"),
+    "link rule pattern": (lambda: chaos_pb2.LinkRules(schema=1, rules=[chaos_pb2.LinkRules.Rule(
+        role="uav", pattern="a//b")]), "empty chunk"),
+    "link rule role": (lambda: chaos_pb2.LinkRules(schema=1, rules=[chaos_pb2.LinkRules.Rule(pattern="a")]),
+                       "without a role"),
     "person box": (_bad_person(x0=50.0), "out of order"),
     "person confidence": (_bad_person(confidence=1.5), "confidence 1.5"),
     "person keypoints": (_bad_person(keypoints=[1.0, 2.0]), "triples"),

@@ -267,3 +267,16 @@ def test_put_many_is_one_transaction_and_dedups(tmp_path: Path) -> None:
             box.put_many([("w10", "k", b"x"), ("w11", "", b"x")])  # checked before anything is stored
         assert box.pending() == 6 and box.pump() == 6
         assert sorted(sent) == sorted([f"w{i}" for i in range(5)] + ["w9"])
+
+
+def test_the_ledger_keeps_every_write_id_after_acks_and_reopening(tmp_path: Path) -> None:
+    sent: list[str] = []
+    with Outbox(tmp_path / "o.sqlite", lambda w, k, p: sent.append(w)) as box:
+        box.put("k/a", b"1", write_id="w1")
+        assert box.put_many([("w2", "k/b", b"2"), ("w1", "k/a", b"1"), ("w3", "k/b", b"3")]) == 2
+        box.pump()
+        box.ack(["w1", "w2", "w3"])
+        assert box.pending() == 0
+    with Outbox(tmp_path / "o.sqlite", lambda w, k, p: None) as box:
+        assert sorted(box.ledger()) == [("w1", "k/a"), ("w2", "k/b"), ("w3", "k/b")]
+        assert box.stats()["put"] == 0  # the ledger is history, not this session's counters

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import torch
-from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from services.common.config import ConfigError, check, rng_field
@@ -147,7 +146,10 @@ def _match(stacked: Model, reference: Model) -> Model:
         ref, feats = _units(reference[f"w{layer}"], reference[f"b{layer}"]).double(), _units(w, b).double()
         # cost[a, j, i]: squared distance between reference unit j and agent a's unit i
         cost = torch.cdist(ref.expand(feats.shape[0], -1, -1), feats).square().cpu().numpy()
-        # the Hungarian itself is scipy, one call per agent; col[j] = agent unit placed in slot j
+        # the Hungarian itself is scipy, one call per agent; col[j] = agent unit placed in slot j (imported here:
+        # scipy.optimize costs every UAV process ~0.4 s of start-up, and only FedMA needs it)
+        from scipy.optimize import linear_sum_assignment
+
         perm = torch.stack([torch.as_tensor(linear_sum_assignment(c)[1]) for c in cost]).to(w.device)
         out[f"w{layer}"] = w.gather(2, perm.unsqueeze(1).expand(-1, w.shape[1], -1))
         out[f"b{layer}"] = b.gather(1, perm)

@@ -12,6 +12,9 @@ module is the only place that touches the Zenoh API:
   logged (rate-limited) and never reaches the handler; a handler that raises is counted and logged;
   the service keeps running either way;
 - a liveliness token ``dreus/{m}/alive/{role}/{id}`` for as long as the session is open;
+- under the fault harness (``DREUS_CHAOS=1`` in the environment, set by ``dreus chaos``) every
+  session gets a seeded link shaper and follows the rules for its role published on
+  ``dreus/{m}/chaos/links``, so faults reach every service without any of them knowing;
 - services end on ``process.shutdown_event()`` (SIGTERM / SIGINT); their ``with Bus`` closes the
   session (a Zenoh process that does not close its session never exits).
 """
@@ -22,6 +25,7 @@ import contextlib
 import json
 import logging
 import os
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -35,7 +39,7 @@ from services.common.config import ConfigError, check, rng_field
 from services.common.keys import Keys, check_name
 from services.common.logs import event, get_logger
 from services.common.process import DEFAULT_ENDPOINT, check_endpoint
-from services.common.shaper import LinkShaper
+from services.common.shaper import LinkRule, LinkShaper
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,10 @@ def zenoh_config(cfg: BusConfig, connect_timeout_ms: int = 1000) -> zenoh.Config
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
         conf.insert_json5("connect/timeout_ms", str(connect_timeout_ms))
+        # after a lost router, try again every 0.2 s growing to 1 s at most (Zenoh's default backoff grows
+        # further, which left some clients off the bus for tens of seconds after a router restart)
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 200, "period_max_ms": 1000,
+                                                       "period_increase_factor": 1.5}))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -111,6 +119,7 @@ class Bus:
         self._last_warn: dict[str, float] = {}
         self._publishers: dict[str, Any] = {}
         self._declared: list[Any] = []
+        self._resync_stops: list[threading.Event] = []
         self.session: zenoh.Session | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -132,12 +141,44 @@ class Bus:
                     warned = True
                 time.sleep(0.2)
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.role, self.ident)))
+        if os.environ.get("DREUS_CHAOS") == "1":
+            self._follow_chaos(int(os.environ.get("DREUS_CHAOS_SEED", "0")))
         event(self.log, "on the bus", mission=self.cfg.mission, router=list(self.cfg.connect))
         return self
+
+    def _follow_chaos(self, seed: int) -> None:
+        """A link shaper driven by the harness's ``LinkRules`` (the newest version wins), and a thread that
+        releases delayed messages when they are due even if this service publishes nothing more."""
+        if self.shaper is None:
+            self.shaper = LinkShaper(seed=seed)
+        shaper, version = self.shaper, [0]
+
+        def on_rules(key: str, msg: codec.LinkRules) -> None:
+            if msg.version <= version[0]:
+                return
+            version[0] = msg.version
+            shaper.set_rules([LinkRule(r.pattern, r.drop, r.delay_ms, r.jitter_ms, r.stall, r.cut, r.keep_order)
+                              for r in msg.rules if r.role in (self.role, "*")])
+            self.counts["chaos_rules"] = msg.version
+
+        self.subscribe(self.keys.chaos_links, codec.LinkRules, on_rules)
+        stop = threading.Event()
+
+        def flusher() -> None:
+            while not stop.wait(0.01):
+                with contextlib.suppress(Exception):  # the session may be closing
+                    shaper.flush()
+
+        threading.Thread(target=flusher, daemon=True, name="chaos-flush").start()
+        self._stop_flusher = stop
 
     def close(self) -> None:
         if self.session is None:
             return
+        if getattr(self, "_stop_flusher", None) is not None:
+            self._stop_flusher.set()
+        for stop in self._resync_stops:
+            stop.set()
         for entity in reversed(self._declared):
             with contextlib.suppress(Exception):  # already gone with the session
                 entity.undeclare()
@@ -260,14 +301,47 @@ class Bus:
         replies = self.session.liveliness().get(self.keys.alive(role), timeout=1.0)
         return {self.keys.last_chunk(r.ok.key_expr) for r in replies if r.ok is not None}
 
-    def watch_alive(self, role: str, callback: Callable[[str, bool], None]) -> None:
-        """``callback(id, is_alive)`` whenever a ``role`` process appears or disappears."""
+    def watch_alive(self, role: str, callback: Callable[[str, bool], None], resync_s: float = 1.0) -> None:
+        """``callback(id, is_alive)`` whenever a ``role`` process appears or disappears.
+
+        Besides the liveliness subscriber, a thread asks who is alive every ``resync_s`` and reports
+        the differences: after a router restart the re-declared subscriber is not sent the tokens that
+        came back before it (found by the fault harness: the env went on with no UAV), so events alone
+        are not enough. ``callback`` may therefore see an id reported alive twice; it must be idempotent."""
+        known: set[str] = set()
+        lock = threading.Lock()
+
+        def report(ident: str, up: bool) -> None:
+            with lock:
+                if (ident in known) == up:
+                    return
+                (known.add if up else known.discard)(ident)
+            callback(ident, up)
 
         def on_token(sample: zenoh.Sample) -> None:
-            callback(self.keys.last_chunk(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            report(self.keys.last_chunk(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
         self._declared.append(self.session.liveliness().declare_subscriber(
             self.keys.alive(role), on_token, history=True))
+        stop = threading.Event()
+        self._resync_stops.append(stop)
+
+        def resync() -> None:
+            missing: set[str] = set()  # gone only when missing from two answers running (an answer can race
+            while not stop.wait(resync_s):  # with a token that has just come)
+                try:
+                    now = self.alive(role)
+                except Exception:  # noqa: BLE001 - no router right now: try again next time
+                    continue
+                with lock:
+                    gone, new = known - now, now - known
+                for ident in new:
+                    report(ident, True)
+                for ident in gone & missing:
+                    report(ident, False)
+                missing = gone
+
+        threading.Thread(target=resync, daemon=True, name=f"alive-{role}").start()
 
     def stats(self) -> dict[str, int]:
         out = dict(self.counts)

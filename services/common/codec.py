@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 from google.protobuf import message as _pb_message
 
-from services.common.pb.dreus.v1 import db_pb2, fl_pb2, perception_pb2, world_pb2
+from services.common.pb.dreus.v1 import chaos_pb2, db_pb2, fl_pb2, perception_pb2, world_pb2
 from services.env.actions import N_ACTIONS
 
 if TYPE_CHECKING:
@@ -78,8 +78,9 @@ KnownSurvivors = db_pb2.KnownSurvivors
 Tensor = fl_pb2.Tensor
 LocalModel = fl_pb2.LocalModel
 GlobalModel = fl_pb2.GlobalModel
+LinkRules = chaos_pb2.LinkRules
 
-_MODULES = (world_pb2, perception_pb2, db_pb2, fl_pb2)
+_MODULES = (world_pb2, perception_pb2, db_pb2, fl_pb2, chaos_pb2)
 _JPEG_SOI = b"\xff\xd8\xff"
 _BIG_ENDIAN = sys.byteorder == "big"
 
@@ -282,6 +283,20 @@ def _perception_result(m: Any) -> str | None:
             return f"track {d.track_id}: a non-finite number"
     parts = [p for p in (m.persons, m.faces) if p.ByteSize()]
     return next((r for r in map(problem, parts) if r is not None), None)
+
+
+@validator(LinkRules)
+def _link_rules(m: Any) -> str | None:
+    from services.common.shaper import LinkRule
+
+    for r in m.rules:
+        try:
+            LinkRule(r.pattern, r.drop, r.delay_ms, r.jitter_ms, r.stall, r.cut, r.keep_order)
+        except ValueError as err:
+            return f"rule for {r.role or '?'} on {r.pattern!r}: {err}"
+        if not r.role:
+            return f"rule on {r.pattern!r} without a role (use '*' for all)"
+    return None
 
 
 @validator(WorkerReady)

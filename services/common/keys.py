@@ -22,6 +22,7 @@ dreus/{m}/db/survivors              db -> any (get)   the known survivors
 dreus/{m}/fl/local/{id}             uav -> aggregator local Q-network
 dreus/{m}/fl/global                 aggregator -> uav global Q-network
 dreus/{m}/alive/{role}/{id}         liveliness tokens: who is up
+dreus/{m}/chaos/links               chaos -> all      link shaper rules in force (fault injection)
 ```
 Writes that must reach the database (sightings, cells, damage) are put on a key that names their
 sender (``.../{role}/{id}``): the database acks each one on that sender's ``acks`` key, and access
@@ -130,6 +131,10 @@ class Keys:
     @property
     def fl_global(self) -> str:
         return f"{self.root}/fl/global"
+
+    @property
+    def chaos_links(self) -> str:
+        return f"{self.root}/chaos/links"
 
     def alive(self, role: str = "*", ident: int | str = "*") -> str:
         r = "*" if role == "*" else check_name("role", role)

@@ -16,6 +16,10 @@ The pattern is the classic transactional outbox:
 Neither class knows about Zenoh: ``send`` and the ack path are plain callables and method calls,
 so the behaviour is tested without a network and the bus layer wires them to keys.
 
+The ``ledger`` table keeps every write id the outbox ever accepted, with its key and no payload
+(tens of bytes a write): an audit of what a node produced, which the fault harness compares with
+the database's applied writes to prove that nothing acked was lost and nothing applied twice.
+
 Durability choice: WAL journal with ``synchronous=FULL``. WAL with ``NORMAL`` survives a process
 crash but may lose the last commits on power loss or kernel panic, which on a UAV (battery
 cut, hard landing) is a real failure mode, and a lost ``put`` or a lost receiver record after an ack
@@ -52,6 +56,11 @@ CREATE TABLE IF NOT EXISTS outbox (
     next_try REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS outbox_next_try ON outbox(next_try);
+CREATE TABLE IF NOT EXISTS ledger (
+    write_id TEXT PRIMARY KEY,
+    key      TEXT NOT NULL,
+    created  REAL NOT NULL
+) WITHOUT ROWID;
 """
 
 
@@ -159,6 +168,8 @@ class Outbox:
                     "INSERT OR IGNORE INTO outbox (write_id, key, payload, created, attempts, next_try) "
                     "VALUES (?, ?, ?, ?, 0, ?)",  # created: wall clock, for humans; next_try: on clock
                     (wid, key, bytes(payload), time.time(), self._clock()))
+                c.execute("INSERT OR IGNORE INTO ledger (write_id, key, created) VALUES (?, ?, ?)",
+                          (wid, key, time.time()))
             self._counts["put"] += cur.rowcount
         return wid
 
@@ -177,7 +188,9 @@ class Outbox:
             with _tx(conn) as c:
                 c.executemany("INSERT OR IGNORE INTO outbox (write_id, key, payload, created, attempts, next_try) "
                               "VALUES (?, ?, ?, ?, 0, ?)", rows)
-            added = conn.total_changes - before
+                added = conn.total_changes - before
+                c.executemany("INSERT OR IGNORE INTO ledger (write_id, key, created) VALUES (?, ?, ?)",
+                              [(w, k, t) for w, k, _, t, _ in rows])
             self._counts["put"] += added
         return added
 
@@ -249,6 +262,11 @@ class Outbox:
         with self._lock:
             t = self._db().execute("SELECT MIN(next_try) FROM outbox").fetchone()[0]
         return None if t is None else float(t)
+
+    def ledger(self) -> list[tuple[str, str]]:
+        """``(write_id, key)`` of every write this outbox file ever accepted, in the order they came."""
+        with self._lock:
+            return self._db().execute("SELECT write_id, key FROM ledger ORDER BY created, write_id").fetchall()
 
     def stats(self) -> dict[str, int]:
         """Counters since this object was opened (put, sent, resent, acked, send_errors) and pending."""

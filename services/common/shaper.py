@@ -199,40 +199,62 @@ class LinkShaper:
         """Shape one message: returns "sent", "delayed", "held" or "dropped".
 
         An exception from ``send`` on the immediate path propagates, as it would without a shaper.
+        Sends happen outside the shaper's lock: a put that blocks (a link down, Zenoh's BLOCK
+        congestion control) must not stop other threads of the service from shaping, nor the
+        reconnection callbacks that would unblock it (found by the fault harness: holding the lock
+        there kept a UAV process off the bus for many seconds after a router restart).
         """
         with self._lock:
             now = self._clock()
-            self.flush(now)
-            rule = self.rule_for(key)
-            if rule is None:
-                send(key, payload)
-                self._count(NO_RULE, "sent")
-                return "sent"
-            rng = self._rngs.get((rule.pattern, key))
-            if rng is None:
-                rng = random.Random(_stream_seed(self.seed, rule.pattern, key))
-                self._rngs[(rule.pattern, key)] = rng
-            u_drop, u_jitter = rng.random(), rng.random()  # always two draws: settings never shift the stream
-            if rule.cut or (not rule.stall and u_drop < rule.drop):
-                self._count(rule.pattern, "dropped")
-                return "dropped"
-            item = _Queued(0.0, next(self._seq), key, bytes(payload), send, rule.pattern)
-            if rule.stall:
-                self._held.append(item)
-                self._count(rule.pattern, "held")
-                return "held"
-            if not rule.delays:
-                send(key, payload)
-                self._count(rule.pattern, "sent")
-                return "sent"
-            delay_s = max(0.0, rule.delay_ms + (2.0 * u_jitter - 1.0) * rule.jitter_ms) / 1000.0
-            item.due = now + delay_s
-            if rule.keep_order:
-                item.due = max(item.due, self._last_due.get(rule.pattern, -math.inf))
-                self._last_due[rule.pattern] = item.due
-            heapq.heappush(self._delayed, item)
-            self._count(rule.pattern, "delayed")
-            return "delayed"
+            due = self._take_due(now)
+            verdict = self._judge(key, payload, send, now)
+        for item in due:
+            self._release(item)
+        if verdict == "send":
+            send(key, payload)
+            with self._lock:
+                self._count(self._pattern_of(key), "sent")
+            return "sent"
+        return verdict
+
+    def _pattern_of(self, key: str) -> str:
+        rule = self.rule_for(key)
+        return NO_RULE if rule is None else rule.pattern
+
+    def _judge(self, key: str, payload: bytes, send: SendFn, now: float) -> str:
+        """Under the lock: "send" (now, by the caller), or the message is dropped, held or delayed here."""
+        rule = self.rule_for(key)
+        if rule is None:
+            return "send"
+        rng = self._rngs.get((rule.pattern, key))
+        if rng is None:
+            rng = random.Random(_stream_seed(self.seed, rule.pattern, key))
+            self._rngs[(rule.pattern, key)] = rng
+        u_drop, u_jitter = rng.random(), rng.random()  # always two draws: settings never shift the stream
+        if rule.cut or (not rule.stall and u_drop < rule.drop):
+            self._count(rule.pattern, "dropped")
+            return "dropped"
+        item = _Queued(0.0, next(self._seq), key, bytes(payload), send, rule.pattern)
+        if rule.stall:
+            self._held.append(item)
+            self._count(rule.pattern, "held")
+            return "held"
+        if not rule.delays:
+            return "send"
+        delay_s = max(0.0, rule.delay_ms + (2.0 * u_jitter - 1.0) * rule.jitter_ms) / 1000.0
+        item.due = now + delay_s
+        if rule.keep_order:
+            item.due = max(item.due, self._last_due.get(rule.pattern, -math.inf))
+            self._last_due[rule.pattern] = item.due
+        heapq.heappush(self._delayed, item)
+        self._count(rule.pattern, "delayed")
+        return "delayed"
+
+    def _take_due(self, now: float) -> list[_Queued]:
+        out = []
+        while self._delayed and self._delayed[0].due <= now:
+            out.append(heapq.heappop(self._delayed))
+        return out
 
     def flush(self, now: float | None = None) -> int:
         """Send every delayed message due at ``now``, in due-time order; return how many were sent.
@@ -241,11 +263,8 @@ class LinkShaper:
         lost, like a failed put; the other messages are still released.
         """
         with self._lock:
-            now = self._clock() if now is None else now
-            n = 0
-            while self._delayed and self._delayed[0].due <= now:
-                n += self._release(heapq.heappop(self._delayed))
-            return n
+            due = self._take_due(self._clock() if now is None else now)
+        return sum(self._release(item) for item in due)
 
     def next_due(self) -> float | None:
         """When the next delayed message is due (on ``clock``), or None: how long a timer may sleep."""
@@ -287,8 +306,8 @@ class LinkShaper:
             heapq.heapify(kept)
             still_held.sort(key=lambda q: q.seq)
             self._held, self._delayed = still_held, kept
-            for item in release:
-                self._release(item)
+        for item in release:  # outside the lock, like every send
+            self._release(item)
 
     def stats(self) -> dict[str, dict[str, int]]:
         """Counters per rule pattern (``NO_RULE`` for unshaped keys): sent, dropped, delayed, held.
@@ -300,13 +319,16 @@ class LinkShaper:
 
     # ------------------------------------------------------------------ internals
     def _release(self, item: _Queued) -> int:
+        """Send one queued message (outside the lock) and count it (inside)."""
         try:
             item.send(item.key, item.payload)
         except Exception as exc:  # noqa: BLE001 - one bad send must not stall the others
-            self.send_errors += 1
+            with self._lock:
+                self.send_errors += 1
             log.warning("shaper: releasing %s failed: %s: %s", item.key, type(exc).__name__, exc)
             return 0
-        self._count(item.pattern, "sent")
+        with self._lock:
+            self._count(item.pattern, "sent")
         return 1
 
     def _count(self, pattern: str, what: str) -> None:

@@ -165,8 +165,11 @@ class EnvService:
                                                world_time_s=(self.tick + 1) * self.world_cfg.step_s))
         expected = self._send_obs(obs, episode)
         tick = self.tick
-        self._wait(lambda: all(self._actions.get(i, (0, 0))[0] == tick for i in expected),
-                   cfg.deadline_ms / 1000, threading.Event())
+        if expected:
+            self._wait(lambda: all(self._actions.get(i, (0, 0))[0] == tick for i in expected),
+                       cfg.deadline_ms / 1000, threading.Event())
+        else:  # no UAV on the bus (all lost, or the router down): the world still moves at the deadline's pace
+            self._wait(lambda: bool(self._alive), cfg.deadline_ms / 1000, threading.Event())
         actions = np.full(self.world.n_agents, HOVER, dtype=np.intp)
         with self._cond:
             for i, (t, a) in self._actions.items():
