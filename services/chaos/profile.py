@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common.config import ConfigError, check, from_mapping, read_yaml, rng_field
+from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, rng_field
 from services.common.shaper import LinkRule
 
 KINDS = ("link", "proxy", "partition", "kill", "router_restart", "loss")
@@ -111,14 +111,7 @@ NO_FAULTS = Profile("none", (), "the fault-free run")
 
 
 def profile_path(name_or_path: str) -> Path:
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        return path
-    candidate = PROFILE_DIR / f"{name_or_path}.yaml"
-    if not candidate.exists():
-        known = sorted(p.stem for p in PROFILE_DIR.glob("*.yaml"))
-        raise ConfigError(f"profile: unknown profile {name_or_path!r} (known: {', '.join(known)})")
-    return candidate
+    return preset_path(name_or_path, PROFILE_DIR, "profile")
 
 
 def load_profile(name_or_path: str) -> Profile:

@@ -112,3 +112,16 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} must be at least 1")
     return value
+
+
+def preset_path(name_or_path: str, folder: Path, what: str) -> Path:
+    """A preset by name (``folder/NAME.yaml``) or a path to a YAML file; ConfigError naming ``what`` and the known
+    presets when the name is unknown. Scenarios and fault profiles are both found this way."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        return path
+    candidate = folder / f"{name_or_path}.yaml"
+    if not candidate.exists():
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(f"{what}: unknown preset {name_or_path!r} (known: {', '.join(known)})")
+    return candidate

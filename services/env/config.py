@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.common.config import ConfigError, check, from_mapping, read_yaml, rng_field
+from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, rng_field
 
 DISASTERS = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
 SPAWNS = ("random", "base")
@@ -92,14 +92,7 @@ class WorldConfig:
 
 def scenario_path(name_or_path: str) -> Path:
     """Resolve a preset name (``small``) or a path to a scenario YAML file."""
-    path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") or path.exists():
-        return path
-    candidate = SCENARIO_DIR / f"{name_or_path}.yaml"
-    if not candidate.exists():
-        known = sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
-        raise ConfigError(f"scenario: unknown preset {name_or_path!r} (known: {', '.join(known)})")
-    return candidate
+    return preset_path(name_or_path, SCENARIO_DIR, "scenario")
 
 
 def load_scenario(name_or_path: str, **overrides: Any) -> WorldConfig:
