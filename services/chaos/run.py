@@ -181,13 +181,15 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="sim (default: light on 2 cores), or the real camera chain")
     p.add_argument("--deadline-ms", type=int, default=500)
     p.add_argument("--k", type=int, default=1)
+    p.add_argument("--recovery-s", type=float, default=5.0, help="a restarted service must be back within this")
     p.add_argument("--no-baseline", action="store_true", help="skip the fault-free run")
     p.add_argument("--out", default="runs/chaos")
 
     def run(a: argparse.Namespace) -> int:
         cfg = ChaosConfig(profile=a.profile, scenario=a.scenario, uavs=a.uavs, seed=a.seed, episodes=a.episodes,
                           per_process=a.per_process, time_scale=a.time_scale, perception=a.perception,
-                          deadline_ms=a.deadline_ms, k=a.k, baseline=not a.no_baseline, out=Path(a.out))
+                          deadline_ms=a.deadline_ms, k=a.k, recovery_s=a.recovery_s, baseline=not a.no_baseline,
+                          out=Path(a.out))
         load_profile(cfg.profile)  # a bad profile is a one-line error before anything starts
         return chaos(cfg)
 
