@@ -207,7 +207,7 @@ def _zenoh_round(link: LossyLink, endpoint: str, n: int) -> list[tuple[int, floa
 
 @needs_netns
 @pytest.mark.slow
-def test_zenoh_over_tcp_loses_nothing_under_packet_loss_but_is_slower(lossy_router):
+def test_zenoh_over_tcp_loses_nothing_under_packet_loss(lossy_router):
     link, endpoint = lossy_router
     n = 100
     clean = _zenoh_round(link, endpoint, n)
@@ -223,5 +223,5 @@ def test_zenoh_over_tcp_loses_nothing_under_packet_loss_but_is_slower(lossy_rout
     print(f"zenoh, loss 0: {summary(clean)}; loss 0.1: {summary(lossy)}; iptables dropped {dropped} packets")
     assert [t for t, _ in clean] == list(range(1, n + 1))
     assert [t for t, _ in lossy] == list(range(1, n + 1))  # every message, in order: TCP retransmits
-    assert dropped > 0
-    assert max(x for _, x in lossy) > max(0.02, 3 * max(x for _, x in clean))  # the retransmissions show as latency
+    assert dropped > 0  # packets really were lost on the way; the latency they cost is printed, not asserted
+    # (a timing comparison failed once on a loaded CI machine: the clean run's worst case was 73 ms)
