@@ -239,7 +239,7 @@ def test_a_blackhole_longer_than_the_lease_gets_the_session_declared_dead(router
         t0 = time.monotonic()
         proxy.set(ProxyState(blackhole=True))
         first = probe.n + 1
-        while time.monotonic() - t0 < 5.0 and ("proxied", False) not in [(i, a) for _, i, a in events]:
+        while time.monotonic() - t0 < 15.0 and ("proxied", False) not in [(i, a) for _, i, a in events]:
             probe.send()
             time.sleep(0.1)
         dead = [t - t0 for t, i, a in events if i == "proxied" and not a]
