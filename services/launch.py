@@ -284,8 +284,9 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
                           "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log",
                   alive=("env", "0"))
-    for s in [*services, env] if hook else []:
-        s.argv = hook.command(s.name, s.argv)
+    if hook:
+        for s in [*services, env]:
+            s.argv = hook.command(s.name, s.argv)
     for s in services:
         if s.proc is None:
             s.start()
@@ -306,11 +307,13 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
                       TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console) as progress:
             task = progress.add_task(f"mission {m.mission}: {world.uavs} UAVs on {world.name}", total=m.episodes,
                                      last="starting")
+            next_text = 0.0  # the text reads the aggregator's log and asks the database: once a second is plenty
             while env.proc.poll() is None and failed is None:
                 time.sleep(0.2)
                 if hook:
                     hook.step()
-                if rows:
+                if rows and time.monotonic() >= next_text:
+                    next_text = time.monotonic() + 1.0
                     r = rows[-1]
                     progress.update(task, completed=len(rows), last=(
                         f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import fnmatch
-import json
 import signal
 import sqlite3
 import threading
@@ -254,7 +253,3 @@ class ChaosHook(LaunchHook):
                 "restarts": [{k: v for k, v in r.items() if k != "watch"} for r in self.restarts],
                 "proxy": self.proxy.stats() if self.proxy is not None else {},
                 "netns": {"used": self.link is not None, "packets_dropped": self.dropped}}
-
-
-def dump(obj: Any) -> str:
-    return json.dumps(obj, indent=1, default=str)

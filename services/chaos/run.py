@@ -23,7 +23,7 @@ from rich.console import Console
 from services.chaos.controller import ChaosHook
 from services.chaos.invariants import rounds, writes
 from services.chaos.profile import NO_FAULTS, Profile, load_profile
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import check, rng_field
 from services.launch import Mission, up
 
 
@@ -195,5 +195,3 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
 
     p.set_defaults(func=run)
 
-
-__all__ = ["ChaosConfig", "ConfigError", "chaos", "run_mission"]
