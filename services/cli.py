@@ -87,8 +87,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                 overrides[name] = getattr(args, name)
         dqn = DQNConfig(hidden=tuple(args.hidden), lr=args.lr, gamma=args.gamma, batch_size=args.batch_size,
                         train_freq=args.train_freq, target_update=args.target_update,
-                        eps_decay_steps=args.eps_decay_steps, double=args.double, phi=args.phi,
-                        phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
+                        eps_decay_steps=args.eps_decay_steps, double=args.double, shield=not args.no_shield,
+                        phi=args.phi, phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
                         srmb_size=args.srmb_size)
         agg = AggregatorConfig(name=args.aggregator, k=args.k, fraction=args.fraction, weighted=args.weighted,
                                seed=args.seed)
@@ -214,6 +214,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     tr.add_argument("--srmb-size", type=int, default=2000)
     tr.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
     tr.add_argument("--double", action="store_true", help="Double DQN targets")
+    tr.add_argument("--no-shield", action="store_true",
+                    help="let the learner pick moves its observation shows blocked (the paper's setting)")
     tr.set_defaults(func=cmd_train)
 
     mob = sub.add_parser("mobility", help="survivor mobility tools")

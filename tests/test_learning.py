@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -108,8 +110,11 @@ def test_ring_buffers_wrap_around():
 
 
 def _bandit(agents: int, steps: int, cfg: DQNConfig, seed: int = 0) -> tuple[BatchedDQN, torch.Tensor]:
-    """A contextual bandit: agent a is rewarded for action (a + 3 * bit) % 11, bit = obs[0] > 0."""
-    learner = BatchedDQN(agents, LAYOUT, 6, cfg, seed=seed)
+    """A contextual bandit: agent a is rewarded for action (a + 3 * bit) % 11, bit = obs[0] > 0.
+
+    No shield: the observation is not a world's, and its position never changes (every UAV would
+    look stuck to ``Unstick``)."""
+    learner = BatchedDQN(agents, LAYOUT, 6, dataclasses.replace(cfg, shield=False), seed=seed)
     gen = torch.Generator().manual_seed(seed + 1)
     goal = lambda o: (torch.arange(agents) + 3 * (o[:, 0] > 0).long()) % 11  # noqa: E731
     for _ in range(steps):

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.env.actions import DELTAS, HOVER
 from services.env.config import WorldConfig
 
 # bits of the volume's cell code
@@ -95,3 +96,25 @@ def build_observations(
     if out is None:
         return np.concatenate(parts, axis=1, dtype=np.float32)
     return np.concatenate(parts, axis=1, out=out, casting="same_kind")
+
+
+def move_channels(layout: ObsLayout) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into the flat observation of the obstacle and UAV channels of the cube each of the
+    11 actions moves into (hover: the UAV's own cube)."""
+    L, n = layout.layers, 2 * layout.layers + 1
+    cell = ((DELTAS[:, 0] + L) * n + (DELTAS[:, 1] + L)) * n + (DELTAS[:, 2] + L)
+    start = layout.slices["cube"].start
+    return start + 3 * cell, start + 3 * cell + 2
+
+
+def blocked_moves(obs, layout: ObsLayout):
+    """(..., 11) True where the cube an action moves into holds an obstacle or another UAV.
+
+    Works on numpy arrays and torch tensors alike (the baselines use the one, the learner the
+    other). Such a move would be refused and penalised; hover is never blocked. It reads only
+    the UAV's own observation, so a policy masked by it needs no extra knowledge of the world.
+    """
+    obstacle, uav = move_channels(layout)
+    blocked = (obs[..., obstacle] > 0) | (obs[..., uav] > 0)
+    blocked[..., HOVER] = False
+    return blocked

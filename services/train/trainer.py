@@ -44,6 +44,7 @@ class TrainConfig:
     threads: int = rng_field(2, 1, 256)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     aggregator: AggregatorConfig = field(default_factory=lambda: AggregatorConfig(name="fedavg", k=6))
+    trace_episodes: tuple = ()  # episodes (0-based) whose step-by-step progress goes to traces.jsonl
 
     def __post_init__(self) -> None:
         check(self)
@@ -60,7 +61,28 @@ class TrainConfig:
         dqn = dict(d.pop("dqn"))
         dqn["hidden"] = tuple(dqn["hidden"])
         aggregator = AggregatorConfig(**d.pop("aggregator"))
+        d["trace_episodes"] = tuple(d.get("trace_episodes", ()))
         return cls(**d, dqn=DQNConfig(**dqn), aggregator=aggregator)
+
+
+class StepTrace:
+    """Step-by-step progress of one episode of world 0: survivors found, detections, coverage."""
+
+    def __init__(self) -> None:
+        self.found: list[int] = []
+        self.detections: list[int] = []
+        self.coverage: list[float] = []
+
+    def add(self, world: World) -> None:
+        stats = world.stats
+        self.found.append(int(stats.found[0]))
+        self.detections.append(int(stats.detections[0]))
+        self.coverage.append(round(100.0 * float(world.covered_map(0).sum()) / max(int(stats.n_free[0]), 1), 3))
+
+    def to_json(self, episode: int) -> dict:
+        per_step = [b - a for a, b in zip([0, *self.detections[:-1]], self.detections, strict=True)]
+        return {"episode": episode, "found": self.found, "detections_per_step": per_step,
+                "coverage_pct": self.coverage}
 
 
 class Trainer:
@@ -85,6 +107,7 @@ class Trainer:
         obs, _ = world.reset(episode_seed(self.cfg.seed, self.episode))
         obs_t = torch.from_numpy(obs)
         t0, stats, done = time.perf_counter(), {}, False
+        trace = StepTrace() if self.episode in self.cfg.trace_episodes else None
         while not done:
             action = learner.act(obs_t)
             next_obs, reward, terminated, truncated, info = world.step(action.numpy())
@@ -94,6 +117,8 @@ class Trainer:
             stats = learner.observe(obs_t, action, torch.from_numpy(reward).float(), next_t,
                                     torch.from_numpy(terminated), torch.from_numpy(encounter)) or stats
             obs_t, done = next_t, bool(truncated.all() or terminated.all())
+            if trace is not None:
+                trace.add(world)
         stats = learner.end_episode(self.episode) or stats
         seconds = time.perf_counter() - t0
         metrics = world.metrics()
@@ -104,6 +129,8 @@ class Trainer:
             "epsilon": learner.epsilon, "phi": learner.sorter.phi, "updates": learner.updates,
             "srmb_fill": float(learner.replay.srmb_size.float().mean()), **stats,
             "agent_steps_per_s": world.n_agents * metrics["steps"] / seconds}
+        if trace is not None:
+            row["trace"] = trace.to_json(self.episode)
         self.episode += 1
         if self.aggregator is not None and self.episode % self.cfg.aggregator.k == 0:
             self.aggregate()
@@ -132,6 +159,9 @@ class Trainer:
                                      name=self.world_cfg.name)
             while self.episode < self.cfg.episodes:
                 row = self.run_episode()
+                if "trace" in row:
+                    with open(self.out / "traces.jsonl", "a") as traces:
+                        traces.write(json.dumps(row.pop("trace")) + "\n")
                 rows.append(row)
                 log.write(json.dumps(row) + "\n")
                 log.flush()

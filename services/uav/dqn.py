@@ -22,9 +22,10 @@ from torch import Tensor
 
 from services.common.config import check, rng_field
 from services.env.actions import N_ACTIONS
-from services.env.observe import ObsLayout
+from services.env.observe import ObsLayout, blocked_moves
 from services.uav import qnet
 from services.uav.replay import Replay, SignificanceSorter
+from services.uav.unstick import Unstick
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class DQNConfig:
     sigma: float = rng_field(0.66, 0.0, 1.0, doc="share of each batch drawn from the SRMB")
     episode_updates: int = rng_field(1, 0, 10_000, doc="gradient steps at the end of each episode")
     replay_dtype: str = rng_field("float32", choices=("float32", "float16"))
+    shield: bool = True  # never pick a move the observation shows blocked (acting and targets)
 
     def __post_init__(self) -> None:
         check(self)
@@ -76,6 +78,7 @@ class BatchedDQN:
         self.replay = Replay(n_agents, cfg.buffer_size, cfg.srmb_size, layout.size,
                              getattr(torch, cfg.replay_dtype))
         self.sorter = SignificanceSorter(layout, size_z, cfg.phi)
+        self.unstick = Unstick(layout, self.generator)
         self.steps = 0  # environment steps seen
         self.updates = 0  # gradient steps taken
         self.experience = torch.zeros(n_agents)  # transitions seen per agent (FedAvg weights)
@@ -89,13 +92,27 @@ class BatchedDQN:
 
     @torch.no_grad()
     def act(self, obs: Tensor, epsilon: float | None = None) -> Tensor:
-        """Epsilon-greedy actions [A] for observations [A, D] (epsilon 0: greedy)."""
+        """Epsilon-greedy actions [A] for observations [A, D] (epsilon 0: greedy).
+
+        With the shield on, both the greedy and the random choice are among the moves the
+        observation does not show blocked, and a UAV whose last move was refused dodges at random
+        (``Unstick``). Without it a greedy policy that overrates one refused move repeats it
+        forever (the state does not change), which is what made early paper-preset checkpoints
+        collide thousands of times an episode at epsilon 0.
+        """
         eps = self.epsilon if epsilon is None else epsilon
-        greedy = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1).argmax(dim=1)
+        q = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1)
+        blocked = blocked_moves(obs, self.layout) if self.cfg.shield else None
+        greedy = (q if blocked is None else q.masked_fill(blocked, -torch.inf)).argmax(dim=1)
+        if blocked is not None:
+            greedy = self.unstick(obs, greedy, blocked)
         if eps <= 0:
             return greedy
         explore = torch.rand(self.n_agents, generator=self.generator) < eps
-        random = torch.randint(0, N_ACTIONS, (self.n_agents,), generator=self.generator)
+        if blocked is None:
+            random = torch.randint(0, N_ACTIONS, (self.n_agents,), generator=self.generator)
+        else:
+            random = torch.multinomial((~blocked).float(), 1, generator=self.generator).squeeze(1)
         return torch.where(explore, random, greedy)
 
     # ------------------------------------------------------------------ learning
@@ -115,6 +132,7 @@ class BatchedDQN:
     def end_episode(self, episode: int) -> dict[str, float]:
         """The end-of-episode training pass, and phi raised on schedule."""
         stats = {}
+        self.unstick.reset()
         for _ in range(self.cfg.episode_updates):
             stats = self.train_step()
         if self.cfg.phi_every and (episode + 1) % self.cfg.phi_every == 0:
@@ -137,8 +155,14 @@ class BatchedDQN:
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
             next_target = qnet.forward(self.target, next_obs)
+            blocked = blocked_moves(next_obs, self.layout) if c.shield else None
+            if blocked is not None:  # the value of the next state is that of a move it would take
+                next_target = next_target.masked_fill(blocked, -torch.inf)
             if c.double:
-                best = qnet.forward(self.params, next_obs).argmax(dim=2, keepdim=True)
+                online = qnet.forward(self.params, next_obs)
+                if blocked is not None:
+                    online = online.masked_fill(blocked, -torch.inf)
+                best = online.argmax(dim=2, keepdim=True)
                 next_q = next_target.gather(2, best).squeeze(2)
             else:
                 next_q = next_target.max(dim=2).values

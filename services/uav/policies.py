@@ -20,7 +20,7 @@ import numpy as np
 
 from services.env.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
-from services.env.observe import ObsLayout
+from services.env.observe import ObsLayout, blocked_moves
 
 
 class Policy(Protocol):
@@ -31,17 +31,6 @@ class Policy(Protocol):
 def _positions(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig) -> np.ndarray:
     scale = np.maximum(np.array([cfg.size_x, cfg.size_y, cfg.size_z]) - 1, 1)
     return np.rint(obs[:, layout.slices["position"]] * scale).astype(np.intp)
-
-
-def _blocked(obs: np.ndarray, layout: ObsLayout) -> np.ndarray:
-    """(A, 11) True where the cube an action moves into holds an obstacle or another UAV."""
-    L = layout.layers
-    n = 2 * L + 1
-    cube = layout.unflatten(obs)["cube"]
-    idx = ((DELTAS[:, 0] + L) * n + (DELTAS[:, 1] + L)) * n + (DELTAS[:, 2] + L)
-    blocked = (cube[:, idx, 0] > 0) | (cube[:, idx, 2] > 0)
-    blocked[:, HOVER] = False
-    return blocked
 
 
 class RandomPolicy:
@@ -106,11 +95,11 @@ class GreedyPolicy:
         far = (np.clip(cos, 0, None) ** 2 / dist[:, None, :] * np.clip(parts["summary"], 0, None)[:, None, :])
         score = score + 0.5 * far.sum(-1) + 1e-3 * self.rng.random(score.shape)
         score[:, [0, 1]] = -np.inf  # vertical moves are decided by altitude below
-        score[_blocked(obs, self.layout)] = -np.inf
+        score[blocked_moves(obs, self.layout)] = -np.inf
         actions = np.argmax(score, axis=1)
         actions[~np.isfinite(score.max(axis=1))] = HOVER
         z = pos[:, 2]
-        blocked = _blocked(obs, self.layout)
+        blocked = blocked_moves(obs, self.layout)
         actions = np.where((z < self.altitude) & ~blocked[:, 0], 0, actions)
         actions = np.where((z > self.altitude) & ~blocked[:, 1], 1, actions)
         return actions
@@ -168,7 +157,7 @@ class LawnmowerPolicy:
         self.pointer = np.where(reached, (self.pointer + 1) % self.lengths, self.pointer)
         target = np.concatenate([self.waypoints[rows, self.pointer],
                                  np.full((len(obs), 1), self.altitude)], axis=1)
-        blocked = _blocked(obs, self.layout)
+        blocked = blocked_moves(obs, self.layout)
         actions = steer(pos, target, blocked, self.rng)
         if self._last is not None:  # a move refused last step (two UAVs wanted one cube): dodge at random
             last_pos, last_action = self._last
@@ -191,9 +180,13 @@ def steer(pos: np.ndarray, target: np.ndarray, blocked: np.ndarray, rng: np.rand
 
 
 class DQNPolicy:
-    """A trained swarm from a model checkpoint, acting greedily (epsilon 0)."""
+    """A trained swarm from a model checkpoint, acting greedily (epsilon 0).
 
-    def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0) -> None:
+    With ``shield`` (the default, as for the learner and the baselines) the argmax is over the
+    moves the observation does not show blocked.
+    """
+
+    def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True) -> None:
         import torch
 
         from services.train.checkpoint import load_policy_params
@@ -201,14 +194,24 @@ class DQNPolicy:
 
         self._torch, self._qnet = torch, qnet
         self.params = load_policy_params(checkpoint, cfg)
+        self.layout, self.shield = ObsLayout.of(cfg), shield
+        from services.uav.unstick import Unstick
+
+        self.unstick = Unstick(self.layout, torch.Generator().manual_seed(seed or 0))
 
     def reset(self, seed: int | None = None) -> None:
-        pass
+        self.unstick.reset()
+        if seed is not None:
+            self.unstick.generator.manual_seed(seed)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with self._torch.no_grad():
-            q = self._qnet.forward(self.params, self._torch.from_numpy(obs).unsqueeze(1))
-        return q.squeeze(1).argmax(dim=1).numpy()
+            obs_t = self._torch.from_numpy(obs)
+            q = self._qnet.forward(self.params, obs_t.unsqueeze(1)).squeeze(1)
+            if not self.shield:
+                return q.argmax(dim=1).numpy()
+            blocked = blocked_moves(obs_t, self.layout)
+            return self.unstick(obs_t, q.masked_fill(blocked, -self._torch.inf).argmax(dim=1), blocked).numpy()
 
 
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}

@@ -1,0 +1,84 @@
+"""The shield (no move into a cube the observation shows blocked) and the deadlock breaker."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.env.actions import DELTAS, HOVER, N_ACTIONS
+from services.env.config import load_scenario
+from services.env.world import World
+from services.uav.dqn import BatchedDQN, DQNConfig
+from services.uav.unstick import Unstick
+
+
+def _positions(world: World) -> np.ndarray:
+    return world.env(0).pos.copy()
+
+
+def test_blocked_moves_match_what_the_world_refuses_and_agree_in_numpy_and_torch():
+    from services.env.observe import blocked_moves
+
+    cfg = load_scenario("small", uavs=40, buildings=40, debris=30)
+    world = World(cfg, seed=3)
+    refused = moved = 0
+    for a in range(N_ACTIONS):
+        obs, _ = world.reset(seed=3)
+        blocked = blocked_moves(obs, world.layout)
+        assert np.array_equal(blocked, blocked_moves(torch.from_numpy(obs), world.layout).numpy())
+        assert not blocked[:, HOVER].any()
+        before = _positions(world)
+        world.step(np.full(cfg.uavs, a))
+        went = (_positions(world) != before).any(axis=1)
+        # the same move for everyone cannot make two UAVs contend for one cube
+        assert not went[blocked[:, a]].any(), f"action {a}: a blocked UAV moved"
+        if a != HOVER:
+            assert went[~blocked[:, a]].all(), f"action {a}: a free move was refused"
+            expected = before[~blocked[:, a]] + DELTAS[a]
+            assert np.array_equal(_positions(world)[~blocked[:, a]], expected)
+        refused += int(blocked[:, a].sum())
+        moved += int(went.sum())
+    assert refused > 0 and moved > 0  # the check saw both kinds
+
+
+def test_a_shielded_learner_never_explores_into_a_blocked_cube():
+    cfg = load_scenario("small", uavs=30, buildings=40)
+    world = World(cfg, seed=1)
+    obs, _ = world.reset(seed=1)
+    learner = BatchedDQN(cfg.uavs, world.layout, cfg.size_z, DQNConfig(hidden=(8,)), seed=0)
+    from services.env.observe import blocked_moves
+
+    blocked = blocked_moves(obs, world.layout)
+    assert blocked.any()
+    obs_t = torch.from_numpy(obs)
+    for _ in range(50):
+        learner.unstick.reset()
+        actions = learner.act(obs_t, epsilon=1.0).numpy()
+        assert not blocked[np.arange(cfg.uavs), actions].any()
+    unshielded = BatchedDQN(cfg.uavs, world.layout, cfg.size_z, DQNConfig(hidden=(8,), shield=False), seed=0)
+    picks = np.stack([unshielded.act(obs_t, epsilon=1.0).numpy() for _ in range(50)])
+    assert blocked[np.arange(cfg.uavs), picks].any()  # without the shield it does
+
+
+def test_unstick_moves_only_uavs_whose_last_move_was_refused():
+    cfg = load_scenario("tiny")
+    world = World(cfg, seed=0)
+    obs, _ = world.reset(seed=0)
+    layout = world.layout
+    obs_t = torch.from_numpy(obs)
+    blocked = torch.zeros(cfg.uavs, N_ACTIONS, dtype=torch.bool)
+    unstick = Unstick(layout, torch.Generator().manual_seed(0))
+    first = torch.tensor([0, HOVER, 2])
+    assert torch.equal(unstick(obs_t, first, blocked), first)  # nothing to compare with yet
+    moved = obs_t.clone()
+    moved[2, layout.slices["position"]] += 0.1  # UAV 2 moved; UAV 0 did not; UAV 1 hovered
+    again = torch.tensor([0, HOVER, 2])
+    out = unstick(moved, again, blocked)
+    assert out[0] != 0  # stuck after a refused move: dodges, never into the refused move again
+    assert out[1] == HOVER and out[2] == 2
+    # the dodge is seeded
+    other = Unstick(layout, torch.Generator().manual_seed(0))
+    other(obs_t, first, blocked)
+    assert torch.equal(other(moved, again, blocked), out)
+    unstick.reset()
+    assert torch.equal(unstick(moved, again, blocked), again)
