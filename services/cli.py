@@ -143,6 +143,8 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
             "db": ("services.db.service", "the shared swarm database: serve (bus + REST), migrate, token"),
             "up": ("services.launch", "start the whole swarm as separate processes and follow the mission"),
             "chaos": ("services.chaos.run", "a mission under a fault profile beside a fault-free run: report"),
+            "experiment": ("services.experiments.cli",
+                           "reproduce one of the paper's figures or tables (CSV, PNG, report.md)"),
             "plot": ("services.train.plot", "learning curves of training runs side by side (PNG + CSV)"),
             "perception": ("services.perception.service",
                            "the perception chain on the bus: the queue manager and stage workers"),

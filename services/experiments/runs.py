@@ -39,9 +39,18 @@ METHODS: dict[str, Method] = {
 }
 
 
-def train_config(scenario: str, episodes: int, seed: int, method: str = "srmb-fdrl", k: int = 6,
-                 threads: int = 2, world: dict | None = None, dqn: dict | None = None,
-                 aggregator: str | None = None, trace_episodes: tuple = ()) -> TrainConfig:
+def train_config(
+    scenario: str,
+    episodes: int,
+    seed: int,
+    method: str = "srmb-fdrl",
+    k: int = 6,
+    threads: int = 2,
+    world: dict | None = None,
+    dqn: dict | None = None,
+    aggregator: str | None = None,
+    trace_episodes: tuple = (),
+) -> TrainConfig:
     """The experiments' training configuration: the README's paper recipe unless overridden.
 
     ``world`` overrides scenario fields (``uavs``, ``rpr``), ``dqn`` learner fields (``phi``,
@@ -50,9 +59,17 @@ def train_config(scenario: str, episodes: int, seed: int, method: str = "srmb-fd
     m = METHODS[method]
     learner = {"phi": 0.75, "sigma": m.sigma, **(dqn or {})}
     agg = AggregatorConfig(name=aggregator or m.aggregator, k=k, seed=seed)
-    return TrainConfig(scenario=scenario, overrides=dict(world or {}), episodes=episodes, seed=seed,
-                       checkpoint_every=max(1, min(50, episodes // 4)), threads=threads,
-                       dqn=DQNConfig(**learner), aggregator=agg, trace_episodes=tuple(trace_episodes))
+    return TrainConfig(
+        scenario=scenario,
+        overrides=dict(world or {}),
+        episodes=episodes,
+        seed=seed,
+        checkpoint_every=max(1, min(50, episodes // 4)),
+        threads=threads,
+        dqn=DQNConfig(**learner),
+        aggregator=agg,
+        trace_episodes=tuple(trace_episodes),
+    )
 
 
 def run_key(cfg: TrainConfig) -> str:
@@ -62,8 +79,7 @@ def run_key(cfg: TrainConfig) -> str:
         doc.pop(volatile)
     digest = hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:8]
     world = cfg.world_config()
-    return (f"{world.name}-u{world.uavs}-{cfg.aggregator.name}-k{cfg.aggregator.k}-s{cfg.seed}"
-            f"-e{cfg.episodes}-{digest}")
+    return f"{world.name}-u{world.uavs}-{cfg.aggregator.name}-k{cfg.aggregator.k}-s{cfg.seed}-e{cfg.episodes}-{digest}"
 
 
 def read_rows(run: Path) -> list[dict]:
@@ -104,7 +120,7 @@ def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None) -> 
     if len(read_rows(folder)) >= cfg.episodes and (folder / "model.pt").exists():
         return folder
     resume = folder / "resume.pt"
-    trainer = Trainer.resume(resume) if resume.exists() else Trainer(cfg, folder)
+    trainer = Trainer.resume(resume, episodes=cfg.episodes) if resume.exists() else Trainer(cfg, folder)
     torch.set_num_threads(cfg.threads)  # a resumed run keeps its key, not its old thread count
     for name in ("metrics.jsonl", "traces.jsonl"):
         _drop_after(folder / name, trainer.episode)

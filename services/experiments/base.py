@@ -1,0 +1,144 @@
+"""What every experiment gets: its scale, where runs live, and the helpers to train and evaluate.
+
+An experiment is a function ``(Context) -> Report``. Its ``Scale`` says how big it runs (the
+default full scale, or the ``--quick`` smoke-test scale, or the user's overrides) and is written
+at the top of every report, so a number is never read without the size it was measured at.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rich.console import Console
+
+from services.common.config import ConfigError
+from services.env.config import load_scenario
+from services.env.world import World
+from services.experiments.measure import trace_episode
+from services.experiments.runs import ensure_run, read_rows, read_traces, train_config
+from services.train.trainer import TrainConfig
+from services.uav.policies import make_policy
+
+EVAL_SEED = 10_000  # evaluation episodes use seeds EVAL_SEED + i, never met in training
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How big an experiment runs. ``episodes`` has one entry per swarm size (or one for all)."""
+
+    scenario: str
+    uavs: tuple[int, ...]
+    episodes: tuple[int, ...]
+    seeds: int = 1
+    eval_episodes: int = 5
+    tail: int = 50  # episodes averaged for "where a run ended up"
+    values: tuple = ()  # the values an experiment sweeps (RPR, phi, K, ...)
+
+    def __post_init__(self) -> None:
+        if not self.uavs or min(self.uavs) < 1:
+            raise ConfigError(f"uavs: expected at least one swarm size >= 1, got {self.uavs}")
+        if len(self.episodes) not in (1, len(self.uavs)) or min(self.episodes) < 1:
+            raise ConfigError(
+                f"episodes: give one count >= 1, or one per swarm size ({len(self.uavs)}), got {self.episodes}"
+            )
+        if self.seeds < 1 or self.eval_episodes < 1:
+            raise ConfigError("seeds, eval-episodes: must be at least 1")
+
+    def episodes_for(self, uavs: int) -> int:
+        return self.episodes[0] if len(self.episodes) == 1 else self.episodes[self.uavs.index(uavs)]
+
+    def describe(self) -> dict:
+        sizes = ", ".join(str(u) for u in self.uavs)
+        eps = ", ".join(str(e) for e in self.episodes)
+        out = {
+            "scenario": self.scenario,
+            "UAVs": sizes,
+            "training episodes": eps,
+            "seeds": self.seeds,
+            "evaluation episodes": f"{self.eval_episodes} (epsilon 0, seeds {EVAL_SEED}+)",
+        }
+        if self.values:
+            out["values"] = ", ".join(str(v) for v in self.values)
+        return out
+
+    def override(
+        self,
+        uavs: tuple[int, ...] | None = None,
+        episodes: tuple[int, ...] | None = None,
+        seeds: int | None = None,
+        eval_episodes: int | None = None,
+    ) -> Scale:
+        changes = {
+            k: v
+            for k, v in (("uavs", uavs), ("episodes", episodes), ("seeds", seeds), ("eval_episodes", eval_episodes))
+            if v
+        }
+        if "uavs" in changes and "episodes" not in changes and len(self.episodes) > 1:
+            changes["episodes"] = (max(self.episodes),)
+        scale = dataclasses.replace(self, **changes)
+        return dataclasses.replace(scale, tail=max(1, min(scale.tail, min(scale.episodes) // 4 or 1)))
+
+
+@dataclass
+class Context:
+    """An experiment's scale, folders and console; ``train`` and ``evaluate`` do the work."""
+
+    name: str
+    scale: Scale
+    out: Path  # the report's folder
+    runs: Path  # the shared store of training runs
+    command: str
+    threads: int = 1
+    quick: bool = False
+    console: Console = field(default_factory=Console)
+
+    def config(
+        self,
+        uavs: int,
+        seed: int,
+        method: str = "srmb-fdrl",
+        world: dict | None = None,
+        dqn: dict | None = None,
+        aggregator: str | None = None,
+        k: int = 6,
+        trace: bool = False,
+    ) -> TrainConfig:
+        episodes = self.scale.episodes_for(uavs) if uavs in self.scale.uavs else max(self.scale.episodes)
+        traced = tuple(sorted({0, episodes // 2 - 1, episodes - 1} - {-1})) if trace else ()
+        return train_config(
+            self.scale.scenario,
+            episodes,
+            seed,
+            method,
+            k=k,
+            threads=self.threads,
+            world={"uavs": uavs, **(world or {})},
+            dqn=dqn,
+            aggregator=aggregator,
+            trace_episodes=traced,
+        )
+
+    def train(self, cfg: TrainConfig) -> tuple[Path, list[dict]]:
+        """The run of ``cfg`` (trained now unless the store has it) and its episode rows."""
+        self.console.log(
+            f"[bold]{self.name}[/]: run {cfg.world_config().uavs} UAVs, "
+            f"{cfg.aggregator.name} k {cfg.aggregator.k}, seed {cfg.seed}, {cfg.episodes} episodes"
+        )
+        folder = ensure_run(cfg, self.runs, self.console)
+        return folder, read_rows(folder)[: cfg.episodes]
+
+    def traces(self, folder: Path) -> dict[int, dict]:
+        return read_traces(folder)
+
+    def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None) -> list[dict]:
+        """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint)."""
+        cfg = load_scenario(self.scale.scenario, uavs=uavs, **(world or {}))
+        env = World(cfg, seed=EVAL_SEED)
+        agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None)
+        out = []
+        for i in range(self.scale.eval_episodes):
+            out.append(trace_episode(env, agent, EVAL_SEED + i))
+        self.console.log(f"{self.name}: evaluated {policy} on {uavs} UAVs, {len(out)} episodes")
+        return out

@@ -1,0 +1,101 @@
+"""Pure measurements over training rows and evaluation traces (numpy only, no I/O).
+
+The experiments read two kinds of data: the trainer's episode rows (``metrics.jsonl``) and
+step-by-step traces of single episodes (the trainer's ``traces.jsonl``, or ``trace_episode`` on
+a finished model). Everything here turns those into the numbers a report prints.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from services.env.world import World
+
+
+def column(rows: list[dict], key: str) -> np.ndarray:
+    """One metric over episodes as floats (NaN where a row lacks it)."""
+    return np.array([float(r[key]) if isinstance(r.get(key), (int, float)) else np.nan for r in rows])
+
+
+def tail_mean(rows: list[dict], key: str, n: int) -> float:
+    """Mean of ``key`` over the last ``n`` episodes (where a run "ended up")."""
+    values = column(rows, key)[-n:]
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+
+
+def first_reaching(values: np.ndarray, level: float) -> int | None:
+    """Index of the first value at or above ``level`` (None if never)."""
+    hit = np.flatnonzero(np.asarray(values) >= level)
+    return int(hit[0]) if hit.size else None
+
+
+def spread(values: list[float] | np.ndarray) -> dict[str, float]:
+    """Mean, standard deviation, min and max (over seeds or episodes)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"mean": float("nan"), "std": float("nan"), "min": float("nan"), "max": float("nan"), "n": 0}
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "n": int(v.size),
+    }
+
+
+def seed_band(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, min and max over seeds of curves of possibly different lengths (cut to the shortest)."""
+    n = min(len(c) for c in curves)
+    stack = np.stack([np.asarray(c[:n], dtype=float) for c in curves])
+    return stack.mean(axis=0), stack.min(axis=0), stack.max(axis=0)
+
+
+def smooth(values: np.ndarray, n: int) -> np.ndarray:
+    """Trailing mean over ``n`` episodes (fewer at the start), NaNs ignored."""
+    v = np.asarray(values, dtype=float)
+    ok = np.isfinite(v)
+    csum = np.concatenate([[0.0], np.cumsum(np.where(ok, v, 0.0))])
+    ccount = np.concatenate([[0], np.cumsum(ok)])
+    hi = np.arange(1, len(v) + 1)
+    lo = np.maximum(hi - n, 0)
+    count = ccount[hi] - ccount[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (csum[hi] - csum[lo]) / np.maximum(count, 1), np.nan)
+
+
+def trace_episode(world: World, policy, seed: int) -> dict:
+    """One evaluation episode step by step: survivors found, coverage %, collisions and detections.
+
+    Returns the world's full end-of-episode metrics plus the per-step series and
+    ``steps_to_90``: the first step at which 90 % of the survivors had been found (None if never).
+    """
+    obs, _ = world.reset(seed)
+    policy.reset(seed)
+    found, coverage, collisions, detections = [], [], [], []
+    n_free = max(int(world.stats.n_free[0]), 1)
+    t0, done = time.perf_counter(), False
+    while not done:
+        obs, _, terminated, truncated, info = world.step(policy.act(obs))
+        found.append(int(world.stats.found[0]))
+        coverage.append(100.0 * float(world.covered_map(0).sum()) / n_free)
+        collisions.append(int((info["collisions"] > 0).sum() + info["strikes"].sum()))
+        detections.append(int(len(info["detections"]["survivor"])))
+        done = bool(terminated.all() or truncated.all())
+    metrics = world.metrics()
+    n = max(world.cfg.survivors, 1)
+    step90 = first_reaching(np.array(found) / n, 0.9)
+    metrics.update(
+        {
+            "seed": seed,
+            "found_per_step": found,
+            "coverage_per_step": coverage,
+            "collisions_per_step": collisions,
+            "detections_per_step": detections,
+            "steps_to_90": None if step90 is None else step90 + 1,
+            "agent_steps_per_s": world.n_agents * metrics["steps"] / (time.perf_counter() - t0),
+        }
+    )
+    return metrics

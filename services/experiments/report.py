@@ -1,0 +1,127 @@
+"""An experiment's report: the scale it ran at, tables, figures, and the paper's claims beside ours.
+
+``Report`` is filled by an experiment and written by ``write``: ``report.md`` (for people),
+``results.json`` (for scripts) and one CSV per table. A ``Claim`` puts one sentence of the paper
+next to what we measured and a plain verdict (``agrees``, ``partly``, ``differs``), so a reader
+sees at a glance where the reproduction holds.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+VERDICTS = ("agrees", "partly", "differs", "not comparable")
+
+
+@dataclass
+class Claim:
+    paper: str
+    ours: str
+    verdict: str
+
+    def __post_init__(self) -> None:
+        if self.verdict not in VERDICTS:
+            raise ValueError(f"verdict: {self.verdict!r} is not one of {VERDICTS}")
+
+
+@dataclass
+class Table:
+    name: str  # also the CSV's file name
+    title: str
+    header: list[str]
+    rows: list[list]
+
+
+@dataclass
+class Report:
+    experiment: str
+    title: str
+    figure: str  # which figure or table of the paper
+    scale: dict  # scenario, UAVs, episodes, seeds, ...
+    command: str
+    claims: list[Claim] = field(default_factory=list)
+    tables: list[Table] = field(default_factory=list)
+    figures: list[str] = field(default_factory=list)  # PNG file names beside the report
+    notes: list[str] = field(default_factory=list)
+    data: dict = field(default_factory=dict)  # anything else worth keeping, JSON-able
+
+
+def fmt(value, digits: int = 1) -> str:
+    """A number for a table: thousands separated, NaN and None as a dash."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return str(value)
+    if isinstance(value, int) or float(value).is_integer() and abs(value) >= 1000:
+        return f"{int(round(value)):,}"
+    return f"{value:,.{digits}f}"
+
+
+def pm(stats: dict, digits: int = 1) -> str:
+    """``mean ± std`` of a ``measure.spread`` dict."""
+    if not stats.get("n"):
+        return "-"
+    if stats["n"] == 1:
+        return fmt(stats["mean"], digits)
+    return f"{fmt(stats['mean'], digits)} ± {fmt(stats['std'], digits)}"
+
+
+def _markdown_table(header: list[str], rows: list[list]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(c) if not isinstance(c, str) else c for c in row) + " |" for row in rows]
+    return lines
+
+
+def to_markdown(report: Report) -> str:
+    s = report.scale
+    lines = [
+        f"# {report.title}",
+        "",
+        f"Reproduces the paper's {report.figure} on the DREUS world. Made by `{report.command}` "
+        f"on {datetime.now(UTC).strftime('%Y-%m-%d')}.",
+        "",
+        "**Scale:** " + "; ".join(f"{k} {v}" for k, v in s.items()) + ".",
+        "",
+    ]
+    if report.claims:
+        lines += ["## The paper's claims beside ours", ""]
+        lines += _markdown_table(
+            ["paper", "ours", "verdict"], [[c.paper, c.ours, f"**{c.verdict}**"] for c in report.claims]
+        )
+        lines.append("")
+    for fig in report.figures:
+        lines += [f"![{fig}]({fig})", ""]
+    for t in report.tables:
+        lines += [f"## {t.title}", "", *_markdown_table(t.header, t.rows), "", f"(`{t.name}.csv`)", ""]
+    if report.notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in report.notes] + [""]
+    return "\n".join(lines)
+
+
+def write(report: Report, out: Path) -> dict[str, Path]:
+    """Write ``report.md``, ``results.json`` and the tables' CSVs into ``out``; their paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"md": out / "report.md", "json": out / "results.json"}
+    paths["md"].write_text(to_markdown(report))
+    paths["json"].write_text(json.dumps(asdict(report), indent=1, default=_jsonable))
+    for t in report.tables:
+        path = out / f"{t.name}.csv"
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(t.header)
+            writer.writerows(t.rows)
+        paths[t.name] = path
+    return paths
+
+
+def _jsonable(value):
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON-able: {type(value).__name__}")

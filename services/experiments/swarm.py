@@ -1,0 +1,335 @@
+"""Swarm-size experiments (the paper's Fig. 9 and Fig. 12) and the comparison with baselines.
+
+``detection`` and ``coverage`` train the same runs (SRMB-FDRL, FedAvg K 6, one run per swarm size
+and seed), so whichever runs second reuses the first one's runs. Both then evaluate each final
+model at epsilon 0 on held-out seeds beside a random swarm, which is what the issue's headline
+asks: at least 97 % coverage and 90 % of survivors in an episode, with fewer collisions than random.
+``baselines`` (ours, beyond the paper) flies the largest trained swarm against random, greedy and
+lawnmower on the same seeds and counts the steps each needs to find 90 % of the survivors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.experiments import figures
+from services.experiments.base import Context
+from services.experiments.measure import column, first_reaching, spread, tail_mean
+from services.experiments.report import Claim, Report, Table, fmt, pm
+
+PAPER_FOUND = {50: 60.0, 100: 70.0, 150: 90.0}  # % of survivors detected by episode 1000 (Fig. 9a)
+PAPER_COVERAGE = {50: 65.0, 100: 92.0, 150: 97.0}  # % area covered by episode 1000 (Fig. 12a)
+BASELINES = ("random", "greedy", "lawnmower")
+
+
+def _size_runs(ctx: Context) -> dict[int, list[tuple]]:
+    """Per swarm size: (folder, rows) of each seed's run."""
+    return {n: [ctx.train(ctx.config(n, seed, trace=True)) for seed in range(ctx.scale.seeds)] for n in ctx.scale.uavs}
+
+
+def _eval_final(ctx: Context, runs: dict[int, list[tuple]]) -> dict[int, list[dict]]:
+    """Epsilon-0 episodes of every size's seed-0 model."""
+    return {n: ctx.evaluate(n, "dqn", seeds[0][0] / "model.pt") for n, seeds in runs.items()}
+
+
+def _eval_rows(name: str, episodes: list[dict]) -> list:
+    cov = spread([e["coverage_pct"] for e in episodes])
+    found = spread([e["survivors_found_pct"] for e in episodes])
+    coll = spread([e["collisions"] for e in episodes])
+    steps = [e["steps_to_90"] for e in episodes]
+    reached = [s for s in steps if s is not None]
+    return [
+        name,
+        pm(cov),
+        pm(found),
+        pm(coll, 0),
+        f"{len(reached)}/{len(steps)}",
+        fmt(float(np.mean(reached)), 0) if reached else "never",
+    ]
+
+
+EVAL_HEADER = [
+    "policy",
+    "coverage %",
+    "survivors found %",
+    "collisions",
+    "episodes reaching 90 % found",
+    "mean steps to 90 % found",
+]
+
+
+def _headline_claim(ctx: Context, learned: list[dict], random: list[dict], n: int) -> Claim:
+    cov = spread([e["coverage_pct"] for e in learned])
+    found = spread([e["survivors_found_pct"] for e in learned])
+    coll, coll_r = spread([e["collisions"] for e in learned]), spread([e["collisions"] for e in random])
+    ok = cov["mean"] >= 97 and found["mean"] >= 90 and coll["mean"] < coll_r["mean"]
+    near = cov["mean"] >= 90 or found["mean"] >= 85
+    return Claim(
+        f"{n} UAVs after training: >= 97 % coverage and >= 90 % of survivors, fewer collisions "
+        "than random (the issue's target)",
+        f"epsilon 0, {len(learned)} held-out episodes: coverage {pm(cov)} %, found {pm(found)} %, "
+        f"collisions {pm(coll, 0)} vs random {pm(coll_r, 0)}",
+        "agrees" if ok else "partly" if near else "differs",
+    )
+
+
+def _per_size_table(ctx: Context, runs: dict, key: str, paper: dict[int, float], name: str, title: str) -> Table:
+    rows = []
+    for n, seeds in runs.items():
+        tails = [tail_mean(r, key, ctx.scale.tail) for _, r in seeds]
+        firsts = [first_reaching(column(r, key), 90.0) for _, r in seeds]
+        reached = [f + 1 for f in firsts if f is not None]
+        rows.append(
+            [
+                n,
+                ctx.scale.episodes_for(n),
+                pm(spread(tails)),
+                pm(spread([float(np.nanmax(column(r, key))) for _, r in seeds])),
+                fmt(int(np.mean(reached))) if reached else "never",
+                fmt(paper.get(n)) if n in paper else "-",
+            ]
+        )
+    return Table(
+        name,
+        title,
+        [
+            "UAVs",
+            "episodes",
+            f"mean of the last {ctx.scale.tail} episodes (%)",
+            "best episode (%)",
+            "first episode at 90 %",
+            "paper at episode 1000 (%)",
+        ],
+        rows,
+    )
+
+
+def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what: str) -> list[Claim]:
+    ours = {n: float(np.mean([tail_mean(r, key, tail) for _, r in seeds])) for n, seeds in runs.items()}
+    claims = []
+    sizes = sorted(ours)
+    if len(sizes) > 1:
+        rising = all(ours[a] <= ours[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
+        claims.append(
+            Claim(
+                f"larger swarms: more {what}",
+                ", ".join(f"{n} UAVs {ours[n]:.1f} %" for n in sizes),
+                "agrees" if rising else "differs",
+            )
+        )
+    for n in sizes:
+        if n in paper:
+            gap = ours[n] - paper[n]
+            claims.append(
+                Claim(
+                    f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
+                    f"{ours[n]:.1f} % (last {tail} episodes of training, epsilon 0.05)",
+                    "agrees" if abs(gap) <= 5 else "differs",
+                )
+            )
+    return claims
+
+
+def detection(ctx: Context) -> Report:
+    runs = _size_runs(ctx)
+    evals = _eval_final(ctx, runs)
+    largest = max(ctx.scale.uavs)
+    random = ctx.evaluate(largest, "random")
+    fig, (a, b) = figures.figure(2)
+    figures.curves(
+        a,
+        {f"{n} UAVs": [column(r, "survivors_found_pct") for _, r in seeds] for n, seeds in runs.items()},
+        max(1, ctx.scale.tail // 5),
+        "unique survivors detected (%)",
+    )
+    a.set_title("(a) survivors detected per episode (training)")
+    traces = ctx.traces(runs[largest][0][0])
+    step_rows = []
+    for ep, tr in sorted(traces.items()):
+        b.plot(np.arange(1, len(tr["found"]) + 1), tr["found"], label=f"episode {ep + 1}")
+        per_step = np.asarray(tr["detections_per_step"], float)
+        step_rows.append(
+            [
+                ep + 1,
+                tr["found"][-1],
+                fmt(per_step.mean(), 2),
+                int(per_step.max()),
+                first_reaching(np.asarray(tr["found"]) / max(1, _survivors(ctx)), 0.9),
+            ]
+        )
+    b.set_xlabel("step")
+    b.set_ylabel("survivors found so far")
+    b.set_title(f"(b) {largest} UAVs: survivors found during an episode")
+    b.legend(fontsize=8)
+    b.grid(alpha=0.3)
+    png = figures.save(fig, ctx.out / "detection.png")
+    report = Report(
+        "detection", "Survivor detection vs swarm size", "Fig. 9", ctx.scale.describe(), ctx.command, figures=[png]
+    )
+    report.tables.append(
+        _per_size_table(
+            ctx,
+            runs,
+            "survivors_found_pct",
+            PAPER_FOUND,
+            "training_found",
+            "Survivors detected during training (epsilon-greedy)",
+        )
+    )
+    report.tables.append(
+        Table(
+            "episode_steps",
+            f"{largest} UAVs: traced training episodes",
+            [
+                "episode",
+                "survivors found at the last step",
+                "detections per step (mean)",
+                "detections per step (max)",
+                "step at 90 % found",
+            ],
+            [[r[0], r[1], r[2], r[3], "never" if r[4] is None else r[4] + 1] for r in step_rows],
+        )
+    )
+    report.tables.append(
+        Table(
+            "evaluation",
+            "Final models at epsilon 0 on held-out seeds",
+            EVAL_HEADER,
+            [_eval_rows(f"SRMB-FDRL, {n} UAVs", e) for n, e in evals.items()]
+            + [_eval_rows(f"random, {largest} UAVs", random)],
+        )
+    )
+    report.claims = _size_claims(runs, "survivors_found_pct", PAPER_FOUND, ctx.scale.tail, "survivors detected")
+    report.claims.append(_headline_claim(ctx, evals[largest], random, largest))
+    if len(step_rows) >= 2:
+        report.claims.append(
+            Claim(
+                "detection improves from episode 1 to the middle and end of training (Fig. 9b)",
+                ", ".join(f"episode {r[0]}: {r[1]} found" for r in step_rows),
+                "agrees" if step_rows[-1][1] >= step_rows[0][1] else "differs",
+            )
+        )
+    return report
+
+
+def _survivors(ctx: Context) -> int:
+    from services.env.config import load_scenario
+
+    return load_scenario(ctx.scale.scenario).survivors
+
+
+def coverage(ctx: Context) -> Report:
+    runs = _size_runs(ctx)
+    evals = _eval_final(ctx, runs)
+    largest = max(ctx.scale.uavs)
+    others = {name: ctx.evaluate(largest, name) for name in BASELINES}
+    fig, (a, b) = figures.figure(2)
+    figures.curves(
+        a,
+        {f"{n} UAVs": [column(r, "coverage_pct") for _, r in seeds] for n, seeds in runs.items()},
+        max(1, ctx.scale.tail // 5),
+        "area covered (%)",
+    )
+    a.set_title("(a) coverage per episode (training)")
+    groups = {f"SRMB-FDRL {n} UAVs": np.concatenate([e["unique_cells_per_uav"] for e in ep]) for n, ep in evals.items()}
+    groups.update(
+        {
+            f"{name} {largest} UAVs": np.concatenate([e["unique_cells_per_uav"] for e in ep])
+            for name, ep in others.items()
+        }
+    )
+    figures.kdes(b, groups, "unique ground cells flown over per UAV in an episode")
+    b.set_title("(b) unique cell visits (epsilon 0, held-out seeds)")
+    png = figures.save(fig, ctx.out / "coverage.png")
+    report = Report(
+        "coverage", "Area coverage vs swarm size", "Fig. 12", ctx.scale.describe(), ctx.command, figures=[png]
+    )
+    report.tables.append(
+        _per_size_table(
+            ctx, runs, "coverage_pct", PAPER_COVERAGE, "training_coverage", "Coverage during training (epsilon-greedy)"
+        )
+    )
+    report.tables.append(
+        Table(
+            "evaluation",
+            "Final models and baselines at epsilon 0 on held-out seeds",
+            EVAL_HEADER + ["unique cells per UAV"],
+            [
+                _eval_rows(f"SRMB-FDRL, {n} UAVs", e) + [pm(spread(groups[f"SRMB-FDRL {n} UAVs"]))]
+                for n, e in evals.items()
+            ]
+            + [
+                _eval_rows(f"{name}, {largest} UAVs", e) + [pm(spread(groups[f"{name} {largest} UAVs"]))]
+                for name, e in others.items()
+            ],
+        )
+    )
+    report.claims = _size_claims(runs, "coverage_pct", PAPER_COVERAGE, ctx.scale.tail, "area covered")
+    report.claims.append(_headline_claim(ctx, evals[largest], others["random"], largest))
+    report.notes.append(
+        "The paper's Fig. 12(b) compares DRL, FDRL and SRMB-FDRL; that comparison of unique cell "
+        "visits per method is in the `improved` report. Here the KDE compares swarm sizes and "
+        "the baselines."
+    )
+    return report
+
+
+def baselines(ctx: Context) -> Report:
+    largest = max(ctx.scale.uavs)
+    folder, rows = ctx.train(ctx.config(largest, 0, trace=True))
+    policies = {"SRMB-FDRL (trained)": ctx.evaluate(largest, "dqn", folder / "model.pt")}
+    policies.update({name: ctx.evaluate(largest, name) for name in BASELINES})
+    fig, (a, b) = figures.figure(2)
+    n = max(1, _survivors(ctx))
+    for j, (name, eps) in enumerate(policies.items()):
+        found = np.mean([np.asarray(e["found_per_step"]) / n * 100 for e in eps], axis=0)
+        cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
+        a.plot(np.arange(1, len(found) + 1), found, color=f"C{j}", label=name)
+        b.plot(np.arange(1, len(cov) + 1), cov, color=f"C{j}", label=name)
+    a.axhline(90, color="grey", linestyle=":", linewidth=1)
+    for ax, label in ((a, "survivors found (%)"), (b, "area covered (%)")):
+        ax.set_xlabel("step")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    a.set_title(f"{largest} UAVs, mean of {ctx.scale.eval_episodes} held-out episodes")
+    png = figures.save(fig, ctx.out / "baselines.png")
+    report = Report(
+        "baselines",
+        "The trained swarm against non-learning baselines",
+        "(none: ours, beyond the paper)",
+        ctx.scale.describe(),
+        ctx.command,
+        figures=[png],
+    )
+    report.tables.append(
+        Table(
+            "evaluation",
+            "Same held-out seeds for every policy (epsilon 0)",
+            EVAL_HEADER,
+            [_eval_rows(name, e) for name, e in policies.items()],
+        )
+    )
+    learned = policies["SRMB-FDRL (trained)"]
+
+    def steps90(eps: list[dict]) -> float:
+        return float(np.mean([e["steps_to_90"] if e["steps_to_90"] is not None else np.inf for e in eps]))
+
+    mine = steps90(learned)
+    for name in ("greedy", "lawnmower"):
+        theirs = steps90(policies[name])
+        report.claims.append(
+            Claim(
+                f"(the issue) the learned swarm finds 90 % of survivors in fewer steps than {name}",
+                f"{fmt(mine, 0) if np.isfinite(mine) else 'never'} steps vs "
+                f"{fmt(theirs, 0) if np.isfinite(theirs) else 'never'}",
+                "not comparable"
+                if not np.isfinite(min(mine, theirs)) and mine == theirs
+                else "agrees"
+                if mine < theirs
+                else "differs",
+            )
+        )
+    report.claims.append(_headline_claim(ctx, learned, policies["random"], largest))
+    report.data["training_episodes"] = len(rows)
+    return report
