@@ -105,28 +105,29 @@ def _per_size_table(ctx: Context, runs: dict, key: str, paper: dict[int, float],
 
 
 def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what: str) -> list[Claim]:
+    """Larger swarms do more (compared over the episodes every size trained), and each size against
+    the paper's value at episode 1000 (a size trained fewer episodes can only agree by reaching it)."""
+    common = min(len(r) for seeds in runs.values() for _, r in seeds)
+    at = {n: float(np.mean([tail_mean(r[:common], key, tail) for _, r in seeds])) for n, seeds in runs.items()}
     ours = {n: float(np.mean([tail_mean(r, key, tail) for _, r in seeds])) for n, seeds in runs.items()}
+    trained = {n: min(len(r) for _, r in seeds) for n, seeds in runs.items()}
     claims = []
     sizes = sorted(ours)
     if len(sizes) > 1:
-        rising = all(ours[a] <= ours[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
-        claims.append(
-            Claim(
-                f"larger swarms: more {what}",
-                ", ".join(f"{n} UAVs {ours[n]:.1f} %" for n in sizes),
-                "agrees" if rising else "differs",
-            )
-        )
+        rising = all(at[a] <= at[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
+        claims.append(Claim(f"larger swarms: more {what}",
+                            f"episodes {max(1, common - tail + 1)}-{common}: "
+                            + ", ".join(f"{n} UAVs {at[n]:.1f} %" for n in sizes),
+                            "agrees" if rising else "differs"))
     for n in sizes:
         if n in paper:
             gap = ours[n] - paper[n]
-            claims.append(
-                Claim(
-                    f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
-                    f"{ours[n]:.1f} % (last {tail} episodes of training, epsilon 0.05)",
-                    "agrees" if abs(gap) <= 5 else "differs",
-                )
-            )
+            verdict = "agrees" if abs(gap) <= 5 else "differs"
+            if trained[n] < 1000 and verdict == "differs":
+                verdict = "partly" if gap > 0 else "not comparable"
+            claims.append(Claim(f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
+                                f"{ours[n]:.1f} % (last {tail} of {trained[n]} training episodes, epsilon 0.05)",
+                                verdict))
     return claims
 
 
