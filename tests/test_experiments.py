@@ -172,3 +172,18 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
         )
         assert proc.returncode == 2, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_a_resume_file_gives_every_uav_its_own_network_and_a_model_file_the_global_one(tmp_path):
+    import torch
+
+    from services.env.config import load_scenario
+    from services.train.checkpoint import load_policy_params
+
+    cfg = train_config("tiny", 3, 0, k=2)  # a round after episode 2, then one local episode
+    folder = ensure_run(cfg, tmp_path)
+    world = load_scenario("tiny")
+    own = load_policy_params(folder / "resume.pt", world)
+    shared = load_policy_params(folder / "model.pt", world)
+    assert all(torch.equal(v[0], v[1]) for v in shared.values())
+    assert not all(torch.equal(v[0], v[1]) for v in own.values())

@@ -2,7 +2,9 @@
 
 ``detection`` and ``coverage`` train the same runs (SRMB-FDRL, FedAvg K 6, one run per swarm size
 and seed), so whichever runs second reuses the first one's runs. Both then evaluate each final
-model at epsilon 0 on held-out seeds beside a random swarm, which is what the issue's headline
+swarm at epsilon 0 on held-out seeds beside a random swarm (each UAV flying its own network from the
+run's ``resume.pt``, as the swarm last flew; the global model alone, every UAV the same network, is
+shown beside it), which is what the issue's headline
 asks: at least 97 % coverage and 90 % of survivors in an episode, with fewer collisions than random.
 ``baselines`` (ours, beyond the paper) flies the largest trained swarm against random, greedy and
 lawnmower on the same seeds and counts the steps each needs to find 90 % of the survivors.
@@ -28,8 +30,8 @@ def _size_runs(ctx: Context) -> dict[int, list[tuple]]:
 
 
 def _eval_final(ctx: Context, runs: dict[int, list[tuple]]) -> dict[int, list[dict]]:
-    """Epsilon-0 episodes of every size's seed-0 model."""
-    return {n: ctx.evaluate(n, "dqn", seeds[0][0] / "model.pt") for n, seeds in runs.items()}
+    """Epsilon-0 episodes of every size's seed-0 swarm, each UAV with its own network."""
+    return {n: ctx.evaluate(n, "dqn", seeds[0][0] / "resume.pt") for n, seeds in runs.items()}
 
 
 def _eval_rows(name: str, episodes: list[dict]) -> list:
@@ -115,19 +117,27 @@ def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what:
     sizes = sorted(ours)
     if len(sizes) > 1:
         rising = all(at[a] <= at[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
-        claims.append(Claim(f"larger swarms: more {what}",
-                            f"episodes {max(1, common - tail + 1)}-{common}: "
-                            + ", ".join(f"{n} UAVs {at[n]:.1f} %" for n in sizes),
-                            "agrees" if rising else "differs"))
+        claims.append(
+            Claim(
+                f"larger swarms: more {what}",
+                f"episodes {max(1, common - tail + 1)}-{common}: "
+                + ", ".join(f"{n} UAVs {at[n]:.1f} %" for n in sizes),
+                "agrees" if rising else "differs",
+            )
+        )
     for n in sizes:
         if n in paper:
             gap = ours[n] - paper[n]
             verdict = "agrees" if abs(gap) <= 5 else "differs"
             if trained[n] < 1000 and verdict == "differs":
                 verdict = "partly" if gap > 0 else "not comparable"
-            claims.append(Claim(f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
-                                f"{ours[n]:.1f} % (last {tail} of {trained[n]} training episodes, epsilon 0.05)",
-                                verdict))
+            claims.append(
+                Claim(
+                    f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
+                    f"{ours[n]:.1f} % (last {tail} of {trained[n]} training episodes, epsilon 0.05)",
+                    verdict,
+                )
+            )
     return claims
 
 
@@ -136,6 +146,7 @@ def detection(ctx: Context) -> Report:
     evals = _eval_final(ctx, runs)
     largest = max(ctx.scale.uavs)
     random = ctx.evaluate(largest, "random")
+    shared = ctx.evaluate(largest, "dqn", runs[largest][0][0] / "model.pt")
     fig, (a, b) = figures.figure(2)
     figures.curves(
         a,
@@ -194,9 +205,10 @@ def detection(ctx: Context) -> Report:
     report.tables.append(
         Table(
             "evaluation",
-            "Final models at epsilon 0 on held-out seeds",
+            "Final swarms at epsilon 0 on held-out seeds (each UAV its own network; then every UAV the global model)",
             EVAL_HEADER,
             [_eval_rows(f"SRMB-FDRL, {n} UAVs", e) for n, e in evals.items()]
+            + [_eval_rows(f"SRMB-FDRL global model, {largest} UAVs", shared)]
             + [_eval_rows(f"random, {largest} UAVs", random)],
         )
     )
@@ -253,7 +265,7 @@ def coverage(ctx: Context) -> Report:
     report.tables.append(
         Table(
             "evaluation",
-            "Final models and baselines at epsilon 0 on held-out seeds",
+            "Final swarms (each UAV its own network) and baselines at epsilon 0 on held-out seeds",
             EVAL_HEADER + ["unique cells per UAV"],
             [
                 _eval_rows(f"SRMB-FDRL, {n} UAVs", e) + [pm(spread(groups[f"SRMB-FDRL {n} UAVs"]))]
@@ -278,7 +290,10 @@ def coverage(ctx: Context) -> Report:
 def baselines(ctx: Context) -> Report:
     largest = max(ctx.scale.uavs)
     folder, rows = ctx.train(ctx.config(largest, 0, trace=True))
-    policies = {"SRMB-FDRL (trained)": ctx.evaluate(largest, "dqn", folder / "model.pt")}
+    policies = {
+        "SRMB-FDRL swarm": ctx.evaluate(largest, "dqn", folder / "resume.pt"),
+        "SRMB-FDRL global model": ctx.evaluate(largest, "dqn", folder / "model.pt"),
+    }
     policies.update({name: ctx.evaluate(largest, name) for name in BASELINES})
     fig, (a, b) = figures.figure(2)
     n = max(1, _survivors(ctx))
@@ -311,7 +326,7 @@ def baselines(ctx: Context) -> Report:
             [_eval_rows(name, e) for name, e in policies.items()],
         )
     )
-    learned = policies["SRMB-FDRL (trained)"]
+    learned = policies["SRMB-FDRL swarm"]
 
     def steps90(eps: list[dict]) -> float:
         return float(np.mean([e["steps_to_90"] if e["steps_to_90"] is not None else np.inf for e in eps]))

@@ -132,7 +132,9 @@ def improved(ctx: Context) -> Report:
     n, t = ctx.scale.uavs[0], ctx.scale.tail
     trained = {m: [ctx.train(ctx.config(n, seed, method=m)) for seed in range(ctx.scale.seeds)] for m in METHODS}
     runs = {m: [rows for _, rows in r] for m, r in trained.items()}
-    evals = {m: [e for folder, _ in r for e in ctx.evaluate(n, "dqn", folder / "model.pt")] for m, r in trained.items()}
+    evals = {
+        m: [e for folder, _ in r for e in ctx.evaluate(n, "dqn", folder / "resume.pt")] for m, r in trained.items()
+    }
     fig, (a, b, c) = figures.figure(3, width=5.2)
     figures.curves(
         a,

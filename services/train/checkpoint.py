@@ -36,8 +36,8 @@ def _write(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
-def load(path: str | Path, kind: str) -> dict:
-    """Read a checkpoint of the given kind ('model' or 'resume'), with a one-line error otherwise."""
+def load(path: str | Path, kind: str | tuple[str, ...]) -> dict:
+    """Read a checkpoint of the given kind ('model' or 'resume', or either), with a one-line error otherwise."""
     try:
         obj = torch.load(path, weights_only=True)
     except FileNotFoundError:
@@ -46,8 +46,9 @@ def load(path: str | Path, kind: str) -> dict:
         raise ConfigError(f"checkpoint: {path} is not a DREUS checkpoint ({type(exc).__name__})") from None
     if not isinstance(obj, dict) or obj.get("format") != "dreus" or obj.get("version") != FORMAT_VERSION:
         raise ConfigError(f"checkpoint: {path} is not a DREUS checkpoint of version {FORMAT_VERSION}")
-    if obj.get("kind") != kind:
-        raise ConfigError(f"checkpoint: {path} is a {obj.get('kind')} file, expected a {kind} file")
+    kinds = (kind,) if isinstance(kind, str) else kind
+    if obj.get("kind") not in kinds:
+        raise ConfigError(f"checkpoint: {path} is a {obj.get('kind')} file, expected a {' or '.join(kinds)} file")
     return obj
 
 
@@ -99,8 +100,17 @@ def _norm(v: Any) -> Any:
 
 
 def load_policy_params(path: str | Path, cfg: WorldConfig) -> dict[str, torch.Tensor]:
-    """Stacked parameters for ``cfg.uavs`` UAVs from a model checkpoint, checked against ``cfg``."""
-    obj = load(path, "model")
+    """Stacked parameters for ``cfg.uavs`` UAVs from a checkpoint, checked against ``cfg``.
+
+    A ``model.pt`` gives the global model (every UAV the same network) when the run aggregated;
+    a ``resume.pt`` gives every UAV's own network as the swarm last flew it (between two
+    federated rounds the local networks drift apart, and a swarm of identical greedy networks
+    herds: at epsilon 0 it covers less than the same swarm's own networks do).
+    """
+    obj = load(path, ("model", "resume"))
+    if obj["kind"] == "resume":
+        obj = {**obj, "stacked": obj["learner"]["params"]}
+        obj.pop("global", None)
     differs = world_differences(obj["world"], cfg, LAYOUT_FIELDS)
     layout = ObsLayout.of(cfg)
     if obj["sizes"][0] != layout.size:
