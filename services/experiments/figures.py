@@ -54,7 +54,7 @@ def histograms(ax, groups: dict[str, np.ndarray], xlabel: str, bins: np.ndarray)
     for j, (label, values) in enumerate(groups.items()):
         ax.hist(np.asarray(values, float), bins=bins, alpha=0.45, color=f"C{j}", label=label, density=True)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("share of detections")
+    ax.set_ylabel("density")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
 

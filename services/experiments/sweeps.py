@@ -166,7 +166,9 @@ def improved(ctx: Context) -> Report:
     )
     reward = {m: _per_seed(r, "reward", t) for m, r in runs.items()}
     cover = {m: _per_seed(r, "coverage_pct", t) for m, r in runs.items()}
-    conv = {m: [_convergence(column(r, "reward"), max(1, t // 5)) for r in rs] for m, rs in runs.items()}
+    window = max(1, t // 5)
+    level = _common_level([column(r, "reward") for rs in runs.values() for r in rs], window)
+    conv = {m: [_episodes_to(column(r, "reward"), window, level) for r in rs] for m, rs in runs.items()}
     rows = [
         [
             METHODS[m].label,
@@ -182,13 +184,14 @@ def improved(ctx: Context) -> Report:
     report.tables.append(
         Table(
             "methods",
-            f"Last {t} training episodes per seed, then epsilon-0 evaluation",
+            f"Last {t} training episodes per seed, then epsilon-0 evaluation (convergence: episodes until the "
+            f"{window}-episode mean reward first reaches {level:,.0f}, 95 % of the lowest run's peak)",
             [
                 "method",
                 "reward",
                 "coverage %",
                 "survivors found %",
-                "episodes to 90 % of final reward",
+                "episodes to converge",
                 "detection distance (eval)",
                 "coverage % (eval)",
             ],
@@ -241,13 +244,15 @@ def improved(ctx: Context) -> Report:
     return report
 
 
-def _convergence(reward: np.ndarray, window: int) -> float:
-    """Episodes until the smoothed reward first reaches 90 % of its last value (from its first)."""
-    s = smooth(reward, window)
-    start, end = s[0], s[-1]
-    level = start + 0.9 * (end - start)
-    hit = np.flatnonzero(s >= level) if end >= start else np.flatnonzero(s <= level)
-    return float(hit[0] + 1) if hit.size else float(len(s))
+def _common_level(rewards: list[np.ndarray], window: int) -> float:
+    """A reward level every run reaches: 95 % of the lowest peak of the runs' smoothed curves."""
+    return 0.95 * min(float(np.nanmax(smooth(r, window))) for r in rewards)
+
+
+def _episodes_to(reward: np.ndarray, window: int, level: float) -> float:
+    """Episodes until the smoothed reward first reaches ``level`` (convergence speed on a common bar)."""
+    hit = np.flatnonzero(smooth(reward, window) >= level)
+    return float(hit[0] + 1) if hit.size else float(len(reward))
 
 
 def srmb(ctx: Context) -> Report:
