@@ -187,3 +187,14 @@ def test_a_resume_file_gives_every_uav_its_own_network_and_a_model_file_the_glob
     shared = load_policy_params(folder / "model.pt", world)
     assert all(torch.equal(v[0], v[1]) for v in shared.values())
     assert not all(torch.equal(v[0], v[1]) for v in own.values())
+
+
+def test_two_processes_needing_one_run_train_it_once(tmp_path):
+    code = ("import sys; from pathlib import Path; from services.experiments.runs import ensure_run, train_config; "
+            "print(ensure_run(train_config('tiny', 3, 7, threads=1), Path(sys.argv[1])))")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300)[0].strip() for p in procs]
+    assert all(p.returncode == 0 for p in procs) and outs[0] == outs[1]
+    lines = (Path(outs[0]) / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["episode"] for line in lines] == [0, 1, 2]  # trained once, not twice

@@ -10,6 +10,7 @@ The thread count is not part of the key: it changes speed, not what is learned.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 from dataclasses import dataclass
@@ -114,15 +115,31 @@ def _drop_after(path: Path, episode: int) -> None:
         path.write_text("".join(ln + "\n" for ln in keep))
 
 
+def _finished(folder: Path, cfg: TrainConfig) -> bool:
+    return len(read_rows(folder)) >= cfg.episodes and (folder / "model.pt").exists()
+
+
 def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None) -> Path:
-    """The folder of a finished run of ``cfg`` under ``root``: reused, resumed or trained from scratch."""
+    """The folder of a finished run of ``cfg`` under ``root``: reused, resumed or trained from scratch.
+
+    A lock on the folder (``flock``, released by the kernel if the process dies) lets several
+    experiments share one store: a second process that needs the same run waits for it.
+    """
     folder = Path(root) / run_key(cfg)
-    if len(read_rows(folder)) >= cfg.episodes and (folder / "model.pt").exists():
+    if _finished(folder, cfg):
         return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not _finished(folder, cfg):
+            _train(cfg, folder, console)
+    return folder
+
+
+def _train(cfg: TrainConfig, folder: Path, console: Console | None) -> None:
     resume = folder / "resume.pt"
     trainer = Trainer.resume(resume, episodes=cfg.episodes) if resume.exists() else Trainer(cfg, folder)
     torch.set_num_threads(cfg.threads)  # a resumed run keeps its key, not its old thread count
     for name in ("metrics.jsonl", "traces.jsonl"):
         _drop_after(folder / name, trainer.episode)
     trainer.run(console)
-    return folder
