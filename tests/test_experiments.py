@@ -194,7 +194,7 @@ def test_two_processes_needing_one_run_train_it_once(tmp_path):
             "print(ensure_run(train_config('tiny', 3, 7, threads=1), Path(sys.argv[1])))")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
              for _ in range(2)]
-    outs = [p.communicate(timeout=300)[0].strip() for p in procs]
+    outs = [p.communicate(timeout=300)[0].strip().splitlines()[-1] for p in procs]  # after the progress bar
     assert all(p.returncode == 0 for p in procs) and outs[0] == outs[1]
     lines = (Path(outs[0]) / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["episode"] for line in lines] == [0, 1, 2]  # trained once, not twice
