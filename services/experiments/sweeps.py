@@ -10,6 +10,8 @@ and the penalty has little left to teach.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from services.experiments import figures
@@ -19,6 +21,7 @@ from services.experiments.report import Claim, Report, Table, fmt, pm
 from services.experiments.runs import METHODS
 
 NO_SHIELD = {"shield": False}
+PHI_LAYERS = 3  # the phi sweep's cube depth L (the most the observation allows; the paper used 4)
 
 
 def _runs(ctx: Context, **config) -> list[list[dict]]:
@@ -258,7 +261,8 @@ def _episodes_to(reward: np.ndarray, window: int, level: float) -> float:
 def srmb(ctx: Context) -> Report:
     phis, sigmas = ctx.scale.values
     t = ctx.scale.tail
-    by_phi = {p: _runs(ctx, dqn={"phi": p, "sigma": 0.7}) for p in phis}
+    layers = PHI_LAYERS if not ctx.quick else 1
+    by_phi = {p: _runs(ctx, world={"layers": layers}, dqn={"phi": p, "sigma": 0.7}) for p in phis}
     by_sigma = {s: _runs(ctx, world={"rpr": 1.0}, dqn={"phi": 1.0, "sigma": s, **NO_SHIELD}) for s in sigmas}
     fig, (a, b) = figures.figure(2)
     figures.curves(
@@ -290,7 +294,7 @@ def srmb(ctx: Context) -> Report:
             "phi",
             f"phi (sigma 0.7): mean of the last {t} episodes",
             ["phi", "coverage %", "survivors found %"],
-            [[p, pm(cov[p]), pm(spread(_per_seed(by_phi[p], "survivors_found_pct", t)))] for p in phis],
+            [[str(p), pm(cov[p]), pm(spread(_per_seed(by_phi[p], "survivors_found_pct", t)))] for p in phis],
         )
     )
     report.tables.append(
@@ -298,7 +302,7 @@ def srmb(ctx: Context) -> Report:
             "sigma",
             f"sigma (phi 1, RPR 1, no shield): mean of the last {t} episodes",
             ["sigma", "collisions", "coverage %"],
-            [[s, pm(coll[s], 0), pm(spread(_per_seed(by_sigma[s], "coverage_pct", t)))] for s in sigmas],
+            [[str(s), pm(coll[s], 0), pm(spread(_per_seed(by_sigma[s], "coverage_pct", t)))] for s in sigmas],
         )
     )
     best_phi = max(phis, key=lambda p: cov[p]["mean"])
@@ -318,8 +322,11 @@ def srmb(ctx: Context) -> Report:
         )
     )
     report.notes.append(
-        "The paper's Fig. 13(a) uses L = 4; our observation cube allows L up to 3 and these runs "
-        "keep the scenario's L (1), like every other experiment."
+        f"The paper's Fig. 13(a) uses L = 4; our observation cube allows L up to 3, and the phi runs use L = "
+        f"{layers}. An experience is significant when an obstacle or survivor lies within ceil(phi L) layers, "
+        f"so with L = {layers} the phi values mean "
+        + ", ".join(f"{p}: {math.ceil(p * layers) if p else 'encounters only'}" for p in phis)
+        + " (equal values train identical runs). The sigma runs keep the scenario's L (1)."
     )
     return report
 
