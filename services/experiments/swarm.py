@@ -20,6 +20,7 @@ from services.experiments.measure import column, first_reaching, spread, tail_me
 from services.experiments.report import Claim, Report, Table, fmt, pm
 
 PAPER_FOUND = {50: 60.0, 100: 70.0, 150: 90.0}  # % of survivors detected by episode 1000 (Fig. 9a)
+PAPER_FLOORS = {("survivors_found_pct", 150)}  # "surpassing 90 %": a floor, not a value to match
 PAPER_COVERAGE = {50: 65.0, 100: 92.0, 150: 97.0}  # % area covered by episode 1000 (Fig. 12a)
 BASELINES = ("random", "greedy", "lawnmower")
 
@@ -106,6 +107,18 @@ def _per_size_table(ctx: Context, runs: dict, key: str, paper: dict[int, float],
     )
 
 
+def _speed_claim(evals: dict[int, list[dict]]) -> Claim:
+    """Larger swarms find 90 % of the survivors in fewer steps (epsilon 0, held-out seeds)."""
+    steps = {n: float(np.mean([e["steps_to_90"] or np.inf for e in eps])) for n, eps in sorted(evals.items())}
+    falling = all(a >= b for a, b in zip(list(steps.values()), list(steps.values())[1:], strict=False))
+    return Claim(
+        "larger swarms find survivors sooner (the paper: faster learning and detection)",
+        "steps to 90 % found at epsilon 0: "
+        + ", ".join(f"{n} UAVs {fmt(v, 0) if np.isfinite(v) else 'never'}" for n, v in steps.items()),
+        "agrees" if falling else "differs",
+    )
+
+
 def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what: str) -> list[Claim]:
     """Larger swarms do more (compared over the episodes every size trained), and each size against
     the paper's value at episode 1000 (a size trained fewer episodes can only agree by reaching it)."""
@@ -115,6 +128,15 @@ def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what:
     trained = {n: min(len(r) for _, r in seeds) for n, seeds in runs.items()}
     claims = []
     sizes = sorted(ours)
+    if len(sizes) > 1 and min(ours.values()) >= 95:
+        claims.append(
+            Claim(
+                "the swarm-size effect shows in the final percentages",
+                f"every size ends at {min(ours.values()):.1f} % or more: on this world the percentages "
+                "saturate, and the size effect shows in speed instead (next claims)",
+                "differs",
+            )
+        )
     if len(sizes) > 1:
         rising = all(at[a] <= at[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
         claims.append(
@@ -128,12 +150,13 @@ def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what:
     for n in sizes:
         if n in paper:
             gap = ours[n] - paper[n]
-            verdict = "agrees" if abs(gap) <= 5 else "differs"
-            if trained[n] < 1000 and verdict == "differs":
-                verdict = "partly" if gap > 0 else "not comparable"
+            floor = (key, n) in PAPER_FLOORS
+            verdict = "agrees" if abs(gap) <= 5 or (floor and gap >= 0) else "differs"
+            if trained[n] < 1000 and verdict == "differs" and gap < 0:
+                verdict = "not comparable"  # fewer episodes than the paper, and not there yet
             claims.append(
                 Claim(
-                    f"{n} UAVs: {what} about {paper[n]:.0f} % by episode 1000",
+                    f"{n} UAVs: {what} {'over' if floor else 'about'} {paper[n]:.0f} % by episode 1000",
                     f"{ours[n]:.1f} % (last {tail} of {trained[n]} training episodes, epsilon 0.05)",
                     verdict,
                 )
@@ -213,6 +236,8 @@ def detection(ctx: Context) -> Report:
         )
     )
     report.claims = _size_claims(runs, "survivors_found_pct", PAPER_FOUND, ctx.scale.tail, "survivors detected")
+    if len(evals) > 1:
+        report.claims.append(_speed_claim(evals))
     report.claims.append(_headline_claim(ctx, evals[largest], random, largest))
     if len(step_rows) >= 2:
         report.claims.append(
@@ -278,6 +303,8 @@ def coverage(ctx: Context) -> Report:
         )
     )
     report.claims = _size_claims(runs, "coverage_pct", PAPER_COVERAGE, ctx.scale.tail, "area covered")
+    if len(evals) > 1:
+        report.claims.append(_speed_claim(evals))
     report.claims.append(_headline_claim(ctx, evals[largest], others["random"], largest))
     report.notes.append(
         "The paper's Fig. 12(b) compares DRL, FDRL and SRMB-FDRL; that comparison of unique cell "
