@@ -35,6 +35,13 @@ def _eval_final(ctx: Context, runs: dict[int, list[tuple]]) -> dict[int, list[di
     return {n: ctx.evaluate(n, "dqn", seeds[0][0] / "resume.pt") for n, seeds in runs.items()}
 
 
+def _size_curves(ctx: Context, ax, runs: dict, key: str, ylabel: str, title: str) -> None:
+    """One training curve per swarm size (Fig. 9a, Fig. 12a)."""
+    series = {f"{n} UAVs": [column(r, key) for _, r in seeds] for n, seeds in runs.items()}
+    figures.curves(ax, series, max(1, ctx.scale.tail // 5), ylabel)
+    ax.set_title(title)
+
+
 def _eval_rows(name: str, episodes: list[dict]) -> list:
     cov = spread([e["coverage_pct"] for e in episodes])
     found = spread([e["survivors_found_pct"] for e in episodes])
@@ -171,13 +178,14 @@ def detection(ctx: Context) -> Report:
     random = ctx.evaluate(largest, "random")
     shared = ctx.evaluate(largest, "dqn", runs[largest][0][0] / "model.pt")
     fig, (a, b) = figures.figure(2)
-    figures.curves(
+    _size_curves(
+        ctx,
         a,
-        {f"{n} UAVs": [column(r, "survivors_found_pct") for _, r in seeds] for n, seeds in runs.items()},
-        max(1, ctx.scale.tail // 5),
+        runs,
+        "survivors_found_pct",
         "unique survivors detected (%)",
+        "(a) survivors detected per episode (training)",
     )
-    a.set_title("(a) survivors detected per episode (training)")
     traces = ctx.traces(runs[largest][0][0])
     step_rows = []
     for ep, tr in sorted(traces.items()):
@@ -262,13 +270,7 @@ def coverage(ctx: Context) -> Report:
     largest = max(ctx.scale.uavs)
     others = {name: ctx.evaluate(largest, name) for name in BASELINES}
     fig, (a, b) = figures.figure(2)
-    figures.curves(
-        a,
-        {f"{n} UAVs": [column(r, "coverage_pct") for _, r in seeds] for n, seeds in runs.items()},
-        max(1, ctx.scale.tail // 5),
-        "area covered (%)",
-    )
-    a.set_title("(a) coverage per episode (training)")
+    _size_curves(ctx, a, runs, "coverage_pct", "area covered (%)", "(a) coverage per episode (training)")
     groups = {f"SRMB-FDRL {n} UAVs": np.concatenate([e["unique_cells_per_uav"] for e in ep]) for n, ep in evals.items()}
     groups.update(
         {
