@@ -15,6 +15,7 @@ One observation is a flat float32 vector made of four named segments (``ObsLayou
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,7 @@ def build_observations(
     return np.concatenate(parts, axis=1, out=out, casting="same_kind")
 
 
+@functools.cache
 def move_channels(layout: ObsLayout) -> tuple[np.ndarray, np.ndarray]:
     """Indices into the flat observation of the obstacle and UAV channels of the cube each of the
     11 actions moves into (hover: the UAV's own cube)."""

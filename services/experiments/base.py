@@ -17,7 +17,7 @@ from services.common.config import ConfigError
 from services.env.config import load_scenario
 from services.env.world import World
 from services.experiments.measure import trace_episode
-from services.experiments.runs import ensure_run, read_rows, read_traces, train_config
+from services.experiments.runs import ensure_run, read_rows, train_config
 from services.train.trainer import TrainConfig
 from services.uav.policies import make_policy
 
@@ -128,9 +128,6 @@ class Context:
         )
         folder = ensure_run(cfg, self.runs, self.console)
         return folder, read_rows(folder)[: cfg.episodes]
-
-    def traces(self, folder: Path) -> dict[int, dict]:
-        return read_traces(folder)
 
     def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None) -> list[dict]:
         """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint)."""

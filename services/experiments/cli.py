@@ -116,7 +116,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
             command,
             console,
         )
-        console.print((Path(paths["md"])).read_text().split("## ", 2)[1] if "## " in paths["md"].read_text() else "")
+        sections = paths["md"].read_text().split("## ", 2)
+        if len(sections) > 1:
+            console.print(sections[1])  # the claims table
         console.print("report: " + "  ".join(str(v) for v in paths.values()))
         return 0
 

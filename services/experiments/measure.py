@@ -1,4 +1,4 @@
-"""Pure measurements over training rows and evaluation traces (numpy only, no I/O).
+"""Pure measurements over training rows and evaluation traces (numpy, no I/O).
 
 The experiments read two kinds of data: the trainer's episode rows (``metrics.jsonl``) and
 step-by-step traces of single episodes (the trainer's ``traces.jsonl``, or ``trace_episode`` on
@@ -12,6 +12,7 @@ import time
 import numpy as np
 
 from services.env.world import World
+from services.train.trainer import StepTrace
 
 
 def column(rows: list[dict], key: str) -> np.ndarray:
@@ -74,26 +75,22 @@ def trace_episode(world: World, policy, seed: int) -> dict:
     """
     obs, _ = world.reset(seed)
     policy.reset(seed)
-    found, coverage, collisions, detections = [], [], [], []
-    n_free = max(int(world.stats.n_free[0]), 1)
+    trace, collisions = StepTrace(), []
     t0, done = time.perf_counter(), False
     while not done:
         obs, _, terminated, truncated, info = world.step(policy.act(obs))
-        found.append(int(world.stats.found[0]))
-        coverage.append(100.0 * float(world.covered_map(0).sum()) / n_free)
+        trace.add(world)
         collisions.append(int((info["collisions"] > 0).sum() + info["strikes"].sum()))
-        detections.append(int(len(info["detections"]["survivor"])))
         done = bool(terminated.all() or truncated.all())
     metrics = world.metrics()
-    n = max(world.cfg.survivors, 1)
-    step90 = first_reaching(np.array(found) / n, 0.9)
+    step90 = first_reaching(np.array(trace.found) / max(world.cfg.survivors, 1), 0.9)
     metrics.update(
         {
             "seed": seed,
-            "found_per_step": found,
-            "coverage_per_step": coverage,
+            "found_per_step": trace.found,
+            "coverage_per_step": trace.coverage,
             "collisions_per_step": collisions,
-            "detections_per_step": detections,
+            "detections_per_step": trace.detections_per_step,
             "steps_to_90": None if step90 is None else step90 + 1,
             "agent_steps_per_s": world.n_agents * metrics["steps"] / (time.perf_counter() - t0),
         }

@@ -18,6 +18,7 @@ from services.experiments import figures
 from services.experiments.base import Context
 from services.experiments.measure import column, first_reaching, spread, tail_mean
 from services.experiments.report import Claim, Report, Table, fmt, pm
+from services.experiments.runs import read_traces
 
 PAPER_FOUND = {50: 60.0, 100: 70.0, 150: 90.0}  # % of survivors detected by episode 1000 (Fig. 9a)
 PAPER_FLOORS = {("survivors_found_pct", 150)}  # "surpassing 90 %": a floor, not a value to match
@@ -186,7 +187,7 @@ def detection(ctx: Context) -> Report:
         "unique survivors detected (%)",
         "(a) survivors detected per episode (training)",
     )
-    traces = ctx.traces(runs[largest][0][0])
+    traces = read_traces(runs[largest][0][0])
     step_rows = []
     for ep, tr in sorted(traces.items()):
         b.plot(np.arange(1, len(tr["found"]) + 1), tr["found"], label=f"episode {ep + 1}")

@@ -77,12 +77,15 @@ class StepTrace:
         stats = world.stats
         self.found.append(int(stats.found[0]))
         self.detections.append(int(stats.detections[0]))
-        self.coverage.append(round(100.0 * float(world.covered_map(0).sum()) / max(int(stats.n_free[0]), 1), 3))
+        self.coverage.append(100.0 * float(world.covered_map(0).sum()) / max(int(stats.n_free[0]), 1))
+
+    @property
+    def detections_per_step(self) -> list[int]:
+        return [b - a for a, b in zip([0, *self.detections[:-1]], self.detections, strict=True)]
 
     def to_json(self, episode: int) -> dict:
-        per_step = [b - a for a, b in zip([0, *self.detections[:-1]], self.detections, strict=True)]
-        return {"episode": episode, "found": self.found, "detections_per_step": per_step,
-                "coverage_pct": self.coverage}
+        return {"episode": episode, "found": self.found, "detections_per_step": self.detections_per_step,
+                "coverage_pct": [round(c, 3) for c in self.coverage]}
 
 
 class Trainer:

@@ -103,9 +103,7 @@ class BatchedDQN:
         eps = self.epsilon if epsilon is None else epsilon
         q = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1)
         blocked = blocked_moves(obs, self.layout) if self.cfg.shield else None
-        greedy = (q if blocked is None else q.masked_fill(blocked, -torch.inf)).argmax(dim=1)
-        if blocked is not None:
-            greedy = self.unstick(obs, greedy, blocked)
+        greedy = q.argmax(dim=1) if blocked is None else self.unstick.greedy(q, obs, blocked)
         if eps <= 0:
             return greedy
         explore = torch.rand(self.n_agents, generator=self.generator) < eps

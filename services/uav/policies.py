@@ -95,11 +95,11 @@ class GreedyPolicy:
         far = (np.clip(cos, 0, None) ** 2 / dist[:, None, :] * np.clip(parts["summary"], 0, None)[:, None, :])
         score = score + 0.5 * far.sum(-1) + 1e-3 * self.rng.random(score.shape)
         score[:, [0, 1]] = -np.inf  # vertical moves are decided by altitude below
-        score[blocked_moves(obs, self.layout)] = -np.inf
+        blocked = blocked_moves(obs, self.layout)
+        score[blocked] = -np.inf
         actions = np.argmax(score, axis=1)
         actions[~np.isfinite(score.max(axis=1))] = HOVER
         z = pos[:, 2]
-        blocked = blocked_moves(obs, self.layout)
         actions = np.where((z < self.altitude) & ~blocked[:, 0], 0, actions)
         actions = np.where((z > self.altitude) & ~blocked[:, 1], 1, actions)
         return actions
@@ -191,12 +191,11 @@ class DQNPolicy:
 
         from services.train.checkpoint import load_policy_params
         from services.uav import qnet
+        from services.uav.unstick import Unstick
 
         self._torch, self._qnet = torch, qnet
         self.params = load_policy_params(checkpoint, cfg)
         self.layout, self.shield = ObsLayout.of(cfg), shield
-        from services.uav.unstick import Unstick
-
         self.unstick = Unstick(self.layout, torch.Generator().manual_seed(seed or 0))
 
     def reset(self, seed: int | None = None) -> None:
@@ -210,8 +209,7 @@ class DQNPolicy:
             q = self._qnet.forward(self.params, obs_t.unsqueeze(1)).squeeze(1)
             if not self.shield:
                 return q.argmax(dim=1).numpy()
-            blocked = blocked_moves(obs_t, self.layout)
-            return self.unstick(obs_t, q.masked_fill(blocked, -self._torch.inf).argmax(dim=1), blocked).numpy()
+            return self.unstick.greedy(q, obs_t, blocked_moves(obs_t, self.layout)).numpy()
 
 
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}

@@ -31,18 +31,18 @@ class Unstick:
 
     def __call__(self, obs: Tensor, actions: Tensor, blocked: Tensor) -> Tensor:
         pos = obs[:, self.position]
-        last, self._last = self._last, (pos.clone(), actions)
-        if last is None or last[0].shape != pos.shape:
-            return actions
-        last_pos, last_action = last
-        stuck = (pos == last_pos).all(dim=1) & (last_action != HOVER)
-        if not bool(stuck.any()):
-            return actions
-        free = ~blocked[stuck]
-        free[torch.arange(len(free)), last_action[stuck]] = False
-        free[:, HOVER] = True
-        dodge = torch.multinomial(free.float(), 1, generator=self.generator).squeeze(1)
-        actions = actions.clone()
-        actions[stuck] = dodge
+        if self._last is not None and self._last[0].shape == pos.shape:
+            last_pos, last_action = self._last
+            stuck = (pos == last_pos).all(dim=1) & (last_action != HOVER)
+            if bool(stuck.any()):
+                free = ~blocked[stuck]
+                free[torch.arange(len(free)), last_action[stuck]] = False
+                free[:, HOVER] = True
+                actions = actions.clone()
+                actions[stuck] = torch.multinomial(free.float(), 1, generator=self.generator).squeeze(1)
         self._last = (pos.clone(), actions)
         return actions
+
+    def greedy(self, q: Tensor, obs: Tensor, blocked: Tensor) -> Tensor:
+        """The shielded greedy choice: the best move not shown blocked, unless stuck (then a dodge)."""
+        return self(obs, q.masked_fill(blocked, -torch.inf).argmax(dim=1), blocked)
