@@ -10,7 +10,7 @@ from services.env.config import WorldConfig, load_scenario
 
 @pytest.mark.parametrize("name, grid, uavs, survivors, debris, steps", [
     ("tiny", (12, 12, 4), 3, 10, 2, 40), ("small", (24, 24, 6), 10, 50, 10, 100),
-    ("paper", (128, 128, 10), 150, 500, 100, 300),
+    ("paper", (128, 128, 10), 150, 500, 1500, 300),
 ])
 def test_presets_match_the_design(name, grid, uavs, survivors, debris, steps):
     cfg = load_scenario(name)
@@ -26,7 +26,7 @@ def test_overrides_apply_and_are_validated():
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("layers", 4, r"layers: 4 is out of range \[1, 3\]"),
+    ("layers", 5, r"layers: 5 is out of range \[1, 4\]"),
     ("rpr", 0, r"rpr: 0 is out of range"),
     ("size_x", 2.5, r"size_x: expected int"),
     ("disaster", "flood", r"disaster: 'flood' is not one of typhoon"),

@@ -75,7 +75,7 @@ def test_survivors_stay_in_bounds_outside_buildings_and_keep_their_count():
 
 
 def test_uavs_never_share_a_cube_or_enter_obstacles():
-    w = make_world("small", uavs=40, debris=30, debris_move_prob=0.0)
+    w = make_world("small", uavs=40, debris=30, debris_speed_mps=0.0)
     rng = np.random.default_rng(0)
     for _ in range(w.cfg.max_steps):
         w.step(rng.integers(0, N_ACTIONS, w.n_agents))
@@ -133,7 +133,7 @@ def test_entering_a_building_is_refused_and_penalised():
 
 
 def test_entering_debris_is_refused_and_penalised():
-    w = empty_world(debris=1, debris_move_prob=0.0)
+    w = empty_world(debris=1, debris_speed_mps=0.0)
     w.place_uavs(np.array([[5, 5, 2]]))
     w.place_debris(np.array([[6, 5, 2]]))
     penalty, kind, _ = _penalty_and_kind(w, A["right"])
@@ -156,7 +156,7 @@ def test_entering_an_occupied_cube_or_a_contested_one_is_refused():
 
 
 def test_debris_striking_a_uav_is_penalised():
-    w = empty_world(debris=60, debris_move_prob=1.0, size_z=4)
+    w = empty_world(debris=60, debris_speed_mps=5.0, size_z=4)
     w.place_uavs(np.array([[5, 5, 2]]))
     ring = [(5 + dx, 5 + dy, 2 + dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
             if (dx, dy, dz) != (0, 0, 0)]
@@ -200,7 +200,7 @@ def test_footprint_widens_with_altitude_and_each_cell_is_credited_once():
 
 def _one_survivor_world(trapped_params, **kw):
     w = empty_world(survivors=1, mobility_params=trapped_params, detect_p_max=1.0, detect_decay=0.0,
-                    ground_reward_scale=0.0, reacquaintance_steps=5, **kw)
+                    ground_reward_scale=0.0, reacquaintance_s=10.0, **kw)
     w.place_uavs(np.array([[4, 4, 1]]))
     w.place_survivors(np.array([[4, 4]]))
     return w
@@ -224,7 +224,7 @@ def test_detection_probability_falls_with_distance(trapped_params):
         hits = 0
         for seed in range(200):
             w = empty_world(survivors=1, mobility_params=trapped_params, size_z=10, detect_p_max=0.95,
-                            detect_decay=0.3, reacquaintance_steps=1, seed=seed)
+                            detect_decay=0.3, reacquaintance_s=2.0, seed=seed)
             w.place_uavs(np.array([[4, 4, z]]))
             w.place_survivors(np.array([[4, 4]]))
             _, _, _, _, info = w.step(np.array([HOVER]))

@@ -9,6 +9,7 @@ each field.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,10 @@ from services.common.config import ConfigError, check, from_mapping, preset_path
 
 DISASTERS = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
 SPAWNS = ("random", "base")
+#: "visited": a ground cell is covered (its map value collected and reset) when a UAV is over it, the
+#: paper's rule; "seen": when it lies in some UAV's camera footprint (DREUS's first rule, which let one
+#: UAV mark 49 cells a step at altitude 9 and made every experiment saturate)
+COVERAGE_RULES = ("visited", "seen")
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCENARIO_DIR = Path(os.environ.get("DREUS_SCENARIOS", REPO_ROOT / "deploy" / "scenarios"))
@@ -36,13 +41,15 @@ class WorldConfig:
     survivors: int = rng_field(50, 0, 1_000_000)
     debris: int = rng_field(10, 0, 1_000_000)
     max_steps: int = rng_field(100, 1, 10_000_000, doc="steps per episode (truncation)")
-    # buildings: towers of height 1..z-1 on rectangles of 1..building_max_side cells
+    # buildings: towers on rectangles of 1..building_max_side cells; a share ``tall_share`` of them
+    # reaches the top flight level (z - 1: high-rises, masts, cranes), the rest are uniform in 1..z-2
     buildings: int = rng_field(20, 0, 1_000_000)
     building_max_side: int = rng_field(2, 1, 64)
+    tall_share: float = rng_field(0.0, 0.0, 1.0, doc="share of towers as tall as the top flight level")
     severity_probs: tuple = (0.5, 0.3, 0.2)  # minor, moderate, severe
     assessment_rewards: tuple = (2.0, 5.0, 10.0)  # first assessment of a building, by severity
     # observation
-    layers: int = rng_field(1, 1, 3, doc="L: the (2L+1)^3 cube around the UAV")
+    layers: int = rng_field(1, 1, 4, doc="L: the (2L+1)^3 cube around the UAV")
     reward_window: int = rng_field(5, 0, 64, doc="W: egocentric (2W+1)^2 window of the reward map")
     summary_cells: int = rng_field(4, 1, 64, doc="C: coarse C x C summary of the whole reward map")
     # rewards
@@ -50,18 +57,21 @@ class WorldConfig:
     rpr: float = rng_field(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")
     initial_cell_reward: float = rng_field(10.0, 0.0, 1e6, doc="ground reward map at reset")
     ground_reward_scale: float = rng_field(0.1, 0.0, 1e6, doc="factor on collected map values")
-    reacquaintance_steps: int = rng_field(30, 1, 10_000_000)
+    reacquaintance_s: float = rng_field(60.0, 0.0, 1e9, doc="a known survivor seen again this long "
+                                        "after pays r_s (the world) and updates its record (the database)")
     # camera: half-width of the square footprint = floor(altitude * footprint_slope); the default 1/3
     # (a 37 degree field of view) gives 1x1 cells up to altitude 2, 3x3 from 3, 5x5 from 6, 7x7 from 9
     footprint_slope: float = rng_field(1 / 3, 0.0, 8.0)
+    coverage_rule: str = rng_field("visited", choices=COVERAGE_RULES, doc="what covers a ground cell")
     detect_p_max: float = rng_field(0.95, 0.0, 1.0, doc="detection probability at distance 1")
     detect_decay: float = rng_field(0.15, 0.0, 100.0, doc="p(d) = p_max * exp(-decay * (d - 1))")
     # dynamics
-    debris_move_prob: float = rng_field(0.5, 0.0, 1.0)
+    debris_speed_mps: float = rng_field(0.5, 0.0, 1e4, doc="mean drift of a debris cube (moves one cube at a time)")
     disaster: str = rng_field("earthquake", choices=DISASTERS)
     mobility_params: str = rng_field("", doc="YAML of fitted mobility parameters; '' = shipped defaults")
     cell_m: float = rng_field(10.0, 0.01, 1e5, doc="edge of a cube in metres")
-    step_s: float = rng_field(10.0, 0.001, 1e6, doc="seconds of world time per step")
+    step_s: float = rng_field(2.0, 0.001, 1e6, doc="seconds of world time per step; a UAV flies one "
+                              "cube a step, so its speed is cell_m / step_s (5 m/s by default)")
     spawn: str = rng_field("random", choices=SPAWNS, doc="random free cells, or a base in one corner")
 
     def __post_init__(self) -> None:
@@ -77,6 +87,9 @@ class WorldConfig:
         ground = self.size_x * self.size_y
         if self.survivors and self.buildings * self.building_max_side**2 >= ground:
             raise ConfigError(f"buildings: {self.buildings} buildings may cover the whole ground")
+        if self.debris_speed_mps * self.step_s > self.cell_m:
+            raise ConfigError(f"debris_speed_mps: {self.debris_speed_mps} m/s moves more than one {self.cell_m} m "
+                              f"cube in a {self.step_s} s step")
         if self.uavs > ground * (self.size_z - 1) // 2:
             raise ConfigError(f"uavs: {self.uavs} do not fit in a {self.size_x}x{self.size_y}x"
                               f"{self.size_z} grid (at most half the air cells)")
@@ -84,6 +97,40 @@ class WorldConfig:
     @property
     def collision_penalty(self) -> float:
         return self.survivor_reward / self.rpr
+
+    @property
+    def uav_speed_mps(self) -> float:
+        """A UAV moves one cube a step (a diagonal move: sqrt(2) cubes)."""
+        return self.cell_m / self.step_s
+
+    @property
+    def debris_move_prob(self) -> float:
+        """Chance that a debris cube moves in a step, so that its mean drift is ``debris_speed_mps``."""
+        return self.debris_speed_mps * self.step_s / self.cell_m
+
+    @property
+    def reacquaintance_steps(self) -> int:
+        """``reacquaintance_s`` in whole steps (at least 1)."""
+        return max(1, math.ceil(round(self.reacquaintance_s / self.step_s, 9)))
+
+    def coverage_half(self, z: int) -> int:
+        """Half-width of the square of ground cells a UAV at altitude ``z`` covers (0: the cell below)."""
+        return self.camera_half(z) if self.coverage_rule == "seen" else 0
+
+    def camera_half(self, z: int) -> int:
+        """Half-width of the camera's square footprint at altitude ``z``."""
+        return int(math.floor(z * self.footprint_slope + 1e-9))
+
+    def units(self) -> dict[str, float]:
+        """The speeds and intervals that follow from the cell size and the step duration."""
+        from services.env.mobility import load_mobility_params
+
+        walk = load_mobility_params(self.mobility_params or None)[self.disaster].speed_mps
+        return {"cell_m": self.cell_m, "step_s": self.step_s, "uav_speed_mps": self.uav_speed_mps,
+                "survivor_speed_mps": walk, "survivor_cells_per_step": walk * self.step_s / self.cell_m,
+                "debris_speed_mps": self.debris_speed_mps, "debris_move_prob": self.debris_move_prob,
+                "reacquaintance_s": self.reacquaintance_s, "reacquaintance_steps": self.reacquaintance_steps,
+                "episode_s": self.max_steps * self.step_s}
 
     def replace(self, **changes: Any) -> WorldConfig:
         """A copy with some fields changed, validated again."""

@@ -18,7 +18,7 @@ from functools import cached_property
 
 import numpy as np
 
-MAX_LAYERS = 3
+MAX_LAYERS = 4
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,10 @@ def place_buildings(cfg: WorldConfig, rng: np.random.Generator) -> Buildings:
     d = rng.integers(1, min(cfg.building_max_side, Y) + 1, tries)
     x0 = (rng.random(tries) * (X - w + 1)).astype(np.int64)
     y0 = (rng.random(tries) * (Y - d + 1)).astype(np.int64)
-    height = rng.integers(1, Z, tries)
+    # a tall share reaches the top flight level; the rest are uniform below it (all uniform in 1..Z-1
+    # when tall_share is 0, as before the share existed)
+    height = np.where(rng.random(tries) < cfg.tall_share, Z - 1,
+                      rng.integers(1, max(Z - 1, 2) if cfg.tall_share > 0 else Z, tries))
     severity = rng.choice(3, size=tries, p=cfg.severity_probs)
     rows: list[tuple[int, int, int, int, int, int]] = []
     for i in range(tries):

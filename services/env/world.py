@@ -14,10 +14,14 @@ One step, in order:
    grid. Debris that lands on a UAV strikes it (another penalty). Debris and survivors move
    independently of what the UAVs do, so one seed gives every policy the same world to search.
 3. Survivors walk (``mobility.SurvivorMobility``).
-4. Cameras look down. Each ground cell in some footprint is credited to one UAV (the lowest, then
-   the highest index): that UAV collects the cell's reward-map value and the map resets to 0 there;
-   the first look at a building's roof pays its damage-assessment reward; survivors in the cell
-   are detected with a probability that falls with their distance to that UAV's camera.
+4. Ground cells are covered. Under the paper's rule (``coverage_rule: visited``) the cell below each
+   UAV is visited: its UAV (the lowest, when several hover over one cell) collects the cell's
+   reward-map value and the map resets to 0 there. Under ``seen`` every cell in a camera footprint
+   counts as covered instead, and is credited the same way.
+5. Cameras look down. Each ground cell in some footprint is seen by one UAV (the lowest, then the
+   highest index): the first look at a building's roof pays its damage-assessment reward; survivors
+   in the cell are detected with a probability that falls with their distance to that UAV's camera.
+   What is seen (detection, assessment) is apart from what is visited (coverage, map reward).
 
 The ground reward map is stored lazily as the step of last coverage (``value = t - stamp``), so the
 "+1 on every cell each step" costs nothing and no per-step work grows with the grid's area.
@@ -28,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from services.common.config import ConfigError
 from services.env import layout as lay
 from services.env.actions import DELTAS, HOVER, check_actions
 from services.env.config import WorldConfig
@@ -99,6 +104,9 @@ class World:
         self._pos_scale = (1.0 / np.maximum(np.array([cfg.size_x, cfg.size_y, cfg.size_z]) - 1, 1)
                            ).astype(np.float32)
         self._mobility = load_mobility_params(cfg.mobility_params or None)[cfg.disaster]
+        if self._mobility.speed_mps > cfg.uav_speed_mps:
+            raise ConfigError(f"step_s: survivors walk {self._mobility.speed_mps} m/s ({cfg.disaster}), faster than a "
+                              f"UAV's {cfg.uav_speed_mps:.3g} m/s (cell_m / step_s = {cfg.cell_m} / {cfg.step_s})")
         self._seeds = np.random.SeedSequence(seed)
         self.report_cells = False  # set by the env service: step() then fills covered_now
         self.covered_now = np.zeros(0, dtype=np.intp)
@@ -265,19 +273,16 @@ class World:
         self._owner[cells] = key
         won = self._owner[cells] == key
         value = t - self.stamp[cells]
-        collect = won & (value >= 0)
-        gain = np.where(collect, value, 0)
-        ground = np.empty(A)
-        ground[order] = np.add.reduceat(gain, first)
-        # every copy of a free cell writes t + 1 and every copy of a building cell its old stamp,
-        # so duplicates (overlapping footprints) agree and no boolean selection is needed
-        self.stamp[cells] = np.where(value >= 0, t + 1, t - value)
-        gain += collect
-        self._block_stamp += np.bincount(self._block_g[cells], weights=gain, minlength=self._block_stamp.size)
-        if self.report_cells:  # the free cells covered this step (world e's cell x * Y + y is e * X * Y + x * Y + y)
-            env, local = np.divmod(cells[collect], self.geo.ground_size)
-            x, y = np.divmod(local - self.geo.ground_origin, self.geo.ground_shape[1])
-            self.covered_now = np.unique(env * (self.cfg.size_x * self.cfg.size_y) + x * self.cfg.size_y + y)
+        if self.cfg.coverage_rule == "seen":
+            ground = np.empty(A)
+            ground[order] = self._cover(cells, won, value, first)
+        else:  # the cell below each UAV; the lowest UAV over a cell comes first in `order`
+            below = self._uav_g_of(order)
+            _, lowest = np.unique(below, return_index=True)
+            won_below = np.zeros(A, dtype=bool)
+            won_below[lowest] = True
+            ground = np.empty(A)
+            ground[order] = self._cover(below, won_below, t - self.stamp[below], np.arange(A))
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
             return ground, np.zeros(A), roof, roof
@@ -290,6 +295,24 @@ class World:
         self.assessed[bid] = True
         rewards = np.asarray(self.cfg.assessment_rewards)[self.severity[bid]]
         return ground, np.bincount(by, weights=rewards, minlength=A), bid, by
+
+    def _cover(self, cells: np.ndarray, won: np.ndarray, value: np.ndarray, first: np.ndarray) -> np.ndarray:
+        """Cover ground ``cells`` (grouped by UAV, group g starting at ``first[g]``): each free cell's
+        map value goes to the UAV that ``won`` it, and its stamp becomes t + 1. Returns the value per group."""
+        t = self.t
+        collect = won & (value >= 0)
+        gain = np.where(collect, value, 0)
+        per_group = np.add.reduceat(gain, first) if len(cells) else np.zeros(len(first))
+        # every copy of a free cell writes t + 1 and every copy of a building cell its old stamp,
+        # so duplicates (overlapping footprints) agree and no boolean selection is needed
+        self.stamp[cells] = np.where(value >= 0, t + 1, t - value)
+        gain += collect
+        self._block_stamp += np.bincount(self._block_g[cells], weights=gain, minlength=self._block_stamp.size)
+        if self.report_cells:  # the free cells covered this step (world e's cell x * Y + y is e * X * Y + x * Y + y)
+            env, local = np.divmod(cells[collect], self.geo.ground_size)
+            x, y = np.divmod(local - self.geo.ground_origin, self.geo.ground_shape[1])
+            self.covered_now = np.unique(env * (self.cfg.size_x * self.cfg.size_y) + x * self.cfg.size_y + y)
+        return per_group
 
     def _detect(self) -> tuple[np.ndarray, dict]:
         """Detect survivors in owned footprint cells; reward first detections and reacquaintances."""

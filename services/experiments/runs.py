@@ -31,11 +31,14 @@ class Method:
     label: str
     aggregator: str
     sigma: float
+    srmb: bool = True
 
 
+#: The paper's comparators: DRL is plain independent DQN (one regular replay, no sorter, no SRMB),
+#: FDRL the same with FedAvg, SRMB-FDRL the paper's method (sorter, SRMB, sampler, FedAvg).
 METHODS: dict[str, Method] = {
-    "drl": Method("DRL (independent DQN)", "none", 0.0),
-    "fdrl": Method("FDRL (FedAvg, no SRMB)", "fedavg", 0.0),
+    "drl": Method("DRL (independent DQN)", "none", 0.0, srmb=False),
+    "fdrl": Method("FDRL (FedAvg, no SRMB)", "fedavg", 0.0, srmb=False),
     "srmb-fdrl": Method("SRMB-FDRL", "fedavg", 0.66),
 }
 
@@ -58,7 +61,7 @@ def train_config(
     ``sigma``, ``shield``); ``aggregator`` replaces the method's aggregation (Table II).
     """
     m = METHODS[method]
-    learner = {"phi": 0.75, "sigma": m.sigma, **(dqn or {})}
+    learner = {"phi": 0.75, "sigma": m.sigma, "srmb": m.srmb, **(dqn or {})}
     agg = AggregatorConfig(name=aggregator or m.aggregator, k=k, seed=seed)
     return TrainConfig(
         scenario=scenario,

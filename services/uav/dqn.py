@@ -52,6 +52,8 @@ class DQNConfig:
     episode_updates: int = rng_field(1, 0, 10_000, doc="gradient steps at the end of each episode")
     replay_dtype: str = rng_field("float32", choices=("float32", "float16"))
     shield: bool = True  # never pick a move the observation shows blocked (acting and targets)
+    srmb: bool = True  # False: plain DQN (the paper's DRL): no sorter, one regular buffer of both sizes
+    common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)
 
     def __post_init__(self) -> None:
         check(self)
@@ -67,16 +69,22 @@ class DQNConfig:
 class BatchedDQN:
     """A DQN learners, one per agent, for observations laid out as ``layout``."""
 
-    def __init__(self, n_agents: int, layout: ObsLayout, size_z: int, cfg: DQNConfig, seed: int = 0) -> None:
+    def __init__(self, n_agents: int, layout: ObsLayout, size_z: int, cfg: DQNConfig, seed: int = 0,
+                 init_seed: int | None = None) -> None:
+        """``init_seed`` draws the initial networks from a generator of their own (UAV processes with
+        different ``seed`` then still start from one common network); by default ``seed``'s stream."""
         self.cfg, self.n_agents, self.layout = cfg, n_agents, layout
         self.generator = torch.Generator().manual_seed(seed)
         self.sizes = qnet.layer_sizes(layout.size, tuple(cfg.hidden), N_ACTIONS)
-        self.params = {k: v.requires_grad_() for k, v in qnet.init_params(n_agents, self.sizes,
-                                                                          self.generator).items()}
+        init_gen = self.generator if init_seed is None else torch.Generator().manual_seed(init_seed)
+        init = qnet.init_params(1 if cfg.common_init else n_agents, self.sizes, init_gen)
+        self.params = {k: v.expand(n_agents, *v.shape[1:]).clone().requires_grad_() for k, v in init.items()}
         self.target = {k: v.detach().clone() for k, v in self.params.items()}
         self.optimizer = torch.optim.Adam(self.params.values(), lr=cfg.lr, fused=True)
-        self.replay = Replay(n_agents, cfg.buffer_size, cfg.srmb_size, layout.size,
-                             getattr(torch, cfg.replay_dtype))
+        # without the SRMB the regular buffer gets the SRMB's memory too, so both variants hold as much
+        regular, srmb = (cfg.buffer_size, cfg.srmb_size) if cfg.srmb else (cfg.buffer_size + cfg.srmb_size, 1)
+        self.replay = Replay(n_agents, regular, srmb, layout.size, getattr(torch, cfg.replay_dtype))
+        self.sigma = cfg.sigma if cfg.srmb else 0.0
         self.sorter = SignificanceSorter(layout, size_z, cfg.phi)
         self.unstick = Unstick(layout, self.generator)
         self.steps = 0  # environment steps seen
@@ -117,7 +125,8 @@ class BatchedDQN:
     def observe(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, done: Tensor,
                 encounter: Tensor) -> dict[str, float]:
         """Store one transition per agent, then train if it is time. Returns training stats."""
-        self.replay.add(self.sorter.significant(obs, encounter), obs, action, reward, next_obs, done)
+        significant = self.sorter.significant(obs, encounter) if self.cfg.srmb else torch.zeros_like(encounter)
+        self.replay.add(significant, obs, action, reward, next_obs, done)
         self.experience += 1
         self.steps += 1
         stats = {}
@@ -148,7 +157,7 @@ class BatchedDQN:
         live = self.replay.ready(c.batch_size)
         if not live.any():
             return {}
-        batch = self.replay.sample(c.batch_size, c.sigma, self.generator)
+        batch = self.replay.sample(c.batch_size, self.sigma, self.generator)
         obs, action, reward, next_obs, done, from_srmb = batch
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():

@@ -8,7 +8,8 @@ so they run unchanged in the trainer and in a UAV process. Each is vectorised ov
   window, then the coarse summary) holds the most value, avoiding cubes its observation shows
   blocked. Ties are broken by seeded noise so that neighbours do not move in lock-step.
 - ``lawnmower``: the ground is split into one rectangle per UAV (more UAVs than rectangles share
-  them), each swept in a boustrophedon at the altitude whose footprint width sets the lane spacing.
+  them), each swept in a boustrophedon whose lanes are as far apart as one pass covers: the top
+  level's camera footprint under the "seen" rule, one cell under the paper's "visited" rule.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ class RandomPolicy:
 def survey_altitude(cfg: WorldConfig) -> int:
     """The altitude that maximises footprint area times detection probability at the footprint edge."""
     z = np.arange(1, cfg.size_z)
-    half = np.floor(z * cfg.footprint_slope + 1e-9)
+    half = np.array([cfg.camera_half(int(h)) for h in z], dtype=float)
     edge = np.sqrt(2 * half**2 + z**2)
     gain = (2 * half + 1) ** 2 * cfg.detect_p_max * np.exp(-cfg.detect_decay * (edge - 1))
     return int(z[np.argmax(gain)])
@@ -123,8 +124,11 @@ def _split(n: int, X: int, Y: int) -> tuple[int, int]:
 class LawnmowerPolicy:
     def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
         self.cfg, self.layout = cfg, ObsLayout.of(cfg)
-        self.altitude = max(1, cfg.size_z - 1 if cfg.footprint_slope > 0 else 1)
-        half = int(math.floor(self.altitude * cfg.footprint_slope + 1e-9))
+        # under the "seen" rule the top level's footprint sets the lane spacing; under "visited" a pass
+        # covers one cell whatever the altitude, so it flies at the camera's best survey altitude
+        self.altitude = (max(1, cfg.size_z - 1 if cfg.footprint_slope > 0 else 1) if cfg.coverage_rule == "seen"
+                         else survey_altitude(cfg))
+        half = cfg.coverage_half(self.altitude)
         lane = 2 * half + 1
         rows, cols = _split(cfg.uavs, cfg.size_x, cfg.size_y)
         xs = np.linspace(0, cfg.size_x, rows + 1).astype(int)
@@ -144,8 +148,12 @@ class LawnmowerPolicy:
         self.lengths = np.array([len(p) for p in paths])
         self.reset(seed)
 
+    STALL_STEPS = 4  # steps without getting closer to a waypoint after which it is given up
+
     def reset(self, seed: int | None = None) -> None:
         self.pointer = np.zeros(self.cfg.uavs, dtype=np.intp)
+        self.best = np.full(self.cfg.uavs, np.iinfo(np.intp).max)  # closest approach to the waypoint
+        self.stall = np.zeros(self.cfg.uavs, dtype=np.intp)
         self.rng = np.random.default_rng(seed)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -153,8 +161,13 @@ class LawnmowerPolicy:
         pos = _positions(obs, self.layout, self.cfg)
         rows = np.arange(len(obs))
         target = self.waypoints[rows, self.pointer]
-        reached = (pos[:, :2] == target).all(axis=1)
+        gap = np.abs(pos[:, :2] - target).max(axis=1)
+        self.stall = np.where(gap < self.best, 0, self.stall + 1)
+        self.best = np.minimum(gap, self.best)
+        # a waypoint under a tall building (or behind a crowd) cannot be reached: move on to the next
+        reached = (gap == 0) | (self.stall >= self.STALL_STEPS)
         self.pointer = np.where(reached, (self.pointer + 1) % self.lengths, self.pointer)
+        self.best[reached], self.stall[reached] = np.iinfo(np.intp).max, 0
         target = np.concatenate([self.waypoints[rows, self.pointer],
                                  np.full((len(obs), 1), self.altitude)], axis=1)
         blocked = blocked_moves(obs, self.layout)

@@ -4,8 +4,10 @@ The SRMB (significant replay memory buffer, the paper's Section V-D) keeps the e
 a survivor or an obstacle was near. The **sorter** decides, per agent and step, which buffer an
 experience goes to: it is significant when a survivor or an obstacle lies within
 ``ceil(phi * L)`` layers of the UAV in its cube observation, or when the step was an actual
-encounter (a collision or a paid detection); phi = 0 keeps only actual encounters. The ground
-below the UAV is not an obstacle for this purpose (every low flight would be "significant").
+encounter (a collision or a paid detection); phi = 0 keeps only actual encounters. Neither the
+ground below the UAV nor the sky above the top flight level is an obstacle for this purpose (every
+low or high flight would be "significant"); the grid's side walls are, since leaving the grid is a
+collision.
 ``phi`` can be raised step by step by ``delta = (phi_max - phi_min) / L``.
 
 The **sampler** draws ``round(B * sigma)`` experiences from an agent's SRMB and the rest from its
@@ -137,9 +139,10 @@ class SignificanceSorter:
         parts = self.layout.unflatten(obs)
         cube = parts["cube"]  # [A, cells, 3]: obstacle, survivor, uav
         z = torch.round(parts["position"][:, 2] * self._z_scale)
-        above_ground = (z.unsqueeze(1) + self._dz) > 0
+        level = z.unsqueeze(1) + self._dz
+        in_air = (level > 0) & (level <= self._z_scale)  # neither the ground nor the sky
         near = (self._ring <= self.reach) & (self._ring > 0)
-        hit = ((cube[..., 0] > 0) & above_ground) | (cube[..., 1] > 0)
+        hit = ((cube[..., 0] > 0) & in_air) | (cube[..., 1] > 0)
         return encounter | (hit & near).any(dim=1)
 
 

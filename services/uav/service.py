@@ -70,7 +70,7 @@ class UavService:
         self.ids = list(cfg.ids)
         self.row = {u: r for r, u in enumerate(self.ids)}
         self.learner = BatchedDQN(len(self.ids), ObsLayout.of(world_cfg), world_cfg.size_z, cfg.dqn,
-                                  seed=cfg.seed + self.ids[0])
+                                  seed=cfg.seed + self.ids[0], init_seed=cfg.seed)
         if cfg.checkpoint:
             full = load_policy_params(cfg.checkpoint, world_cfg)
             self.learner.load_params({k: v[self.ids] for k, v in full.items()})
