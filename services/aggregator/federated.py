@@ -233,6 +233,10 @@ class AggregatorConfig:
     fraction: float = rng_field(0.5, 0.0, 1.0, doc="FedSGD: share of UAVs per round, in (0, 1]")
     weighted: bool = rng_field(False, doc="weight agents by their experience counts")
     fedma_iterations: int = rng_field(1, 1, 100)
+    fedma_retrain: int = rng_field(20, 0, 1_000_000, doc="FedMA: local gradient steps after each matched "
+                                   "layer, with the matched layers frozen (Wang et al. 2020)")
+    server_lr: float = rng_field(0.05, 1e-9, 1e3, doc="FedSGD: the server's SGD step on the mean gradient")
+    fedsgd_batches: int = rng_field(16, 1, 100_000, doc="FedSGD: minibatches of B in each UAV's gradient")
     seed: int = rng_field(0, 0, 2**63 - 1, doc="seeds FedSGD's subset draws")
 
     def __post_init__(self) -> None:
