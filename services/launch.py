@@ -278,6 +278,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     for lo in range(0, world.uavs, m.per_process):
         ids = f"{lo}-{min(lo + m.per_process, world.uavs) - 1}"
         extra = ["--checkpoint", m.checkpoint] if m.checkpoint else []
+        if m.aggregator == "fedsgd":  # FedSGD's UAVs send gradients at the global model, not networks
+            extra += ["--submit", "gradients"]
         services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
                                                "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log",
                                 alive=("uavproc", ids)))

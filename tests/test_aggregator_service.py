@@ -228,8 +228,9 @@ def test_weights_layouts_and_state_in_process(tmp_path):
     def rounds(svc: AggregatorService, rs: range) -> list[list[int]]:
         chosen = []
         for r in rs:
-            for i in range(8):
-                svc.on_local("k", local_msg(r, i, model(10 * r + i)))
+            for i in range(8):  # gradients; the first round also says where they were taken
+                at = {f"at:{k}": v for k, v in model(0).items()} if r == 1 else {}
+                svc.on_local("k", local_msg(r, i, {**model(10 * r + i), **at}))
             svc.step()
             chosen.append(svc.strategy.last_chosen.tolist())
         return chosen

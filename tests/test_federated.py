@@ -163,35 +163,73 @@ def test_fedma_of_noisy_copies_is_close_to_the_original():
 @pytest.mark.parametrize("fraction, n_agents, expected_n", [
     (0.3, 10, 3), (0.07, 100, 7), (0.01, 10, 1), (0.25, 10, 3), (1.0, 7, 7),
 ])
-def test_fedsgd_uses_only_the_chosen_subset(fraction, n_agents, expected_n):
-    swarm, previous = make_swarm(n_agents), make_net((5, 8, 6), 99)
-    before = copies(swarm)
-    out, chosen = fedsgd(swarm, previous, fraction, torch.Generator().manual_seed(5))
+def test_fedsgd_steps_the_global_model_by_the_mean_gradient_of_its_subset(fraction, n_agents, expected_n):
+    grads, previous = make_swarm(n_agents), make_net((5, 8, 6), 99)
+    before = copies(grads)
+    out, chosen = fedsgd(grads, previous, fraction, torch.Generator().manual_seed(5), lr=0.1)
     assert len(chosen) == expected_n and torch.equal(chosen, chosen.sort().values)
-    manual = {k: previous[k] + sum(swarm[k][a] - previous[k] for a in chosen.tolist()) / expected_n
-              for k in swarm}
+    manual = {k: previous[k] - 0.1 * sum(grads[k][a] for a in chosen.tolist()) / expected_n for k in grads}
     assert_same(out, manual, atol=1e-5)
-    assert_same(swarm, before, atol=0)
-    # wild values in the agents not chosen change nothing, and the same seed picks the same subset
-    wild = copies(swarm)
+    assert_same(grads, before, atol=0)
+    # wild gradients of the agents not chosen change nothing, and the same seed picks the same subset
+    wild = copies(grads)
     others = [a for a in range(n_agents) if a not in chosen.tolist()]
     for v in wild.values():
         v[others] = 1e6
-    out2, chosen2 = fedsgd(wild, previous, fraction, torch.Generator().manual_seed(5))
+    out2, chosen2 = fedsgd(wild, previous, fraction, torch.Generator().manual_seed(5), lr=0.1)
     assert torch.equal(chosen2, chosen)
     assert_same(out2, out, atol=1e-5)
 
 
-def test_fedsgd_subsets_vary_with_seed_and_full_fraction_is_fedavg():
-    swarm, previous = make_swarm(10), make_net((5, 8, 6), 99)
-    subsets = {tuple(fedsgd(swarm, previous, 0.3, torch.Generator().manual_seed(s))[1].tolist())
+def test_fedsgd_is_one_gradient_step_of_the_loss_the_clients_share():
+    """On a quadratic loss sum_a |w - c_a|^2 / 2 over all clients, a full-fraction FedSGD round with the
+    clients' exact gradients is one step of gradient descent on the mean loss: it moves towards the mean."""
+    target = make_swarm(4, sizes=(3, 4))
+    previous = make_net((3, 4), 50)
+    grads = {k: previous[k].unsqueeze(0) - target[k] for k in target}  # d/dw of |w - c_a|^2 / 2
+    out, chosen = fedsgd(grads, previous, 1.0, torch.Generator().manual_seed(0), lr=0.5)
+    mean = fedavg(target)
+    assert chosen.tolist() == [0, 1, 2, 3]
+    assert_same(out, {k: previous[k] + 0.5 * (mean[k] - previous[k]) for k in mean}, atol=1e-5)
+    full, _ = fedsgd(grads, previous, 1.0, torch.Generator().manual_seed(0), lr=1.0)
+    assert_same(full, mean, atol=1e-5)
+
+
+def test_fedsgd_subsets_vary_with_seed_and_need_a_fraction():
+    grads, previous = make_swarm(10), make_net((5, 8, 6), 99)
+    subsets = {tuple(fedsgd(grads, previous, 0.3, torch.Generator().manual_seed(s), lr=1.0)[1].tolist())
                for s in range(5)}
     assert len(subsets) > 1
-    out, chosen = fedsgd(swarm, previous, 1.0, torch.Generator().manual_seed(0))
-    assert chosen.tolist() == list(range(10))
-    assert_same(out, fedavg(swarm), atol=1e-5)
     with pytest.raises(ValueError, match="fraction"):
-        fedsgd(swarm, previous, 0.0, torch.Generator())
+        fedsgd(grads, previous, 0.0, torch.Generator(), lr=1.0)
+
+
+# --- FedMA with retraining -----------------------------------------------------------------------------
+
+def test_fedma_matches_layer_by_layer_and_retrains_above_the_frozen_layers():
+    """The retrain hook is called once per hidden layer with the layers below frozen at the global ones;
+    what it changes above them reaches the next matching, and the frozen layers come out as matched."""
+    net = make_net((5, 8, 6), 7)
+    g = torch.Generator().manual_seed(4)
+    swarm = stack([net] + [permute(net, [torch.randperm(8, generator=g), torch.randperm(6, generator=g)])
+                           for _ in range(2)])  # agent 0, the reference, unpermuted
+    calls = []
+
+    def retrain(current, frozen):
+        calls.append(frozen)
+        for layer in range(frozen):  # every agent holds the same, already matched, layer
+            assert torch.equal(current[f"w{layer}"][0], current[f"w{layer}"][1])
+        out = dict(current)
+        out["w2"] = current["w2"] * 2.0  # "training" the output layer doubles it
+        if frozen == 1:
+            out["w0"] = current["w0"] + 100.0  # a frozen layer changed by mistake is not kept
+        return out
+
+    glob = fedma(swarm, retrain=retrain)
+    assert calls == [1, 2]
+    assert_same({k: glob[k] for k in ("w0", "b0", "w1", "b1")}, {k: net[k] for k in ("w0", "b0", "w1", "b1")},
+                atol=1e-5)
+    torch.testing.assert_close(glob["w2"], net["w2"] * 4.0, atol=1e-4, rtol=1e-5)
 
 
 # --- config and strategies -------------------------------------------------------------------------
@@ -214,15 +252,18 @@ def test_make_aggregator_returns_reproducible_strategies():
     assert make_aggregator(AggregatorConfig(name="none")) is None
     swarm = make_swarm(6)
     counts = torch.tensor([1.0, 2.0, 3.0, 0.0, 1.0, 1.0])
+    previous = make_net((5, 8, 6), 99)
     for name in ("fedavg", "fedsgd", "fedma"):
         agg = make_aggregator(AggregatorConfig(name=name, weighted=True, fraction=1.0))
         assert isinstance(agg, Aggregator) and agg.name == name
-        out = agg.aggregate(swarm, None, counts)
+        out = agg.aggregate(swarm, previous, counts)
         assert out["w0"].shape == (5, 8)
+    with pytest.raises(ValueError, match="global model"):
+        make_aggregator(AggregatorConfig(name="fedsgd")).aggregate(swarm, None, None)
     unweighted = make_aggregator(AggregatorConfig(weighted=False))
     assert_same(unweighted.aggregate(swarm, None, counts), fedavg(swarm))  # counts ignored
     a, b = (make_aggregator(AggregatorConfig(name="fedsgd", fraction=0.5, seed=3)) for _ in range(2))
-    rounds_a = [a.aggregate(swarm, None, None) for _ in range(3)]
-    rounds_b = [b.aggregate(swarm, None, None) for _ in range(3)]
+    rounds_a = [a.aggregate(swarm, previous, None) for _ in range(3)]
+    rounds_b = [b.aggregate(swarm, previous, None) for _ in range(3)]
     for ra, rb in zip(rounds_a, rounds_b, strict=True):
         assert_same(ra, rb, atol=0)

@@ -193,3 +193,51 @@ def test_seeded_learners_are_identical():
     assert all(torch.equal(a.params[k], b.params[k]) for k in a.params)
     assert not all(torch.equal(a.params[k], c.params[k]) for k in a.params)
     assert np.isfinite(a.epsilon)
+
+
+def test_sorter_ignores_the_sky_but_not_the_side_walls():
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=1.0)
+    none = torch.zeros(2, dtype=torch.bool)
+    # a UAV at the top level (z = 5 of 0..5): the cube above it is the boundary, not an obstacle
+    assert not sorter.significant(_obs(2, obstacle_at=(0, 0, 1), z=5), none).any()
+    assert not sorter.significant(_obs(2, obstacle_at=(1, 1, 2), z=4), none).any()  # two above, z = 6
+    assert sorter.significant(_obs(2, obstacle_at=(0, 0, 1), z=3), none).all()  # a real obstacle above
+    assert sorter.significant(_obs(2, obstacle_at=(1, 0, 0), z=5), none).all()  # a wall beside it
+
+
+def test_plain_dqn_has_no_srmb_and_every_agent_starts_from_one_network():
+    cfg = DQNConfig(hidden=(16,), batch_size=4, buffer_size=30, srmb_size=20, srmb=False)
+    learner = BatchedDQN(3, LAYOUT, 6, cfg, seed=0)
+    assert learner.replay.regular_capacity == 50  # both memories in one regular buffer
+    for v in learner.params.values():
+        assert torch.equal(v[0], v[1]) and torch.equal(v[1], v[2])
+    obs = _obs(3, obstacle_at=(1, 0, 0))  # significant for the paper's sorter
+    for _ in range(10):
+        learner.observe(obs, torch.zeros(3, dtype=torch.long), torch.ones(3), obs, torch.zeros(3, dtype=torch.bool),
+                        torch.ones(3, dtype=torch.bool))
+    assert learner.replay.srmb_size.tolist() == [0, 0, 0] and learner.replay.regular_size.tolist() == [10] * 3
+    srmb = BatchedDQN(3, LAYOUT, 6, dataclasses.replace(cfg, srmb=True), seed=0)
+    srmb.observe(obs, torch.zeros(3, dtype=torch.long), torch.ones(3), obs, torch.zeros(3, dtype=torch.bool),
+                 torch.zeros(3, dtype=torch.bool))
+    assert srmb.replay.srmb_size.tolist() == [1, 1, 1]
+    apart = BatchedDQN(2, LAYOUT, 6, dataclasses.replace(cfg, common_init=False), seed=0)
+    assert not torch.equal(apart.params["w0"][0], apart.params["w0"][1])
+    shared = [BatchedDQN(2, LAYOUT, 6, cfg, seed=s, init_seed=9).params["w0"][0] for s in (1, 2)]
+    assert torch.equal(*shared)  # processes seeded apart still start from the one network
+
+
+def test_frozen_layers_keep_their_weights_and_gradients_change_nothing():
+    cfg = DQNConfig(hidden=(16, 8), batch_size=4, buffer_size=30, srmb_size=20, train_freq=1000)
+    learner = BatchedDQN(2, LAYOUT, 6, cfg, seed=0)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(8):
+        obs = torch.rand(2, LAYOUT.size, generator=gen)
+        learner.observe(obs, torch.randint(0, 11, (2,), generator=gen), torch.rand(2, generator=gen), obs,
+                        torch.zeros(2, dtype=torch.bool), torch.zeros(2, dtype=torch.bool))
+    before = {k: v.detach().clone() for k, v in learner.params.items()}
+    grads = learner.gradients(3)
+    assert all(torch.equal(before[k], learner.params[k]) for k in before)
+    assert all(g.shape == before[k].shape and g.abs().sum() > 0 for k, g in grads.items())
+    learner.train_step(frozen=1)
+    assert torch.equal(learner.params["w0"], before["w0"]) and torch.equal(learner.params["b0"], before["b0"])
+    assert not torch.equal(learner.params["w1"], before["w1"])

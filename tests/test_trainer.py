@@ -130,3 +130,30 @@ def test_the_shipped_small_checkpoint_fits_its_preset_and_beats_random():
     dqn = [run_episode(world, make_policy("dqn", cfg, s, str(path)), s)["reward"] for s in (40, 41)]
     rnd = [run_episode(world, make_policy("random", cfg, s), s)["reward"] for s in (40, 41)]
     assert min(dqn) > max(rnd)
+
+
+def test_fedsgd_uavs_train_nothing_locally_and_the_server_steps_the_global_model(tmp_path):
+    t = Trainer(config(3, aggregator="fedsgd", k=2), tmp_path / "r")
+    start = {k: v.detach().clone() for k, v in t.learner.params.items()}
+    t.run_episode()  # episode 1 of the round: experience only
+    assert all(torch.equal(t.learner.params[k], start[k]) for k in start)
+    assert t.learner.updates == 0
+    t.run_episode()  # the round: one server step
+    assert t.rounds == 1
+    for k, v in t.learner.params.items():
+        assert torch.equal(v[0], v[1]) and torch.equal(v[1], v[2])
+        torch.testing.assert_close(v[0], t.global_model[k])
+    assert any(not torch.equal(t.global_model[k], start[k][0]) for k in start)
+
+
+def test_fedma_retrains_between_layers_in_the_trainer(tmp_path):
+    cfg = config(2, aggregator="fedma", k=2)
+    t = Trainer(cfg, tmp_path / "r")
+    t.run_episode()
+    updates = t.learner.updates
+    t.run_episode()
+    hidden = len(SMALL_DQN.hidden)
+    # the episode's own steps, then fedma_retrain steps after each hidden layer was matched
+    assert t.learner.updates - updates >= hidden * cfg.aggregator.fedma_retrain
+    for v in t.learner.params.values():
+        assert torch.equal(v[0], v[1])

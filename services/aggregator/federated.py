@@ -12,6 +12,7 @@ the aggregator service.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -103,22 +104,30 @@ def chosen_count(fraction: float, n_agents: int) -> int:
     return max(1, min(n_agents, math.ceil(round(fraction * n_agents, 9))))
 
 
-def fedsgd(stacked: Model, previous: Model, fraction: float, generator: torch.Generator,
-           weights: Tensor | None = None) -> tuple[Model, Tensor]:
-    """FedSGD: previous global + mean update (local - previous) of a random subset of agents.
+def choose(n_agents: int, fraction: float, generator: torch.Generator) -> Tensor:
+    """FedSGD's round subset: ``chosen_count(fraction, A)`` agents drawn without replacement, sorted."""
+    return torch.randperm(n_agents, generator=generator)[:chosen_count(fraction, n_agents)].sort().values
 
-    Returns ``(new global, chosen agent indices, sorted)``. The subset is drawn with ``generator``
-    (CPU) so a seeded run picks the same UAVs each round. With plain averaging this equals FedAvg
-    over the subset; ``previous`` only sets the base the updates are measured from (and keeps the
-    arithmetic in update space, where a server step size could later be applied). ``weights`` are
-    restricted to the chosen agents and re-normalised.
+
+def fedsgd(gradients: Model, previous: Model, fraction: float, generator: torch.Generator,
+           lr: float, weights: Tensor | None = None) -> tuple[Model, Tensor]:
+    """FedSGD (McMahan et al. 2017): one server step ``previous - lr * mean gradient`` of a random subset.
+
+    ``gradients`` are stacked per agent, each the gradient of that UAV's own loss *at the previous
+    global model* on its own data. A fraction of the agents is drawn with ``generator`` (CPU, so a
+    seeded run draws the same UAVs each round); their gradients are averaged (weighted by
+    ``weights``, restricted to them and re-normalised) and applied as one SGD step of size ``lr``.
+    Returns ``(new global, chosen agent indices, sorted)``. This is the rule FedAvg generalises: FedAvg
+    lets each client take many local steps between rounds, FedSGD exactly one (McMahan's C, B = inf,
+    E = 1), so with the same number of rounds it moves the model far less.
     """
-    n_agents = _n_agents(stacked)
-    n = chosen_count(fraction, n_agents)
-    chosen = torch.randperm(n_agents, generator=generator)[:n].sort().values
+    n_agents = _n_agents(gradients)
+    chosen = choose(n_agents, fraction, generator)
     full = _normalise(weights, n_agents)  # validates length and sign before indexing
-    w = None if full is None else _normalise(full[chosen], n)
-    out = {k: previous[k] + _mean(v[chosen.to(v.device)] - previous[k], w) for k, v in stacked.items()}
+    w = None if full is None else _normalise(full[chosen], len(chosen))
+    n_layers(previous)
+    out = {k: previous[k] - lr * _mean(v[chosen.to(v.device)], w).to(previous[k].dtype)
+           for k, v in gradients.items()}
     return out, chosen
 
 
@@ -127,66 +136,86 @@ def _units(w: Tensor, b: Tensor) -> Tensor:
     return torch.cat([w.transpose(-1, -2), b.unsqueeze(-1)], dim=-1)
 
 
-def _match(stacked: Model, reference: Model) -> Model:
-    """Permute every agent's hidden units, layer by layer, to line up with ``reference``'s.
+def _permute_layer(stacked: Model, layer: int, ref_w: Tensor, ref_b: Tensor) -> Model:
+    """Permute every agent's units of hidden layer ``layer`` to line up with the reference units
+    (Hungarian assignment on the squared distance of incoming weights and bias), and the rows of the
+    next layer with them, so that each agent's function is unchanged."""
+    w, b = stacked[f"w{layer}"], stacked[f"b{layer}"]
+    ref, feats = _units(ref_w, ref_b).double(), _units(w, b).double()
+    # cost[a, j, i]: squared distance between reference unit j and agent a's unit i
+    cost = torch.cdist(ref.expand(feats.shape[0], -1, -1), feats).square().cpu().numpy()
+    # scipy's Hungarian, one call per agent; col[j] = the agent's unit placed in slot j (imported here:
+    # scipy.optimize costs every UAV process ~0.4 s of start-up, and only FedMA needs it)
+    from scipy.optimize import linear_sum_assignment
 
-    Layer l is matched after the agent's inputs to it were permuted by layer l-1's matching, so
-    units are compared in the reference's coordinates. The output layer (actions) keeps its order.
-    """
-    n = n_layers(stacked)
-    out: Model = {}
-    perm_in: Tensor | None = None
-    for layer in range(n):
-        w, b = stacked[f"w{layer}"], stacked[f"b{layer}"]
-        if perm_in is not None:  # rows of w follow the previous layer's new unit order
-            w = w.gather(1, perm_in.unsqueeze(-1).expand(-1, -1, w.shape[2]))
-        if layer == n - 1:
-            out[f"w{layer}"], out[f"b{layer}"] = w, b
-            break
-        ref, feats = _units(reference[f"w{layer}"], reference[f"b{layer}"]).double(), _units(w, b).double()
-        # cost[a, j, i]: squared distance between reference unit j and agent a's unit i
-        cost = torch.cdist(ref.expand(feats.shape[0], -1, -1), feats).square().cpu().numpy()
-        # the Hungarian itself is scipy, one call per agent; col[j] = agent unit placed in slot j (imported here:
-        # scipy.optimize costs every UAV process ~0.4 s of start-up, and only FedMA needs it)
-        from scipy.optimize import linear_sum_assignment
-
-        perm = torch.stack([torch.as_tensor(linear_sum_assignment(c)[1]) for c in cost]).to(w.device)
-        out[f"w{layer}"] = w.gather(2, perm.unsqueeze(1).expand(-1, w.shape[1], -1))
-        out[f"b{layer}"] = b.gather(1, perm)
-        perm_in = perm
+    perm = torch.stack([torch.as_tensor(linear_sum_assignment(c)[1]) for c in cost]).to(w.device)
+    nxt = stacked[f"w{layer + 1}"]
+    out = dict(stacked)
+    out[f"w{layer}"] = w.gather(2, perm.unsqueeze(1).expand(-1, w.shape[1], -1))
+    out[f"b{layer}"] = b.gather(1, perm)
+    out[f"w{layer + 1}"] = nxt.gather(1, perm.unsqueeze(-1).expand(-1, -1, nxt.shape[2]))
     return out
 
 
-def fedma(stacked: Model, weights: Tensor | None = None, iterations: int = 1) -> Model:
-    """FedMA (simplified): match hidden units across agents by Hungarian assignment, then average.
+#: FedMA's local retraining: given the swarm with layers below ``frozen`` set to the global ones,
+#: train the layers from ``frozen`` on on each UAV's own data and return the new swarm.
+Retrain = Callable[[Model, int], Model]
+
+
+def fedma(stacked: Model, weights: Tensor | None = None, iterations: int = 1,
+          retrain: Retrain | None = None) -> Model:
+    """FedMA (Wang et al., ICLR 2020): layer-wise matching of hidden units, then averaging.
 
     Hidden units of a net can be permuted without changing its function, so two agents that learnt
-    the same features in different slots are destroyed by plain averaging. The first round matches
-    every agent to a reference agent (the heaviest weight; agent 0 when unweighted), which is cheap
-    and exact for permuted copies but biased toward that agent; each further iteration re-matches
-    the original agents against the new average. Unlike the paper's FedMA, layer sizes never grow.
+    the same features in different slots are destroyed by plain averaging. FedMA builds the global
+    model one layer at a time: the agents' units of layer l are matched (Hungarian assignment on
+    their incoming weights) to a reference and averaged into the global layer l; every agent then
+    takes that layer, frozen, and ``retrain`` trains the layers above it on the agent's own data
+    before layer l + 1 is matched; the output layer (actions, whose order is fixed) is averaged last.
+    The reference of a layer is first the heaviest agent's units (agent 0 when unweighted), then, for
+    each further iteration, the average just formed. Two simplifications, stated: the matching is
+    the Hungarian on weight distances (the paper's BBP-MAP with a fixed number of global units), so
+    layer sizes never grow; and with ``retrain=None`` no local training happens between layers
+    (one-shot matching, what the aggregator service does).
     """
     if iterations < 1:
         raise ValueError(f"iterations: must be >= 1, got {iterations}")
-    w = _normalise(weights, _n_agents(stacked))
+    n_agents = _n_agents(stacked)
+    w = _normalise(weights, n_agents)
     ref_agent = 0 if w is None else int(torch.argmax(w))
-    glob = {k: v[ref_agent] for k, v in stacked.items()}
-    for _ in range(iterations):
-        glob = fedavg(_match(stacked, glob), weights)
+    n = n_layers(stacked)
+    current, glob = dict(stacked), {}
+    for layer in range(n - 1):
+        ref_w, ref_b = current[f"w{layer}"][ref_agent], current[f"b{layer}"][ref_agent]
+        for _ in range(iterations):
+            current = _permute_layer(current, layer, ref_w, ref_b)
+            ref_w, ref_b = _mean(current[f"w{layer}"], w), _mean(current[f"b{layer}"], w)
+        glob[f"w{layer}"], glob[f"b{layer}"] = ref_w, ref_b
+        current[f"w{layer}"] = ref_w.unsqueeze(0).expand(n_agents, *ref_w.shape).clone()
+        current[f"b{layer}"] = ref_b.unsqueeze(0).expand(n_agents, *ref_b.shape).clone()
+        if retrain is not None:
+            current = {**retrain(current, layer + 1), **{k: current[k] for k in glob}}
+    last = n - 1
+    glob[f"w{last}"], glob[f"b{last}"] = _mean(current[f"w{last}"], w), _mean(current[f"b{last}"], w)
     return glob
 
 
 @runtime_checkable
 class Aggregator(Protocol):
-    """The strategy the learner calls every K episodes; returns the new global model."""
+    """The strategy the learner calls every K episodes; returns the new global model.
+
+    ``inputs`` says what the agents send: ``"models"`` (their local networks) or ``"gradients"``
+    (FedSGD: the gradient of each one's loss at the previous global model, on its own data).
+    """
     name: str
+    inputs: str
 
     def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model: ...
 
 
 class FedAvg:
     """:func:`fedavg`; ``weights`` are used only when ``weighted``."""
-    name = "fedavg"
+    name, inputs = "fedavg", "models"
 
     def __init__(self, weighted: bool = False) -> None:
         self.weighted = weighted
@@ -196,32 +225,38 @@ class FedAvg:
 
 
 class FedSGD:
-    """:func:`fedsgd` with its own seeded generator; ``last_chosen`` records the latest subset."""
-    name = "fedsgd"
+    """:func:`fedsgd` with its own seeded generator; ``last_chosen`` records the latest subset.
 
-    def __init__(self, fraction: float, weighted: bool = False, seed: int = 0) -> None:
+    The agents train nothing locally: they fly the global model, and every round the chosen ones
+    send the gradient of their loss at it. Before any global model exists (round 1 with agents that
+    started apart) the mean of the agents' own models is the base the step is taken from.
+    """
+    name, inputs = "fedsgd", "gradients"
+
+    def __init__(self, fraction: float, weighted: bool = False, seed: int = 0, lr: float = 0.05) -> None:
         chosen_count(fraction, 1)  # validate early
-        self.fraction, self.weighted = fraction, weighted
+        self.fraction, self.weighted, self.lr = fraction, weighted, lr
         self.generator = torch.Generator().manual_seed(seed)
         self.last_chosen: Tensor | None = None
 
     def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model:
-        # no previous global yet (first round): any base gives the same subset mean
-        base = previous if previous is not None else fedavg(stacked)
-        out, self.last_chosen = fedsgd(stacked, base, self.fraction, self.generator,
+        if previous is None:
+            raise ValueError("fedsgd: needs the global model the gradients were taken at")
+        out, self.last_chosen = fedsgd(stacked, previous, self.fraction, self.generator, self.lr,
                                        weights if self.weighted else None)
         return out
 
 
 class FedMA:
-    """:func:`fedma` with a fixed number of matching iterations."""
-    name = "fedma"
+    """:func:`fedma` with a fixed number of matching iterations; the learner supplies ``retrain``."""
+    name, inputs = "fedma", "models"
 
     def __init__(self, weighted: bool = False, iterations: int = 1) -> None:
         self.weighted, self.iterations = weighted, iterations
 
-    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model:
-        return fedma(stacked, weights if self.weighted else None, self.iterations)
+    def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None,
+                  retrain: Retrain | None = None) -> Model:
+        return fedma(stacked, weights if self.weighted else None, self.iterations, retrain)
 
 
 @dataclass(frozen=True)
@@ -250,7 +285,7 @@ def make_aggregator(cfg: AggregatorConfig) -> Aggregator | None:
     if cfg.name == "fedavg":
         return FedAvg(cfg.weighted)
     if cfg.name == "fedsgd":
-        return FedSGD(cfg.fraction, cfg.weighted, cfg.seed)
+        return FedSGD(cfg.fraction, cfg.weighted, cfg.seed, cfg.server_lr)
     if cfg.name == "fedma":
         return FedMA(cfg.weighted, cfg.fedma_iterations)
     return None

@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from services.aggregator.federated import NAMES, AggregatorConfig, Model, make_aggregator, n_layers, stack
+from services.aggregator.federated import NAMES, AggregatorConfig, Model, fedavg, make_aggregator, n_layers, stack
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
@@ -61,9 +61,13 @@ class _Round:
     first: float                                   # monotonic time of its first local model
     need: int | None                               # None: quorum 0, not yet resolved from liveliness
     models: dict[int, tuple[float, Model]] = field(default_factory=dict)  # uav id -> (experience, model)
+    at: dict[int, Model] = field(default_factory=dict)  # FedSGD: uav id -> the network its gradient is at
 
     def full(self) -> bool:
         return self.need is not None and len(self.models) >= self.need
+
+
+AT = "at:"  # prefix of the tensors of the network a FedSGD gradient was taken at
 
 
 def _layout(model: Model) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
@@ -121,6 +125,9 @@ class AggregatorService:
     def on_local(self, key: str, msg: Any) -> None:
         """File one local model (a Zenoh callback: no blocking work here)."""
         tensors = codec.msgs_to_tensors(msg.tensors)
+        # FedSGD: the gradient, plus (as "at:w0", ...) the network it was taken at, for a first round
+        # that has no global model yet
+        at = {k[len(AT):]: tensors.pop(k) for k in [k for k in tensors if k.startswith(AT)]}
         with self._lock:
             self._counts["received"] += 1
             if msg.round <= self.last_round:
@@ -142,6 +149,8 @@ class AggregatorService:
             if rnd is None:
                 rnd = self._rounds[msg.round] = _Round(time.monotonic(), self.cfg.quorum or None)
             rnd.models[msg.uav_id] = (msg.experience, tensors)
+            if at and self.global_model is None and _layout(at) == _layout(tensors):
+                rnd.at[msg.uav_id] = at
 
     # ------------------------------------------------------------------ main loop
     def run(self, stop: threading.Event) -> None:
@@ -191,7 +200,10 @@ class AggregatorService:
         if self.cfg.aggregator.weighted:
             w = torch.tensor([rnd.models[i][0] for i in ids], dtype=torch.float64)
             weights = w if float(w.sum()) > 0 else None  # no experience at all: count every UAV alike
-        model = self.strategy.aggregate(stacked, self.global_model, weights)
+        previous = self.global_model
+        if previous is None and self.strategy.inputs == "gradients" and rnd.at:
+            previous = fedavg(stack(list(rnd.at.values())))  # the UAVs' common first network
+        model = self.strategy.aggregate(stacked, previous, weights)
         generator = getattr(self.strategy, "generator", None)
         if self.cfg.state_path:  # persisted before anyone can see it
             save_state(self.cfg.state_path, {"round": r, "aggregator": self.strategy.name, "model": model,

@@ -28,6 +28,7 @@ from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 from services.db.engine import check_url, open_db
+from services.db.identify import MatchConfig
 from services.db.ingest import Ingestor, MissionInfo, Write
 
 ACK_CHUNK = 1000  # write ids per Ack message
@@ -80,8 +81,11 @@ class DbService:
         if bus is None:
             return
         w = self.world
+        # the scenario's cell size and reacquaintance interval: one value for the world and the database
+        match_cfg = MatchConfig(cell_m=w.cell_m, reacquaintance_s=w.reacquaintance_s)
         self.ingest = Ingestor(self.sessions, MissionInfo(mission, w.size_x, w.size_y, scenario=w.name,
-                                                          cell_m=w.cell_m, initial_cell_reward=w.initial_cell_reward))
+                                                          cell_m=w.cell_m, initial_cell_reward=w.initial_cell_reward),
+                               match_cfg)
         self._writer = threading.Thread(target=self._write_loop, name="db-writer", daemon=True)
         self._writer.start()
         k = bus.keys

@@ -276,9 +276,10 @@ class World:
         if self.cfg.coverage_rule == "seen":
             ground = np.empty(A)
             ground[order] = self._cover(cells, won, value, first)
-        else:  # the cell below each UAV; the lowest UAV over a cell comes first in `order`
+        else:  # the cell below each UAV; the lowest UAV over a cell comes last in `order`
             below = self._uav_g_of(order)
-            _, lowest = np.unique(below, return_index=True)
+            _, from_end = np.unique(below[::-1], return_index=True)
+            lowest = A - 1 - from_end
             won_below = np.zeros(A, dtype=bool)
             won_below[lowest] = True
             ground = np.empty(A)

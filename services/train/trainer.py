@@ -101,6 +101,10 @@ class Trainer:
                                   seed=cfg.seed)
         self.aggregator = make_aggregator(cfg.aggregator)
         self.global_model: dict[str, torch.Tensor] | None = None
+        if self.aggregator is not None and self.aggregator.inputs == "gradients":
+            # FedSGD: every UAV flies the global model and trains nothing locally; rounds step it
+            self.learner.local_training = False
+            self.global_model = {k: v[0].detach().clone() for k, v in self.learner.params.items()}
         self.episode = 0
         self.rounds = 0
 
@@ -142,11 +146,27 @@ class Trainer:
 
     def aggregate(self) -> None:
         """Send the local Q-networks to the aggregator and adopt the global model it returns."""
-        local = {k: v.detach() for k, v in self.learner.params.items()}
-        weights = self.learner.experience if self.cfg.aggregator.weighted else None
-        self.global_model = self.aggregator.aggregate(local, self.global_model, weights)
-        self.learner.load_params(broadcast(self.global_model, self.learner.n_agents))
+        learner, agg = self.learner, self.cfg.aggregator
+        weights = learner.experience if agg.weighted else None
+        if self.aggregator.inputs == "gradients":
+            sent = learner.gradients(agg.fedsgd_batches)
+        else:
+            sent = {k: v.detach().clone() for k, v in learner.params.items()}
+        if self.aggregator.name == "fedma" and agg.fedma_retrain > 0:
+            self.global_model = self.aggregator.aggregate(sent, self.global_model, weights, retrain=self._retrain)
+        else:
+            self.global_model = self.aggregator.aggregate(sent, self.global_model, weights)
+        learner.load_params(broadcast(self.global_model, learner.n_agents))
+        if self.aggregator.inputs == "gradients":
+            learner.sync_target()  # the server's step is the only update: bootstrap from it
         self.rounds += 1
+
+    def _retrain(self, swarm: dict[str, torch.Tensor], frozen: int) -> dict[str, torch.Tensor]:
+        """FedMA's local retraining: every UAV trains the layers from ``frozen`` up on its own replay."""
+        self.learner.load_params(swarm)
+        for _ in range(self.cfg.aggregator.fedma_retrain):
+            self.learner.train_step(frozen=frozen)
+        return {k: v.detach().clone() for k, v in self.learner.params.items()}
 
     # ------------------------------------------------------------------ the run
     def run(self, console: Console | None = None) -> list[dict]:

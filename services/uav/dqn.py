@@ -90,6 +90,7 @@ class BatchedDQN:
         self.steps = 0  # environment steps seen
         self.updates = 0  # gradient steps taken
         self.experience = torch.zeros(n_agents)  # transitions seen per agent (FedAvg weights)
+        self.local_training = True  # False under FedSGD: the agents only send gradients
 
     # ------------------------------------------------------------------ acting
     @property
@@ -130,7 +131,7 @@ class BatchedDQN:
         self.experience += 1
         self.steps += 1
         stats = {}
-        if self.steps % self.cfg.train_freq == 0:
+        if self.local_training and self.steps % self.cfg.train_freq == 0:
             stats = self.train_step()
         if self.steps % self.cfg.target_update == 0:
             self.sync_target()
@@ -140,7 +141,7 @@ class BatchedDQN:
         """The end-of-episode training pass, and phi raised on schedule."""
         stats = {}
         self.unstick.reset()
-        for _ in range(self.cfg.episode_updates):
+        for _ in range(self.cfg.episode_updates if self.local_training else 0):
             stats = self.train_step()
         if self.cfg.phi_every and (episode + 1) % self.cfg.phi_every == 0:
             self.sorter.raise_phi()
@@ -151,14 +152,13 @@ class BatchedDQN:
             for k, v in self.params.items():
                 self.target[k].copy_(v)
 
-    def train_step(self) -> dict[str, float]:
-        """One gradient step for every agent with at least B experiences."""
+    def _loss(self) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+        """Each agent's Huber loss on a fresh batch of its own replay: (per_agent, live, q, from_srmb)."""
         c = self.cfg
         live = self.replay.ready(c.batch_size)
         if not live.any():
-            return {}
-        batch = self.replay.sample(c.batch_size, self.sigma, self.generator)
-        obs, action, reward, next_obs, done, from_srmb = batch
+            return None
+        obs, action, reward, next_obs, done, from_srmb = self.replay.sample(c.batch_size, self.sigma, self.generator)
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
             next_target = qnet.forward(self.target, next_obs)
@@ -175,19 +175,46 @@ class BatchedDQN:
                 next_q = next_target.max(dim=2).values
             y = reward + c.gamma * (~done) * next_q
         per_agent = torch.nn.functional.huber_loss(q, y, reduction="none", delta=c.huber_delta).mean(dim=1)
+        return per_agent, live, q, from_srmb
+
+    def train_step(self, frozen: int = 0) -> dict[str, float]:
+        """One gradient step for every agent with at least B experiences; layers below ``frozen`` keep
+        their weights (FedMA's retraining above the layers already matched)."""
+        out = self._loss()
+        if out is None:
+            return {}
+        per_agent, live, q, from_srmb = out
         loss = (per_agent * live).sum()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if c.grad_clip > 0:
-            self._clip_per_agent(c.grad_clip)
+        for layer in range(frozen):  # no gradient: Adam leaves them exactly as they are
+            self.params[f"w{layer}"].grad = self.params[f"b{layer}"].grad = None
+        if self.cfg.grad_clip > 0:
+            self._clip_per_agent(self.cfg.grad_clip)
         self.optimizer.step()
         self.updates += 1
         with torch.no_grad():
             return {"loss": per_agent[live].mean().item(), "q": q[live].mean().item(),
                     "srmb_share": from_srmb[live].float().mean().item(), "trained_agents": int(live.sum())}
 
+    def gradients(self, batches: int) -> dict[str, Tensor]:
+        """Each agent's gradient of its loss at its current network, averaged over ``batches`` fresh
+        minibatches of its own replay (FedSGD's client computation); zero for agents not yet ready.
+        Nothing is updated."""
+        self.optimizer.zero_grad(set_to_none=True)
+        for _ in range(batches):
+            out = self._loss()
+            if out is None:
+                break
+            per_agent, live, _, _ = out
+            ((per_agent * live).sum() / batches).backward()
+        grads = {k: (v.grad.detach().clone() if v.grad is not None else torch.zeros_like(v))
+                 for k, v in self.params.items()}
+        self.optimizer.zero_grad(set_to_none=True)
+        return grads
+
     def _clip_per_agent(self, max_norm: float) -> None:
-        grads = [p.grad for p in self.params.values()]
+        grads = [p.grad for p in self.params.values() if p.grad is not None]
         norms = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads])
         scale = (max_norm / (torch.linalg.vector_norm(norms, dim=0) + 1e-6)).clamp(max=1.0)
         for g in grads:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from services.aggregator.federated import broadcast
+from services.aggregator.federated import AggregatorConfig, broadcast
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
@@ -42,6 +42,9 @@ def parse_ids(text: str) -> tuple[int, ...]:
     return tuple(sorted(ids))
 
 
+FEDSGD_BATCHES = AggregatorConfig().fedsgd_batches  # minibatches in one FedSGD gradient
+
+
 @dataclass(frozen=True)
 class UavServiceConfig:
     ids: tuple = (0,)
@@ -52,6 +55,8 @@ class UavServiceConfig:
     checkpoint: str = ""
     seed: int = rng_field(0, 0, 2**32 - 1)
     learn: bool = True
+    submit: str = rng_field("models", choices=("models", "gradients"),
+                            doc="what goes to the aggregator: the local networks, or (FedSGD) gradients at the global")
 
     def __post_init__(self) -> None:
         check(self)
@@ -71,6 +76,7 @@ class UavService:
         self.row = {u: r for r, u in enumerate(self.ids)}
         self.learner = BatchedDQN(len(self.ids), ObsLayout.of(world_cfg), world_cfg.size_z, cfg.dqn,
                                   seed=cfg.seed + self.ids[0], init_seed=cfg.seed)
+        self.learner.local_training = cfg.submit == "models"
         if cfg.checkpoint:
             full = load_policy_params(cfg.checkpoint, world_cfg)
             self.learner.load_params({k: v[self.ids] for k, v in full.items()})
@@ -178,8 +184,12 @@ class UavService:
         self.episodes += 1
         if self.cfg.k and self.episodes % self.cfg.k == 0:
             contribution = self.episodes // self.cfg.k
+            sent = (self.learner.gradients(FEDSGD_BATCHES) if self.cfg.submit == "gradients"
+                    else {k: v.detach() for k, v in self.learner.params.items()})
+            if self.cfg.submit == "gradients" and self.round == 0:  # no global yet: say where the gradient is
+                sent = {**sent, **{f"at:{k}": v.detach() for k, v in self.learner.params.items()}}
             for r, u in enumerate(self.ids):
-                local = {k: v[r].detach() for k, v in self.learner.params.items()}
+                local = {k: v[r] for k, v in sent.items()}
                 self.bus.publish(self.bus.keys.fl_local(u), codec.LocalModel(
                     round=contribution, uav_id=u, experience=float(self.learner.experience[r]),
                     tensors=codec.tensors_to_msgs(local)))
@@ -218,11 +228,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-learn", action="store_true", help="fly the policy without training it")
     p.add_argument("--buffer-size", type=int, default=5000)
     p.add_argument("--srmb-size", type=int, default=2000)
+    p.add_argument("--submit", choices=("models", "gradients"), default="models",
+                   help="send local networks (FedAvg, FedMA) or gradients at the global model (FedSGD)")
     p.add_argument("--eps-start", type=float, help="initial exploration (default 1, or 0.05 from a checkpoint)")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         UavServiceConfig(ids=parse_ids(a.ids), scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
-                         k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn,
+                         k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn, submit=a.submit,
                          dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a)))))
 
 
