@@ -198,3 +198,17 @@ def test_two_processes_needing_one_run_train_it_once(tmp_path):
     assert all(p.returncode == 0 for p in procs) and outs[0] == outs[1]
     lines = (Path(outs[0]) / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["episode"] for line in lines] == [0, 1, 2]  # trained once, not twice
+
+
+def test_calibration_targets_fail_on_a_saturated_world_and_hold_on_a_separated_one():
+    from services.experiments.calibrate import steps_to, targets
+
+    def world(cov: dict[int, tuple[float, float, float]]) -> dict:
+        return {n: {p: {"coverage_pct": {"mean": c}} for p, c in zip(("random", "greedy", "lawnmower"), v,
+                                                                      strict=True)} for n, v in cov.items()}
+
+    separated = targets(world({50: (29, 70, 71), 100: (49, 94, 97), 150: (64, 99, 99)}))
+    assert [c.verdict for c in separated] == ["agrees"] * 5
+    saturated = targets(world({50: (80, 100, 93), 100: (88, 100, 99), 150: (92.6, 100, 99.5)}))
+    assert [c.verdict for c in saturated] == ["differs"] * 5
+    assert steps_to([10.0, 49.9, 50.0, 90.0], 50) == 3 and steps_to([10.0, 20.0], 90) is None

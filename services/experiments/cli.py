@@ -19,7 +19,7 @@ from rich.console import Console
 
 from services.common.config import ConfigError, positive_int
 from services.experiments import report as rep
-from services.experiments import swarm, sweeps
+from services.experiments import calibrate, swarm, sweeps
 from services.experiments.base import Context, Scale
 
 SMALL = dict(scenario="small", uavs=(10,), episodes=(200,), eval_episodes=5, tail=50)
@@ -27,6 +27,11 @@ QUICK = dict(scenario="tiny", uavs=(3,), episodes=(4,), seeds=1, eval_episodes=1
 
 #: name -> (function, full scale, quick scale)
 EXPERIMENTS = {
+    "calibrate": (
+        calibrate.calibrate,
+        Scale("paper", (50, 100, 150), (1,), eval_episodes=5),
+        Scale(**{**QUICK, "uavs": (2, 3)}),
+    ),
     "detection": (
         swarm.detection,
         Scale("paper", (50, 100, 150), (1000,), eval_episodes=5),
