@@ -86,7 +86,7 @@ def targets(res: dict[int, dict[str, dict]]) -> list[Claim]:
     claim(f"random covers less than 90 % with {hi} UAVs", f"{fmt(cov[hi]['random'])} %", cov[hi]["random"] < 90)
     steps = [cov[n]["random"] for n in sizes]
     claim("random coverage rises with swarm size by at least 5 points a size",
-          " < ".join(f"{fmt(v)}" for v in steps) + " %", all(b >= a + 5 for a, b in zip(steps, steps[1:])))
+          " < ".join(f"{fmt(v)}" for v in steps) + " %", all(b >= a + 5 for a, b in zip(steps, steps[1:], strict=False)))
     return claims
 
 
@@ -107,7 +107,8 @@ def calibrate(ctx: Context) -> Report:
     units = cfg.units()
     report.tables.append(Table("world", "The preset's rules and physical units", ["field", "value"],
                                [[k, fmt(v, 3) if isinstance(v, float) else v] for k, v in {
-                                   "coverage_rule": cfg.coverage_rule, "grid": f"{cfg.size_x}x{cfg.size_y}x{cfg.size_z}",
+                                   "coverage_rule": cfg.coverage_rule,
+                                   "grid": f"{cfg.size_x}x{cfg.size_y}x{cfg.size_z}",
                                    "survivors": cfg.survivors, "buildings": cfg.buildings,
                                    "tall_share": cfg.tall_share, "debris": cfg.debris,
                                    "footprint_slope": cfg.footprint_slope, "detect_decay": cfg.detect_decay,

@@ -18,8 +18,8 @@ from pathlib import Path
 from rich.console import Console
 
 from services.common.config import ConfigError, positive_int
-from services.experiments import report as rep
 from services.experiments import calibrate, swarm, sweeps
+from services.experiments import report as rep
 from services.experiments.base import Context, Scale
 
 SMALL = dict(scenario="small", uavs=(10,), episodes=(200,), eval_episodes=5, tail=50)
