@@ -85,8 +85,9 @@ def targets(res: dict[int, dict[str, dict]]) -> list[Claim]:
               f"{fmt(cov[mid]['greedy'])} vs {fmt(cov[lo]['greedy'])} %", cov[mid]["greedy"] >= cov[lo]["greedy"] + 5)
     claim(f"random covers less than 90 % with {hi} UAVs", f"{fmt(cov[hi]['random'])} %", cov[hi]["random"] < 90)
     steps = [cov[n]["random"] for n in sizes]
+    rising = all(b >= a + 5 for a, b in zip(steps, steps[1:], strict=False))
     claim("random coverage rises with swarm size by at least 5 points a size",
-          " < ".join(f"{fmt(v)}" for v in steps) + " %", all(b >= a + 5 for a, b in zip(steps, steps[1:], strict=False)))
+          " < ".join(f"{fmt(v)}" for v in steps) + " %", rising)
     return claims
 
 
