@@ -19,7 +19,7 @@ def dreus(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("args, needle", [
     (["evaluate", "--episodes", "0"], "--episodes: 0 must be at least 1"),
     (["evaluate", "--policy", "clever"], "invalid choice: 'clever'"),
-    (["evaluate", "--scenario", "tiny", "--set", "layers=9"], "layers: 9 is out of range [1, 3]"),
+    (["evaluate", "--scenario", "tiny", "--set", "layers=9"], "layers: 9 is out of range [1, 4]"),
     (["evaluate", "--scenario", "tiny", "--set", "layers"], "layers: an override must look like field=value"),
     (["evaluate", "--scenario", "nowhere"], "scenario: unknown preset 'nowhere'"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),

@@ -9,7 +9,7 @@ from services.env.config import WorldConfig, load_scenario
 
 
 @pytest.mark.parametrize("name, grid, uavs, survivors, debris, steps", [
-    ("tiny", (12, 12, 4), 3, 10, 2, 40), ("small", (24, 24, 6), 10, 50, 10, 100),
+    ("tiny", (12, 12, 4), 3, 10, 2, 40), ("small", (24, 24, 6), 10, 50, 30, 100),
     ("paper", (128, 128, 10), 150, 500, 1500, 300),
 ])
 def test_presets_match_the_design(name, grid, uavs, survivors, debris, steps):

@@ -189,7 +189,7 @@ def test_reward_map_starts_at_10_resets_to_0_under_a_camera_and_grows_by_1():
 
 
 def test_footprint_widens_with_altitude_and_each_cell_is_credited_once():
-    w = empty_world(uavs=2, ground_reward_scale=1.0, footprint_slope=0.5)
+    w = empty_world(uavs=2, ground_reward_scale=1.0, footprint_slope=0.5, coverage_rule="seen")
     w.place_uavs(np.array([[5, 5, 3], [6, 5, 3]]))  # half-width 1: 3x3 footprints overlapping
     _, r, _, _, _ = w.step(np.array([HOVER, HOVER]))
     covered = np.isin(w.reward_map(), [0.0])

@@ -4,14 +4,18 @@ size_y: 24
 size_z: 6
 uavs: 10
 survivors: 50
-debris: 10
+debris: 30    # 1 % of the air, as on the paper preset
 max_steps: 100
 buildings: 20
 building_max_side: 2
 summary_cells: 4
 reward_window: 5
 reacquaintance_s: 60.0    # 30 steps of 2 s
-# Kept on DREUS's first coverage rule (the camera footprint counts as covered) until the shipped
-# small checkpoint is retrained under the paper's rule; debris drifts 2.5 m/s (one cube every other step).
-coverage_rule: seen
-debris_speed_mps: 2.5
+# The paper preset's rules at a small size: cells visited (not merely seen) are covered, the camera
+# (footprint slope 0.2, detection decay 0.3) only detects, 30 % of the towers reach the top level,
+# debris drifts 0.5 m/s; 2 s steps (UAVs 5 m/s).
+coverage_rule: visited
+footprint_slope: 0.2
+detect_decay: 0.3
+tall_share: 0.3
+debris_speed_mps: 0.5

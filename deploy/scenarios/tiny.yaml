@@ -11,7 +11,8 @@ building_max_side: 2
 summary_cells: 3
 reward_window: 3
 reacquaintance_s: 20.0    # 10 steps of 2 s
-# Kept on DREUS's first coverage rule (the camera footprint counts as covered) until the shipped
-# small checkpoint is retrained under the paper's rule; debris drifts 2.5 m/s (one cube every other step).
-coverage_rule: seen
+# The paper's coverage rule (a cell is covered when a UAV is over it); the camera keeps the default
+# field of view (slope 1/3) and debris drifts 2.5 m/s (one cube every other 2 s step), so that unit
+# tests see cameras and debris at work on a small grid.
+coverage_rule: visited
 debris_speed_mps: 2.5
