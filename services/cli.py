@@ -130,9 +130,15 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_scenario(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from services.env.world import World
+
     cfg = _scenario(args)
+    World(cfg)  # the checks that need the mobility model (survivors never outrun a UAV)
     for f in dataclasses.fields(cfg):
         print(f"{f.name}: {getattr(cfg, f.name)}")
+    print("# derived from cell_m and step_s")
+    for k, v in cfg.units().items():
+        print(f"# {k}: {v:.6g}")
     return 0
 
 

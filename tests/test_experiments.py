@@ -212,3 +212,16 @@ def test_calibration_targets_fail_on_a_saturated_world_and_hold_on_a_separated_o
     saturated = targets(world({50: (80, 100, 93), 100: (88, 100, 99), 150: (92.6, 100, 99.5)}))
     assert [c.verdict for c in saturated] == ["differs"] * 5
     assert steps_to([10.0, 49.9, 50.0, 90.0], 50) == 3 and steps_to([10.0, 20.0], 90) is None
+
+
+def test_a_verdict_agrees_only_beyond_the_seed_spread():
+    from services.experiments.measure import chain_verdict, margin_verdict
+
+    assert margin_verdict([10, 11, 12], [5, 6, 7]) == "agrees"
+    assert margin_verdict([10, 14, 6], [9, 8, 10]) == "partly"  # ahead on the mean, inside the spread
+    assert margin_verdict([5, 6], [10, 11]) == "differs"
+    assert margin_verdict([float("inf")] * 2, [30, 40]) == "agrees"  # never reaching a level is "more steps"
+    assert margin_verdict([float("inf"), 50], [30, 40]) == "partly"
+    assert chain_verdict([[10, 11], [5, 6], [1, 2]]) == "agrees"
+    assert chain_verdict([[10, 11], [5, 6], [5.5, 6.5]]) == "partly"
+    assert chain_verdict([[1, 2], [5, 6], [9, 10]]) == "differs"

@@ -96,3 +96,32 @@ def trace_episode(world: World, policy, seed: int) -> dict:
         }
     )
     return metrics
+
+
+def margin_verdict(higher: list[float] | np.ndarray, lower: list[float] | np.ndarray) -> str:
+    """Verdict on "``higher`` is above ``lower``", from samples of each (per seed, or per episode).
+
+    "agrees" only when the mean difference exceeds the spread (the larger standard deviation of the
+    two samples): a difference inside the seed-to-seed noise is "partly", and one the wrong way
+    "differs". Infinite samples (a level never reached) count as larger than any finite one.
+    """
+    a, b = np.asarray(higher, dtype=float), np.asarray(lower, dtype=float)
+    a, b = a[~np.isnan(a)], b[~np.isnan(b)]
+    if not a.size or not b.size:
+        return "not comparable"
+    if np.isinf(a).any() or np.isinf(b).any():
+        fa, fb = np.isinf(a).mean(), np.isinf(b).mean()
+        if fa == 1 and fb == 0:
+            return "agrees"  # every sample of one never got there, every one of the other did
+        return "differs" if fa == fb == 1 or a.mean() <= b.mean() else "partly"
+    diff = float(a.mean() - b.mean())
+    noise = max(float(a.std()), float(b.std()))
+    return "agrees" if diff > noise else "partly" if diff > 0 else "differs"
+
+
+def chain_verdict(groups: list[list[float] | np.ndarray]) -> str:
+    """Verdict on ``groups[0] > groups[1] > ...``: agrees when every link agrees by more than the spread."""
+    links = [margin_verdict(a, b) for a, b in zip(groups, groups[1:], strict=False)]
+    if all(v == "agrees" for v in links):
+        return "agrees"
+    return "differs" if all(v == "differs" for v in links) else "partly"

@@ -16,7 +16,7 @@ import numpy as np
 
 from services.experiments import figures
 from services.experiments.base import Context
-from services.experiments.measure import column, first_reaching, spread, tail_mean
+from services.experiments.measure import chain_verdict, column, first_reaching, spread, tail_mean
 from services.experiments.report import Claim, Report, Table, fmt, pm
 from services.experiments.runs import read_traces
 
@@ -117,13 +117,14 @@ def _per_size_table(ctx: Context, runs: dict, key: str, paper: dict[int, float],
 
 def _speed_claim(evals: dict[int, list[dict]]) -> Claim:
     """Larger swarms find 90 % of the survivors in fewer steps (epsilon 0, held-out seeds)."""
-    steps = {n: float(np.mean([e["steps_to_90"] or np.inf for e in eps])) for n, eps in sorted(evals.items())}
-    falling = all(a >= b for a, b in zip(list(steps.values()), list(steps.values())[1:], strict=False))
+    per = {n: [e["steps_to_90"] or np.inf for e in eps] for n, eps in sorted(evals.items())}
+    steps = {n: float(np.mean(v)) for n, v in per.items()}
+    # fewer steps is better: the smaller swarm's steps must exceed the larger's by more than the spread
     return Claim(
         "larger swarms find survivors sooner (the paper: faster learning and detection)",
         "steps to 90 % found at epsilon 0: "
         + ", ".join(f"{n} UAVs {fmt(v, 0) if np.isfinite(v) else 'never'}" for n, v in steps.items()),
-        "agrees" if falling else "differs",
+        chain_verdict(list(per.values())),
     )
 
 
@@ -131,7 +132,6 @@ def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what:
     """Larger swarms do more (compared over the episodes every size trained), and each size against
     the paper's value at episode 1000 (a size trained fewer episodes can only agree by reaching it)."""
     common = min(len(r) for seeds in runs.values() for _, r in seeds)
-    at = {n: float(np.mean([tail_mean(r[:common], key, tail) for _, r in seeds])) for n, seeds in runs.items()}
     ours = {n: float(np.mean([tail_mean(r, key, tail) for _, r in seeds])) for n, seeds in runs.items()}
     trained = {n: min(len(r) for _, r in seeds) for n, seeds in runs.items()}
     claims = []
@@ -146,13 +146,19 @@ def _size_claims(runs: dict, key: str, paper: dict[int, float], tail: int, what:
             )
         )
     if len(sizes) > 1:
-        rising = all(at[a] <= at[b] + 0.5 for a, b in zip(sizes, sizes[1:], strict=False))
+        # samples: per seed where there are several, else the tail episodes of the one run
+        def samples(n: int) -> list[float]:
+            seeds = runs[n]
+            if len(seeds) > 1:
+                return [tail_mean(r[:common], key, tail) for _, r in seeds]
+            return list(column(seeds[0][1][:common], key)[-tail:])
+
         claims.append(
             Claim(
                 f"larger swarms: more {what}",
                 f"episodes {max(1, common - tail + 1)}-{common}: "
-                + ", ".join(f"{n} UAVs {at[n]:.1f} %" for n in sizes),
-                "agrees" if rising else "differs",
+                + ", ".join(f"{n} UAVs {pm(spread(samples(n)))} %" for n in sizes),
+                chain_verdict([samples(n) for n in reversed(sizes)]),
             )
         )
     for n in sizes:

@@ -16,12 +16,12 @@ import numpy as np
 
 from services.experiments import figures
 from services.experiments.base import Context
-from services.experiments.measure import column, smooth, spread, tail_mean
+from services.experiments.measure import chain_verdict, column, margin_verdict, smooth, spread, tail_mean
 from services.experiments.report import Claim, Report, Table, fmt, pm
 from services.experiments.runs import METHODS
 
 NO_SHIELD = {"shield": False}
-PHI_LAYERS = 3  # the phi sweep's cube depth L (the most the observation allows; the paper used 4)
+PHI_LAYERS = 4  # the phi sweep's cube depth L, the paper's (Fig. 13a)
 
 
 def _runs(ctx: Context, **config) -> list[list[dict]]:
@@ -214,18 +214,20 @@ def improved(ctx: Context) -> Report:
     report.claims.append(
         Claim(
             "SRMB-FDRL > FDRL > DRL in reward",
-            " > ".join(f"{METHODS[m].label} {fmt(mean[m], 0)}" for m in order),
-            "agrees" if order == ["srmb-fdrl", "fdrl", "drl"] else "partly" if order[0] == "srmb-fdrl" else "differs",
+            " > ".join(f"{METHODS[m].label} {pm(spread(reward[m]), 0)}" for m in order),
+            chain_verdict([reward["srmb-fdrl"], reward["fdrl"], reward["drl"]]),
         )
     )
     wins_r = sum(a > b for a, b in zip(reward["srmb-fdrl"], reward["drl"], strict=True))
     wins_c = sum(a > b for a, b in zip(cover["srmb-fdrl"], cover["drl"], strict=True))
     s = ctx.scale.seeds
+    both = (margin_verdict(reward["srmb-fdrl"], reward["drl"]), margin_verdict(cover["srmb-fdrl"], cover["drl"]))
     report.claims.append(
         Claim(
             "(the issue) SRMB-FDRL beats plain independent DQN in reward and coverage on the same seeds",
-            f"reward higher on {wins_r}/{s} seeds, coverage higher on {wins_c}/{s} seeds",
-            "agrees" if wins_r == s and wins_c == s else "partly" if wins_r + wins_c > s else "differs",
+            f"reward higher on {wins_r}/{s} seeds, coverage higher on {wins_c}/{s} seeds "
+            f"(by more than the seed spread: reward {both[0]}, coverage {both[1]})",
+            "agrees" if both == ("agrees", "agrees") else "differs" if both == ("differs", "differs") else "partly",
         )
     )
     d = {m: float(np.nanmean([e["detection_distance_mean"] for e in evals[m]])) for m in METHODS}
@@ -310,7 +312,10 @@ def srmb(ctx: Context) -> Report:
         Claim(
             "phi between 0.5 and 0.75 gives the best coverage",
             f"best phi {best_phi} (" + ", ".join(f"{p}: {cov[p]['mean']:.1f} %" for p in phis) + ")",
-            "agrees" if 0.5 <= best_phi <= 0.75 else "differs",
+            "differs" if not 0.5 <= best_phi <= 0.75 else
+            "agrees" if all(margin_verdict(_per_seed(by_phi[best_phi], "coverage_pct", t),
+                                           _per_seed(by_phi[p], "coverage_pct", t)) == "agrees"
+                            for p in phis if not 0.5 <= p <= 0.75) else "partly",
         )
     )
     lo, hi = sigmas[0], sigmas[-1]
@@ -318,12 +323,12 @@ def srmb(ctx: Context) -> Report:
         Claim(
             "a higher sigma gives fewer collisions (sigma 1 the fewest, sigma 0 the most)",
             ", ".join(f"sigma {s}: {coll[s]['mean']:.0f}" for s in sigmas),
-            "agrees" if coll[hi]["mean"] < coll[lo]["mean"] else "differs",
+            margin_verdict(_per_seed(by_sigma[lo], "collisions", t), _per_seed(by_sigma[hi], "collisions", t)),
         )
     )
     report.notes.append(
-        f"The paper's Fig. 13(a) uses L = 4; our observation cube allows L up to 3, and the phi runs use L = "
-        f"{layers}. An experience is significant when an obstacle or survivor lies within ceil(phi L) layers, "
+        f"The paper's Fig. 13(a) uses L = 4; the phi runs here use L = {layers}. An experience is significant "
+        "when an obstacle or survivor lies within ceil(phi L) layers, "
         f"so with L = {layers} the phi values mean "
         + ", ".join(f"{p}: {math.ceil(p * layers) if p else 'encounters only'}" for p in phis)
         + " (equal values train identical runs). The sigma runs keep the scenario's L (1)."
@@ -379,13 +384,16 @@ def aggregators(ctx: Context) -> Report:
     )
     mean = {key: float(np.mean(v)) for key, v in reward.items()}
     best_alg = max(ALGORITHMS, key=lambda alg: max(mean[alg, k] for k in ks))
+    best_cell = {alg: max(ks, key=lambda k, alg=alg: mean[alg, k]) for alg in ALGORITHMS}
+    rivals = [margin_verdict(reward["fedavg", best_cell["fedavg"]], reward[alg, best_cell[alg]])
+              for alg in ALGORITHMS if alg != "fedavg"]
     report.claims.append(
         Claim(
             "FedAvg gives the highest total reward",
             f"best: {best_alg} ("
-            + ", ".join(f"{alg} {max(mean[alg, k] for k in ks):,.0f}" for alg in ALGORITHMS)
+            + ", ".join(f"{alg} {max(mean[alg, k] for k in ks):,.0f} at K {best_cell[alg]}" for alg in ALGORITHMS)
             + ")",
-            "agrees" if best_alg == "fedavg" else "differs",
+            "agrees" if all(v == "agrees" for v in rivals) else "differs" if best_alg != "fedavg" else "partly",
         )
     )
     best_k = max(ks, key=lambda k: mean["fedavg", k])
@@ -393,7 +401,9 @@ def aggregators(ctx: Context) -> Report:
         Claim(
             "FedAvg's best K is 6",
             f"best K {best_k}",
-            "agrees" if best_k == 6 else "not comparable" if 6 not in ks else "differs",
+            "not comparable" if 6 not in ks else "differs" if best_k != 6 else
+            "agrees" if all(margin_verdict(reward["fedavg", 6], reward["fedavg", k]) == "agrees" for k in ks if k != 6)
+            else "partly",
         )
     )
     spread_k = max(mean["fedavg", k] for k in ks) - min(mean["fedavg", k] for k in ks)
