@@ -55,3 +55,23 @@ def test_episode_ends_with_every_agent_truncated():
 def test_bad_render_mode_is_refused():
     with pytest.raises(ValueError, match="render_mode"):
         DreusParallelEnv("tiny", render_mode="human")
+
+
+def test_action_mask_state_and_factories():
+    from pettingzoo.test import api_test
+
+    from services.env import pz_env
+    from services.env.observe import blocked_moves
+
+    env = pz_env.parallel_env("tiny")
+    obs, infos = env.reset(seed=4)
+    for a, o in obs.items():
+        mask = infos[a]["action_mask"]
+        assert mask.dtype == np.int8 and mask.shape == (11,) and mask[HOVER] == 1
+        np.testing.assert_array_equal(mask, ~blocked_moves(o[None], env.world.layout)[0])
+    # a UAV on the lowest level may not go down: its mask says so
+    env.world.place_uavs(np.array([[2, 2, 1], [6, 6, 2], [9, 9, 3]]))
+    _, _, _, _, infos = env.step({})
+    assert infos["uav_0"]["action_mask"][1] == 0 and infos["uav_2"]["action_mask"][0] == 0
+    assert env.state_space.contains(env.state()) and env.state().shape == (12 * 12,)
+    api_test(pz_env.env("tiny"), num_cycles=20)

@@ -157,3 +157,21 @@ def test_fedma_retrains_between_layers_in_the_trainer(tmp_path):
     assert t.learner.updates - updates >= hidden * cfg.aggregator.fedma_retrain
     for v in t.learner.params.values():
         assert torch.equal(v[0], v[1])
+
+
+def test_tensorboard_events_hold_the_same_scalars_as_metrics_jsonl(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, board = tmp_path / "run", tmp_path / "tb"
+    result = dreus("train", "--scenario", "tiny", "--episodes", "2", "--buffer-size", "100", "--srmb-size", "50",
+                   "--no-srmb", "--out", str(out), "--tensorboard", str(board))
+    assert result.returncode == 0, result.stderr
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    events = EventAccumulator(str(board))
+    events.Reload()
+    scalars = events.Tags()["scalars"]
+    for key in ("coverage_pct", "survivors_found_pct", "reward", "collisions"):
+        assert key in scalars
+        got = [(e.step, e.value) for e in events.Scalars(key)]
+        assert got == [(r["episode"], pytest.approx(r[key], rel=1e-6)) for r in rows]
+    assert json.loads((out / "config.json").read_text())["train"]["dqn"]["srmb"] is False

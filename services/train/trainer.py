@@ -107,6 +107,7 @@ class Trainer:
             self.global_model = {k: v[0].detach().clone() for k, v in self.learner.params.items()}
         self.episode = 0
         self.rounds = 0
+        self.tensorboard: Path | None = None  # also write each episode's scalars there (torch.utils.tensorboard)
 
     # ------------------------------------------------------------------ one episode
     def run_episode(self) -> dict[str, Any]:
@@ -177,6 +178,11 @@ class Trainer:
         columns = (TextColumn("[bold]train {task.fields[name]}"), BarColumn(),
                    TextColumn("ep {task.completed}/{task.total}"), TextColumn("{task.fields[last]}"),
                    TimeElapsedColumn(), TimeRemainingColumn())
+        board = None
+        if self.tensorboard is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            board = SummaryWriter(str(self.tensorboard))
         with Progress(*columns, console=console) as progress, open(self.out / "metrics.jsonl", "a") as log:
             task = progress.add_task("", total=self.cfg.episodes, completed=self.episode, last="",
                                      name=self.world_cfg.name)
@@ -188,12 +194,19 @@ class Trainer:
                 rows.append(row)
                 log.write(json.dumps(row) + "\n")
                 log.flush()
+                if board is not None:  # the same scalars as metrics.jsonl, by episode
+                    for key, value in row.items():
+                        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "episode":
+                            board.add_scalar(key, value, row["episode"])
+                    board.flush()
                 progress.update(task, completed=self.episode, last=(
                     f"coverage {row['coverage_pct']:.1f}%  found {row['survivors_found_pct']:.1f}%  "
                     f"reward {row['reward']:.0f}  eps {row['epsilon']:.2f}  "
                     f"{row['agent_steps_per_s']:,.0f} agent-steps/s"))
                 if self.episode % self.cfg.checkpoint_every == 0 or self.episode == self.cfg.episodes:
                     self.save()
+        if board is not None:
+            board.close()
         return rows
 
     def save(self) -> None:
