@@ -47,12 +47,12 @@ EXPERIMENTS = {
     "improved": (sweeps.improved, Scale(**SMALL, seeds=3), Scale(**{**QUICK, "seeds": 2})),
     "srmb": (
         sweeps.srmb,
-        Scale(**SMALL, seeds=2, values=((0.0, 0.25, 0.5, 0.75, 1.0), (0.0, 0.33, 0.66, 1.0))),
+        Scale(**SMALL, seeds=3, values=((0.0, 0.25, 0.5, 0.75, 1.0), (0.0, 0.33, 0.66, 1.0))),
         Scale(**QUICK, values=((0.0, 1.0), (0.0, 1.0))),
     ),
     "aggregators": (
         sweeps.aggregators,
-        Scale(**SMALL, seeds=2, values=(1, 3, 6, 9, 12)),
+        Scale(**SMALL, seeds=3, values=(1, 6, 12)),
         Scale(**QUICK, values=(1, 2)),
     ),
 }
