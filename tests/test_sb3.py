@@ -43,3 +43,28 @@ def test_sb3_ppo_learns_on_the_pettingzoo_env_through_supersuit():
     assert model.num_timesteps >= 6000
     # an untrained policy mostly repeats refused moves; a few thousand steps teach it to avoid them
     assert after[0] > before[0] + 50 and after[1] < 0.75 * before[1], (before, after)
+
+
+def test_world_vec_env_is_the_batched_world_one_env_per_uav():
+    from services.env.observe import blocked_moves
+    from services.train.sb3_env import WorldVecEnv
+
+    cfg = load_scenario("tiny")
+    venv = WorldVecEnv(cfg, n_worlds=2, seed=3, continuous=True)
+    twin = World(cfg, seed=3, n_envs=2)
+    from services.env.world import episode_seed
+
+    obs = venv.reset()
+    np.testing.assert_array_equal(obs, twin.reset(episode_seed(3, 0))[0])
+    assert venv.num_envs == 6 and venv.action_space.shape == (11,)
+    scores = np.random.default_rng(0).random((6, 11)).astype(np.float32)
+    obs, reward, done, infos = venv.step(scores)
+    expect, r, *_ = twin.step(scores.argmax(axis=1))
+    np.testing.assert_array_equal(obs, expect)
+    np.testing.assert_allclose(reward, r)
+    np.testing.assert_array_equal(np.stack(venv.env_method("action_masks")), ~blocked_moves(obs, twin.layout))
+    for _ in range(cfg.max_steps - 1):
+        obs, reward, done, infos = venv.step(scores)
+    assert done.all() and "terminal_observation" in infos[0] and infos[0]["TimeLimit.truncated"]
+    np.testing.assert_array_equal(obs, World(cfg, seed=3, n_envs=2).reset(episode_seed(3, 1))[0])
+    assert len(venv.episode_metrics) == 1

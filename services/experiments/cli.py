@@ -18,7 +18,8 @@ from pathlib import Path
 from rich.console import Console
 
 from services.common.config import ConfigError, positive_int
-from services.experiments import calibrate, swarm, sweeps
+from services.env.config import DISASTERS
+from services.experiments import algorithms, calibrate, swarm, sweeps
 from services.experiments import report as rep
 from services.experiments.base import Context, Scale
 
@@ -27,6 +28,11 @@ QUICK = dict(scenario="tiny", uavs=(3,), episodes=(4,), seeds=1, eval_episodes=1
 
 #: name -> (function, full scale, quick scale)
 EXPERIMENTS = {
+    "algorithms": (
+        algorithms.algorithms,
+        Scale("small", (10,), (100,), eval_episodes=5, values=DISASTERS),
+        Scale(**{**QUICK, "values": ("earthquake", "wildfire")}),
+    ),
     "calibrate": (
         calibrate.calibrate,
         Scale("paper", (50, 100, 150), (1,), eval_episodes=5),
