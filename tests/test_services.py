@@ -86,8 +86,11 @@ def test_a_killed_uav_process_hovers_then_rejoins(router):
 
 
 def test_sigterm_stops_every_service_within_5_s(router):
+    from services.common.bus import Bus, BusConfig
+
     procs = [uav(router, "0-2", "m3"), env(router, "m3", 1000, "--deadline-ms", "100")]
-    time.sleep(4)
+    with Bus(BusConfig(mission="m3", connect=(router,)), "test", 0) as bus:  # ready: both announced themselves
+        assert wait_for(lambda: len(bus.alive("uav")) == 3 and len(bus.alive("env")) == 1, 120)
     for p in procs:
         assert p.poll() is None
         assert stop(p) < 5.0
