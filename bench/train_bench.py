@@ -160,8 +160,13 @@ def peak(agents: int, batch: int, sizes: list[int], repeats: int = 5) -> dict:
 
 
 def peer(obs: int, steps: int) -> dict:
-    """Stable-Baselines3 DQN, one agent with the same network and settings, in its own venv."""
-    return run_peer(SB3_VENV, list(SB3_PINS), "stable_baselines3, torch", shared_dir() / "bench" / "peer_sb3.py",
+    """Stable-Baselines3 DQN, one agent with the same network and settings: in the project's own venv
+    (SB3 is pinned in requirements.lock, so both run on the same torch), else in a throwaway venv."""
+    import importlib.util
+
+    own = importlib.util.find_spec("stable_baselines3") is not None
+    venv, pins = (Path(sys.prefix), ["requirements.lock"]) if own else (SB3_VENV, list(SB3_PINS))
+    return run_peer(venv, pins, "stable_baselines3, torch", shared_dir() / "bench" / "peer_sb3.py",
                     ["--obs", str(obs), "--hidden", "64", "64", "--batch", "64", "--train-freq", "4",
                      "--threads", str(THREADS), "--steps", str(steps)], 1800)
 
