@@ -41,6 +41,12 @@ def test_every_quick_experiment_writes_a_well_formed_report(name, store, tmp_pat
         assert rows[0] == table["header"] and len(rows) == len(table["rows"]) + 1 and len(rows) > 1
         assert all(len(r) == len(rows[0]) for r in rows)
     assert doc["figures"]
+    for key, curves in doc["episodes"].items():  # every training run's curve is kept beside the report
+        with open(tmp_path / name / "episodes" / f"{key}.csv") as f:
+            rows = list(csv.DictReader(f))
+        assert [float(r["reward"]) for r in rows] == pytest.approx(curves["reward"])
+    if name not in ("calibrate",):
+        assert doc["episodes"], "an experiment that trains keeps its runs' curves"
     for fig in doc["figures"]:
         with Image.open(tmp_path / name / fig) as im:
             assert im.size[0] > 300 and im.size[1] > 200

@@ -93,6 +93,7 @@ class Context:
     threads: int = 1
     quick: bool = False
     console: Console = field(default_factory=Console)
+    used: dict = field(default_factory=dict)  # run key -> episode rows of every training run asked for
 
     def config(
         self,
@@ -127,7 +128,9 @@ class Context:
             f"{cfg.aggregator.name} k {cfg.aggregator.k}, seed {cfg.seed}, {cfg.episodes} episodes"
         )
         folder = ensure_run(cfg, self.runs, self.console)
-        return folder, read_rows(folder)[: cfg.episodes]
+        rows = read_rows(folder)[: cfg.episodes]
+        self.used[folder.name] = rows
+        return folder, rows
 
     def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None) -> list[dict]:
         """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint)."""

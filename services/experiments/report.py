@@ -49,6 +49,7 @@ class Report:
     figures: list[str] = field(default_factory=list)  # PNG file names beside the report
     notes: list[str] = field(default_factory=list)
     data: dict = field(default_factory=dict)  # anything else worth keeping, JSON-able
+    episodes: dict = field(default_factory=dict)  # run key -> its per-episode rows (the training curves used)
 
 
 def fmt(value, digits: int = 1) -> str:
@@ -103,12 +104,32 @@ def to_markdown(report: Report) -> str:
     return "\n".join(lines)
 
 
+#: the per-episode columns of a training run kept beside a report (the trainer's metrics.jsonl rows)
+EPISODE_COLUMNS = ("episode", "coverage_pct", "survivors_found_pct", "survivors_found", "collisions", "reward",
+                   "buildings_assessed", "detection_failures", "detection_distance_mean", "unique_cells_per_uav_mean",
+                   "epsilon", "phi", "loss", "srmb_fill", "round")
+
+
 def write(report: Report, out: Path) -> dict[str, Path]:
     """Write ``report.md``, ``results.json`` and the tables' CSVs into ``out``; their paths."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {"md": out / "report.md", "json": out / "results.json"}
     paths["md"].write_text(to_markdown(report))
-    paths["json"].write_text(json.dumps(asdict(report), indent=1, default=_jsonable))
+    doc = asdict(report)
+    doc["episodes"] = {key: {c: [r.get(c) for r in rows] for c in ("coverage_pct", "survivors_found_pct",
+                                                                   "collisions", "reward")}
+                       for key, rows in report.episodes.items()}
+    paths["json"].write_text(json.dumps(doc, indent=1, default=_jsonable))
+    if report.episodes:  # every run's curve, so that a reader can re-plot any figure
+        folder = out / "episodes"
+        folder.mkdir(exist_ok=True)
+        for key, rows in report.episodes.items():
+            path = folder / f"{key}.csv"
+            with open(path, "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(EPISODE_COLUMNS)
+                writer.writerows([[r.get(c, "") for c in EPISODE_COLUMNS] for r in rows])
+            paths[f"episodes/{key}"] = path
     for t in report.tables:
         path = out / f"{t.name}.csv"
         with open(path, "w", newline="") as f:
