@@ -48,7 +48,7 @@ EXPERIMENTS = {
         Scale("paper", (50, 100, 150), (1000,), eval_episodes=5),
         Scale(**{**QUICK, "uavs": (2, 3)}),
     ),
-    "baselines": (swarm.baselines, Scale("paper", (150,), (1000,), eval_episodes=5), Scale(**QUICK)),
+    "baselines": (swarm.baselines, Scale("paper", (50, 100, 150), (1000,), eval_episodes=5), Scale(**QUICK)),
     "rpr": (sweeps.rpr, Scale(**SMALL, seeds=2, values=(0.5, 1, 2, 5, 10)), Scale(**QUICK, values=(0.5, 2))),
     "improved": (sweeps.improved, Scale(**SMALL, seeds=3), Scale(**{**QUICK, "seeds": 2})),
     "srmb": (

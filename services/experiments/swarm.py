@@ -16,7 +16,7 @@ import numpy as np
 
 from services.experiments import figures
 from services.experiments.base import Context
-from services.experiments.measure import chain_verdict, column, first_reaching, spread, tail_mean
+from services.experiments.measure import chain_verdict, column, first_reaching, margin_verdict, spread, tail_mean
 from services.experiments.report import Claim, Report, Table, fmt, pm
 from services.experiments.runs import read_traces
 
@@ -323,65 +323,91 @@ def coverage(ctx: Context) -> Report:
     return report
 
 
+def _steps_to(eps: list[dict], key: str, level: float) -> list[float]:
+    """Per episode: the first step at which ``key`` (a per-step % series) reaches ``level`` (inf: never)."""
+    from services.experiments.calibrate import steps_to
+
+    out = []
+    for e in eps:
+        if key == "coverage_per_step":
+            series = e[key]
+        else:
+            series = np.asarray(e["found_per_step"]) / max(1, e["survivors"]) * 100
+        s = steps_to(series, level)
+        out.append(np.inf if s is None else float(s))
+    return out
+
+
+#: what "ahead of a baseline" means: (label, samples of an evaluation, True when higher is better)
+MEASURES = (
+    ("coverage %", lambda eps: [e["coverage_pct"] for e in eps], True),
+    ("survivors found %", lambda eps: [e["survivors_found_pct"] for e in eps], True),
+    ("steps to 90 % covered", lambda eps: _steps_to(eps, "coverage_per_step", 90), False),
+    ("steps to 90 % found", lambda eps: _steps_to(eps, "found_per_step", 90), False),
+)
+
+
 def baselines(ctx: Context) -> Report:
-    largest = max(ctx.scale.uavs)
-    folder, rows = ctx.train(ctx.config(largest, 0, trace=True))
-    policies = {
-        "SRMB-FDRL swarm": ctx.evaluate(largest, "dqn", folder / "resume.pt"),
-        "SRMB-FDRL global model": ctx.evaluate(largest, "dqn", folder / "model.pt"),
-    }
-    policies.update({name: ctx.evaluate(largest, name) for name in BASELINES})
-    fig, (a, b) = figures.figure(2)
-    n = max(1, _survivors(ctx))
-    for j, (name, eps) in enumerate(policies.items()):
-        found = np.mean([np.asarray(e["found_per_step"]) / n * 100 for e in eps], axis=0)
-        cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
-        a.plot(np.arange(1, len(found) + 1), found, color=f"C{j}", label=name)
-        b.plot(np.arange(1, len(cov) + 1), cov, color=f"C{j}", label=name)
-    a.axhline(90, color="grey", linestyle=":", linewidth=1)
-    for ax, label in ((a, "survivors found (%)"), (b, "area covered (%)")):
+    """The trained swarm of every size against random, greedy and lawnmower on the same held-out seeds."""
+    fig, axes = figures.figure(2)
+    report = Report("baselines", "The trained swarm against non-learning baselines", "(none: ours, beyond the paper)",
+                    ctx.scale.describe(), ctx.command)
+    n_surv = max(1, _survivors(ctx))
+    for size_i, n in enumerate(ctx.scale.uavs):
+        folder, rows = ctx.train(ctx.config(n, 0, trace=True))
+        policies = {"SRMB-FDRL swarm": ctx.evaluate(n, "dqn", folder / "resume.pt"),
+                    "SRMB-FDRL global model": ctx.evaluate(n, "dqn", folder / "model.pt")}
+        policies.update({name: ctx.evaluate(n, name) for name in BASELINES})
+        for eps in policies.values():
+            for e in eps:
+                e["survivors"] = n_surv
+        for j, (name, eps) in enumerate(policies.items()):
+            found = np.mean([np.asarray(e["found_per_step"]) / n_surv * 100 for e in eps], axis=0)
+            cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
+            style = ("-", "--", ":")[size_i % 3]
+            label = f"{name}, {n} UAVs"
+            axes[0].plot(np.arange(1, len(found) + 1), found, style, color=f"C{j}", label=label)
+            axes[1].plot(np.arange(1, len(cov) + 1), cov, style, color=f"C{j}", label=label)
+        rows_t = [[*_eval_rows(name, e), _steps_text(_steps_to(e, "coverage_per_step", 90))]
+                  for name, e in policies.items()]
+        report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: same held-out seeds for every policy (epsilon 0)",
+                                   [*EVAL_HEADER, "mean steps to 90 % covered"], rows_t))
+        learned = policies["SRMB-FDRL swarm"]
+        for name in ("greedy", "lawnmower"):
+            verdicts = []
+            for label, get, higher in MEASURES:
+                ours, theirs = get(learned), get(policies[name])
+                verdicts.append((label, margin_verdict(ours, theirs) if higher else margin_verdict(theirs, ours)))
+            ahead = [label for label, v in verdicts if v == "agrees"]
+            report.claims.append(Claim(
+                f"(the issue) with {n} UAVs the learned swarm is ahead of {name} on coverage, survivors found and "
+                "steps to 90 % of both",
+                "ahead by more than the spread on " + (", ".join(ahead) if ahead else "none") + "; "
+                + ", ".join(f"{label}: {v}" for label, v in verdicts if v != "agrees"),
+                "agrees" if len(ahead) == len(verdicts) else "differs" if not ahead else "partly"))
+        coll = [e["collisions"] for e in learned], [e["collisions"] for e in policies["lawnmower"]]
+        report.claims.append(Claim(f"(the issue) with {n} UAVs the learned swarm collides less than lawnmower",
+                                   f"{pm(spread(coll[0]), 0)} vs {pm(spread(coll[1]), 0)}",
+                                   margin_verdict(coll[1], coll[0])))
+        report.claims.append(_headline_claim(ctx, learned, policies["random"], n))
+        report.data[f"training_episodes_u{n}"] = len(rows)
+        report.data[f"evaluations_u{n}"] = {name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct",
+                                                                       "collisions", "reward", "steps_to_90")}
+                                                   for e in eps] for name, eps in policies.items()}
+    axes[0].axhline(90, color="grey", linestyle=":", linewidth=1)
+    for ax, label in zip(axes, ("survivors found (%)", "area covered (%)"), strict=True):
         ax.set_xlabel("step")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    a.set_title(f"{largest} UAVs, mean of {ctx.scale.eval_episodes} held-out episodes")
-    png = figures.save(fig, ctx.out / "baselines.png")
-    report = Report(
-        "baselines",
-        "The trained swarm against non-learning baselines",
-        "(none: ours, beyond the paper)",
-        ctx.scale.describe(),
-        ctx.command,
-        figures=[png],
-    )
-    report.tables.append(
-        Table(
-            "evaluation",
-            "Same held-out seeds for every policy (epsilon 0)",
-            EVAL_HEADER,
-            [_eval_rows(name, e) for name, e in policies.items()],
-        )
-    )
-    learned = policies["SRMB-FDRL swarm"]
-
-    def steps90(eps: list[dict]) -> float:
-        return float(np.mean([e["steps_to_90"] if e["steps_to_90"] is not None else np.inf for e in eps]))
-
-    mine = steps90(learned)
-    for name in ("greedy", "lawnmower"):
-        theirs = steps90(policies[name])
-        report.claims.append(
-            Claim(
-                f"(the issue) the learned swarm finds 90 % of survivors in fewer steps than {name}",
-                f"{fmt(mine, 0) if np.isfinite(mine) else 'never'} steps vs "
-                f"{fmt(theirs, 0) if np.isfinite(theirs) else 'never'}",
-                "not comparable"
-                if not np.isfinite(min(mine, theirs)) and mine == theirs
-                else "agrees"
-                if mine < theirs
-                else "differs",
-            )
-        )
-    report.claims.append(_headline_claim(ctx, learned, policies["random"], largest))
-    report.data["training_episodes"] = len(rows)
+        ax.legend(fontsize=6, ncol=2)
+    axes[0].set_title(f"mean of {ctx.scale.eval_episodes} held-out episodes (line style: swarm size)")
+    report.figures.append(figures.save(fig, ctx.out / "baselines.png"))
     return report
+
+
+def _steps_text(values: list[float]) -> str:
+    reached = [v for v in values if np.isfinite(v)]
+    if not reached:
+        return "never"
+    tail = "" if len(reached) == len(values) else f" ({len(reached)}/{len(values)})"
+    return fmt(float(np.mean(reached)), 0) + tail
