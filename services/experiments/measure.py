@@ -121,7 +121,11 @@ def margin_verdict(higher: list[float] | np.ndarray, lower: list[float] | np.nda
 
 def chain_verdict(groups: list[list[float] | np.ndarray]) -> str:
     """Verdict on ``groups[0] > groups[1] > ...``: agrees when every link agrees by more than the spread."""
-    links = [margin_verdict(a, b) for a, b in zip(groups, groups[1:], strict=False)]
-    if all(v == "agrees" for v in links):
+    return combine([margin_verdict(a, b) for a, b in zip(groups, groups[1:], strict=False)])
+
+
+def combine(verdicts: list[str]) -> str:
+    """One verdict from several comparisons: agrees only if every one agrees, differs if every one differs."""
+    if all(v == "agrees" for v in verdicts):
         return "agrees"
-    return "differs" if all(v == "differs" for v in links) else "partly"
+    return "differs" if all(v == "differs" for v in verdicts) else "partly"

@@ -16,7 +16,7 @@ import numpy as np
 
 from services.experiments import figures
 from services.experiments.base import Context
-from services.experiments.measure import chain_verdict, column, margin_verdict, smooth, spread, tail_mean
+from services.experiments.measure import chain_verdict, column, combine, margin_verdict, smooth, spread, tail_mean
 from services.experiments.report import Claim, Report, Table, fmt, pm
 from services.experiments.runs import METHODS
 
@@ -230,20 +230,20 @@ def improved(ctx: Context) -> Report:
             "agrees" if both == ("agrees", "agrees") else "differs" if both == ("differs", "differs") else "partly",
         )
     )
-    d = {m: float(np.nanmean([e["detection_distance_mean"] for e in evals[m]])) for m in METHODS}
+    dist = {m: [e["detection_distance_mean"] for e in evals[m]] for m in METHODS}
+    others = [m for m in METHODS if m != "srmb-fdrl"]
     report.claims.append(
         Claim(
             "SRMB-FDRL detects from the farthest (safer) distances",
-            ", ".join(f"{METHODS[m].label} {d[m]:.2f}" for m in METHODS),
-            "agrees" if max(d, key=d.get) == "srmb-fdrl" else "differs",
+            ", ".join(f"{METHODS[m].label} {pm(spread(dist[m]), 2)}" for m in METHODS) + " (evaluation episodes)",
+            combine([margin_verdict(dist["srmb-fdrl"], dist[m]) for m in others]),
         )
     )
-    c = {m: float(np.mean(conv[m])) for m in METHODS}
     report.claims.append(
         Claim(
             "SRMB-FDRL converges fastest",
-            ", ".join(f"{METHODS[m].label} {c[m]:.0f} episodes" for m in METHODS),
-            "agrees" if min(c, key=c.get) == "srmb-fdrl" else "differs",
+            ", ".join(f"{METHODS[m].label} {pm(spread(conv[m]), 0)} episodes" for m in METHODS),
+            combine([margin_verdict(conv[m], conv["srmb-fdrl"]) for m in others]),
         )
     )
     return report
