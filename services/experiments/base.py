@@ -94,6 +94,7 @@ class Context:
     quick: bool = False
     console: Console = field(default_factory=Console)
     used: dict = field(default_factory=dict)  # run key -> episode rows of every training run asked for
+    described: dict = field(default_factory=dict)  # run key -> what it trained (method, seed, world)
 
     def config(
         self,
@@ -130,6 +131,11 @@ class Context:
         folder = ensure_run(cfg, self.runs, self.console)
         rows = read_rows(folder)[: cfg.episodes]
         self.used[folder.name] = rows
+        d, a = cfg.dqn, cfg.aggregator
+        self.described[folder.name] = {
+            "uavs": cfg.world_config().uavs, "seed": cfg.seed, "episodes": cfg.episodes, "aggregator": a.name,
+            "k": a.k, "srmb": d.srmb, "phi": d.phi, "sigma": d.sigma if d.srmb else 0.0, "shield": d.shield,
+            "world": ";".join(f"{k}={v}" for k, v in sorted(cfg.overrides.items()) if k != "uavs")}
         return folder, rows
 
     def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None) -> list[dict]:

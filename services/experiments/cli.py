@@ -86,7 +86,7 @@ def run_experiment(
     ctx = Context(name, scale, Path(out), Path(runs), command or f"dreus experiment {name}", threads, quick, console)
     t0 = time.perf_counter()
     report = func(ctx)
-    report.episodes = ctx.used
+    report.episodes, report.runs = ctx.used, ctx.described
     report.data["seconds"] = round(time.perf_counter() - t0, 1)
     report.notes.append(
         f"This run took {report.data['seconds']:,.0f} s on this machine, training runs reused from `{runs}` included."

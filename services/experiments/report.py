@@ -50,6 +50,7 @@ class Report:
     notes: list[str] = field(default_factory=list)
     data: dict = field(default_factory=dict)  # anything else worth keeping, JSON-able
     episodes: dict = field(default_factory=dict)  # run key -> its per-episode rows (the training curves used)
+    runs: dict = field(default_factory=dict)  # run key -> what it trained (written as episodes/index.csv)
 
 
 def fmt(value, digits: int = 1) -> str:
@@ -130,6 +131,12 @@ def write(report: Report, out: Path) -> dict[str, Path]:
                 writer.writerow(EPISODE_COLUMNS)
                 writer.writerows([[r.get(c, "") for c in EPISODE_COLUMNS] for r in rows])
             paths[f"episodes/{key}"] = path
+        if report.runs:
+            columns = sorted({c for d in report.runs.values() for c in d})
+            with open(folder / "index.csv", "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(["run", *columns])
+                writer.writerows([[key, *(d.get(c, "") for c in columns)] for key, d in report.runs.items()])
     for t in report.tables:
         path = out / f"{t.name}.csv"
         with open(path, "w", newline="") as f:
