@@ -390,3 +390,17 @@ def test_fitter_is_reachable_from_the_core_module_without_importing_it_eagerly()
     assert core.fit_csv_to_file is mobility_fit.fit_csv_to_file
     with pytest.raises(AttributeError):
         _ = core.no_such_name
+
+
+def test_a_fit_at_the_edge_of_its_bounds_stays_inside_the_valid_range():
+    """Displacements piled up at the threshold drive the exponent to its bound (10): the fitter clamps
+    it there instead of returning 10.000000000000002, which the parameter check would refuse."""
+    from services.env.mobility import MobilityParams
+    from services.env.mobility_fit import fit_truncated_power_law
+
+    x = 10.0 + np.random.default_rng(0).random(400) * 0.05
+    beta, offset, cutoff = fit_truncated_power_law(np.append(x, 5000.0), 10.0, 5000.0)
+    assert 0 < beta <= 10.0 and offset >= 0 and cutoff > 0
+    MobilityParams(beta=beta, dr0_m=offset, kappa_m=cutoff, dr_min_m=10.0, dr_max_m=5000.0, pause_alpha=beta,
+                   pause_t0_s=offset, pause_tau_s=cutoff, pause_min_s=10.0, pause_max_s=5000.0, trapped_share=0.1,
+                   speed_mps=1.2)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
+from services.common.config import ConfigError
 from services.env.mobility import (
     DISASTER_TYPES,
     MobilityDataError,
@@ -244,7 +245,9 @@ def fit_truncated_power_law(x: np.ndarray, lo: float, hi: float,
         res = minimize(nll, start, method="L-BFGS-B", bounds=bounds)
         if best is None or res.fun < best.fun:
             best = res
-    beta, offset, cutoff = np.exp(best.x)
+    # exp(log(10)) can come back as 10.000000000000002: clamp into the bounds the optimiser was given
+    lows, highs = np.exp([b[0] for b in bounds]), np.exp([b[1] for b in bounds])
+    beta, offset, cutoff = np.clip(np.exp(best.x), lows, np.minimum(highs, [10.0, np.inf, np.inf]))
     return float(beta), float(offset), float(cutoff)
 
 
@@ -294,7 +297,10 @@ def fit_mobility(data: str | Path | Iterable[Trajectory], *, move_threshold_m: f
             what += f", {s.users} users with two or more records ({s.trapped} never moved)"
         else:
             what += ", no user with two records (shipped trapped share kept)"
-        out[kind] = replace(p, **fields)
+        try:
+            out[kind] = replace(p, **fields)
+        except ConfigError as exc:
+            raise ConfigError(f"{kind}: the fitted parameters are not usable ({exc}); fitted on {what}") from None
         notes.append(f"{kind}: fitted on {what}")
     return out
 
