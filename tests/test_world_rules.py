@@ -87,3 +87,12 @@ def test_tall_share_of_buildings_reaches_the_top_flight_level(share):
         assert 0.0 < tall < 0.25  # uniform over 1..z-1: about one in nine
     else:
         assert abs(tall - share) < 0.08 and b.height.min() >= 1
+
+
+def test_a_world_before_its_first_reset_says_so():
+    w = World(load_scenario("tiny"), n_envs=2)
+    for call in (lambda: w.env(1), lambda: w.metrics(1)):
+        with pytest.raises(RuntimeError, match=r"call reset\(\) first"):
+            call()
+    w.reset(0)
+    assert w.env(1).pos.shape == (3, 3) and "coverage_pct" in w.metrics(1)

@@ -400,7 +400,12 @@ class World:
         """World ``e`` of the batch, with the attributes of a lone world (for rendering, tests)."""
         if not 0 <= e < self.n_envs:
             raise IndexError(f"env: {e} is not in [0, {self.n_envs})")
+        self._require_episode()
         return WorldView(self, e)
+
+    def _require_episode(self) -> None:
+        if self.t < 0:
+            raise RuntimeError("no episode yet: call reset() first (the layout is drawn from its seed)")
 
     @property
     def buildings(self) -> lay.Buildings:
@@ -431,6 +436,7 @@ class World:
 
     def metrics(self, e: int = 0) -> dict:
         """World e's metrics of the episode so far (coverage %, survivors found %, collisions, ...)."""
+        self._require_episode()
         self.stats.covered[e] = self.covered_map(e).sum()  # counted here, not on every step
         return self.stats.summary(e, full=True)
 
