@@ -115,15 +115,15 @@ def _per_size_table(ctx: Context, runs: dict, key: str, paper: dict[int, float],
     )
 
 
-def _speed_claim(evals: dict[int, list[dict]]) -> Claim:
-    """Larger swarms find 90 % of the survivors in fewer steps (epsilon 0, held-out seeds)."""
-    per = {n: [e["steps_to_90"] or np.inf for e in eps] for n, eps in sorted(evals.items())}
-    steps = {n: float(np.mean(v)) for n, v in per.items()}
+def _speed_claim(evals: dict[int, list[dict]], what: str = "found", survivors: int = 1) -> Claim:
+    """Larger swarms reach 90 % (of the survivors found, or of the area covered) in fewer steps."""
+    key = "coverage_per_step" if what == "covered" else "found_per_step"
+    per = {n: _steps_to(eps, key, 90, survivors) for n, eps in sorted(evals.items())}
     # fewer steps is better: the smaller swarm's steps must exceed the larger's by more than the spread
     return Claim(
-        "larger swarms find survivors sooner (the paper: faster learning and detection)",
-        "steps to 90 % found at epsilon 0: "
-        + ", ".join(f"{n} UAVs {fmt(v, 0) if np.isfinite(v) else 'never'}" for n, v in steps.items()),
+        f"larger swarms reach 90 % {what} sooner (the paper: faster learning and detection)",
+        f"steps to 90 % {what} at epsilon 0: "
+        + ", ".join(f"{n} UAVs {_steps_text(v)}" for n, v in per.items()),
         chain_verdict(list(per.values())),
     )
 
@@ -252,7 +252,7 @@ def detection(ctx: Context) -> Report:
     )
     report.claims = _size_claims(runs, "survivors_found_pct", PAPER_FOUND, ctx.scale.tail, "survivors detected")
     if len(evals) > 1:
-        report.claims.append(_speed_claim(evals))
+        report.claims.append(_speed_claim(evals, "found", _survivors(ctx)))
     report.claims.append(_headline_claim(ctx, evals[largest], random, largest))
     if len(step_rows) >= 2:
         report.claims.append(
@@ -300,20 +300,22 @@ def coverage(ctx: Context) -> Report:
         Table(
             "evaluation",
             "Final swarms (each UAV its own network) and baselines at epsilon 0 on held-out seeds",
-            EVAL_HEADER + ["unique cells per UAV"],
+            EVAL_HEADER + ["mean steps to 90 % covered", "unique cells per UAV"],
             [
-                _eval_rows(f"SRMB-FDRL, {n} UAVs", e) + [pm(spread(groups[f"SRMB-FDRL {n} UAVs"]))]
+                _eval_rows(f"SRMB-FDRL, {n} UAVs", e) + [_steps_text(_steps_to(e, "coverage_per_step", 90)),
+                                                         pm(spread(groups[f"SRMB-FDRL {n} UAVs"]))]
                 for n, e in evals.items()
             ]
             + [
-                _eval_rows(f"{name}, {largest} UAVs", e) + [pm(spread(groups[f"{name} {largest} UAVs"]))]
+                _eval_rows(f"{name}, {largest} UAVs", e) + [_steps_text(_steps_to(e, "coverage_per_step", 90)),
+                                                           pm(spread(groups[f"{name} {largest} UAVs"]))]
                 for name, e in others.items()
             ],
         )
     )
     report.claims = _size_claims(runs, "coverage_pct", PAPER_COVERAGE, ctx.scale.tail, "area covered")
     if len(evals) > 1:
-        report.claims.append(_speed_claim(evals))
+        report.claims.append(_speed_claim(evals, "covered"))
     report.claims.append(_headline_claim(ctx, evals[largest], others["random"], largest))
     report.notes.append(
         "The paper's Fig. 12(b) compares DRL, FDRL and SRMB-FDRL; that comparison of unique cell "
@@ -323,16 +325,14 @@ def coverage(ctx: Context) -> Report:
     return report
 
 
-def _steps_to(eps: list[dict], key: str, level: float) -> list[float]:
-    """Per episode: the first step at which ``key`` (a per-step % series) reaches ``level`` (inf: never)."""
+def _steps_to(eps: list[dict], key: str, level: float, survivors: int = 1) -> list[float]:
+    """Per episode: the first step at which the area covered (``coverage_per_step``) or the share of the
+    ``survivors`` found (``found_per_step``) reaches ``level`` %, inf when it never does."""
     from services.experiments.calibrate import steps_to
 
     out = []
     for e in eps:
-        if key == "coverage_per_step":
-            series = e[key]
-        else:
-            series = np.asarray(e["found_per_step"]) / max(1, e["survivors"]) * 100
+        series = e[key] if key == "coverage_per_step" else np.asarray(e[key]) / max(1, survivors) * 100
         s = steps_to(series, level)
         out.append(np.inf if s is None else float(s))
     return out
@@ -340,10 +340,10 @@ def _steps_to(eps: list[dict], key: str, level: float) -> list[float]:
 
 #: what "ahead of a baseline" means: (label, samples of an evaluation, True when higher is better)
 MEASURES = (
-    ("coverage %", lambda eps: [e["coverage_pct"] for e in eps], True),
-    ("survivors found %", lambda eps: [e["survivors_found_pct"] for e in eps], True),
-    ("steps to 90 % covered", lambda eps: _steps_to(eps, "coverage_per_step", 90), False),
-    ("steps to 90 % found", lambda eps: _steps_to(eps, "found_per_step", 90), False),
+    ("coverage %", lambda eps, n: [e["coverage_pct"] for e in eps], True),
+    ("survivors found %", lambda eps, n: [e["survivors_found_pct"] for e in eps], True),
+    ("steps to 90 % covered", lambda eps, n: _steps_to(eps, "coverage_per_step", 90), False),
+    ("steps to 90 % found", lambda eps, n: _steps_to(eps, "found_per_step", 90, n), False),
 )
 
 
@@ -358,9 +358,6 @@ def baselines(ctx: Context) -> Report:
         policies = {"SRMB-FDRL swarm": ctx.evaluate(n, "dqn", folder / "resume.pt"),
                     "SRMB-FDRL global model": ctx.evaluate(n, "dqn", folder / "model.pt")}
         policies.update({name: ctx.evaluate(n, name) for name in BASELINES})
-        for eps in policies.values():
-            for e in eps:
-                e["survivors"] = n_surv
         for j, (name, eps) in enumerate(policies.items()):
             found = np.mean([np.asarray(e["found_per_step"]) / n_surv * 100 for e in eps], axis=0)
             cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
@@ -376,7 +373,7 @@ def baselines(ctx: Context) -> Report:
         for name in ("greedy", "lawnmower"):
             verdicts = []
             for label, get, higher in MEASURES:
-                ours, theirs = get(learned), get(policies[name])
+                ours, theirs = get(learned, n_surv), get(policies[name], n_surv)
                 verdicts.append((label, margin_verdict(ours, theirs) if higher else margin_verdict(theirs, ours)))
             ahead = [label for label, v in verdicts if v == "agrees"]
             report.claims.append(Claim(
