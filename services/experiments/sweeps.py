@@ -391,9 +391,14 @@ def aggregators(ctx: Context) -> Report:
         Claim(
             "FedAvg gives the highest total reward",
             f"best: {best_alg} ("
-            + ", ".join(f"{alg} {max(mean[alg, k] for k in ks):,.0f} at K {best_cell[alg]}" for alg in ALGORITHMS)
-            + ")",
-            "agrees" if all(v == "agrees" for v in rivals) else "differs" if best_alg != "fedavg" else "partly",
+            + ", ".join(f"{alg} {pm(spread(reward[alg, best_cell[alg]]), 0)} at K {best_cell[alg]}"
+                        for alg in ALGORITHMS)
+            + "; each at its best K, ± over seeds)",
+            "agrees" if all(v == "agrees" for v in rivals)
+            # another rule ahead of FedAvg by more than the spread: differs; ahead within it: a tie, partly
+            else "differs" if best_alg != "fedavg" and margin_verdict(
+                reward[best_alg, best_cell[best_alg]], reward["fedavg", best_cell["fedavg"]]) == "agrees"
+            else "partly",
         )
     )
     best_k = max(ks, key=lambda k: mean["fedavg", k])
@@ -405,6 +410,22 @@ def aggregators(ctx: Context) -> Report:
             "agrees" if all(margin_verdict(reward["fedavg", 6], reward["fedavg", k]) == "agrees" for k in ks if k != 6)
             else "partly",
         )
+    )
+    weakest = [margin_verdict(reward[alg, k], reward["fedsgd", k]) for k in ks for alg in ("fedavg", "fedma")]
+    report.claims.append(
+        Claim(
+            "FedSGD gives the lowest total reward at every K",
+            ", ".join(f"K {k}: fedsgd {mean['fedsgd', k]:,.0f} vs fedavg {mean['fedavg', k]:,.0f}, "
+                      f"fedma {mean['fedma', k]:,.0f}" for k in ks),
+            combine(weakest),
+        )
+    )
+    report.notes.append(
+        "FedSGD is McMahan et al.'s: the UAVs train nothing locally, fly the global model, and every round a "
+        "fraction (0.5) of them sends the gradient of its DQN loss at it (16 minibatches of its own replay); the "
+        "server takes one SGD step (0.05) on their mean. With one step per round it moves the model far less "
+        "than FedAvg, whose UAVs take hundreds of local steps between rounds. FedMA is Wang et al.'s: layer by "
+        "layer matching with 20 local retraining steps above each frozen matched layer."
     )
     spread_k = max(mean["fedavg", k] for k in ks) - min(mean["fedavg", k] for k in ks)
     noise = float(np.mean([np.std(reward["fedavg", k]) for k in ks]))
