@@ -228,6 +228,7 @@ def test_a_verdict_agrees_only_beyond_the_seed_spread():
     assert margin_verdict([5, 6], [10, 11]) == "differs"
     assert margin_verdict([float("inf")] * 2, [30, 40]) == "agrees"  # never reaching a level is "more steps"
     assert margin_verdict([float("inf"), 50], [30, 40]) == "partly"
+    assert margin_verdict([float("inf")] * 2, [float("inf")] * 2) == "not comparable"  # neither got there
     assert chain_verdict([[10, 11], [5, 6], [1, 2]]) == "agrees"
     assert chain_verdict([[10, 11], [5, 6], [5.5, 6.5]]) == "partly"
     assert chain_verdict([[1, 2], [5, 6], [9, 10]]) == "differs"

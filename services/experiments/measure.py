@@ -111,9 +111,11 @@ def margin_verdict(higher: list[float] | np.ndarray, lower: list[float] | np.nda
         return "not comparable"
     if np.isinf(a).any() or np.isinf(b).any():
         fa, fb = np.isinf(a).mean(), np.isinf(b).mean()
+        if fa == fb == 1:
+            return "not comparable"  # neither ever got there
         if fa == 1 and fb == 0:
             return "agrees"  # every sample of one never got there, every one of the other did
-        return "differs" if fa == fb == 1 or a.mean() <= b.mean() else "partly"
+        return "differs" if a.mean() <= b.mean() else "partly"
     diff = float(a.mean() - b.mean())
     noise = max(float(a.std()), float(b.std()))
     return "agrees" if diff > noise else "partly" if diff > 0 else "differs"
