@@ -203,13 +203,16 @@ def test_coverage_of_the_populated_mission_and_png(env):
     assert env.client.get("/coverage", params={"format": "gif"}).status_code == 422
 
 
-def test_damage_is_severe_first_then_by_building(env):
-    got = env.client.get("/damage").json()
+def test_damage_is_severe_first_then_by_building_and_paged(env):
+    got, total = all_pages(env.client, "/damage", {}, limit=7)
     rank = {s: -i for i, s in enumerate(SEVERITIES)}
     want = sorted(env.m1.buildings, key=lambda b: (rank[b["severity"]], b["building_id"]))
+    assert total == len(want) > 7
     assert [(b["building_id"], b["severity"]) for b in got] == [(b["building_id"], b["severity"]) for b in want]
-    severe = env.client.get("/damage", params={"severity": "severe"}).json()
-    assert severe and {b["severity"] for b in severe} == {"severe"}
+    first = env.client.get("/damage", params={"limit": 2})
+    assert len(first.json()["items"]) == 2 and first.headers["X-Total-Count"] == str(len(want))
+    severe, n_severe = all_pages(env.client, "/damage", {"severity": "severe"})
+    assert severe and {b["severity"] for b in severe} == {"severe"} and n_severe == len(severe)
     assert env.client.get("/damage", params={"severity": "total"}).status_code == 422
 
 
@@ -220,8 +223,11 @@ def test_alerts_filter_sort_and_page(env):
     assert total == len(want) > 20 and [a["id"] for a in items] == [a["id"] for a in want]
 
 
-def test_uavs_sorted_by_id(env):
-    assert [u["uav_id"] for u in env.client.get("/uavs").json()] == [0, 1, 2, 3]
+def test_uavs_sorted_by_id_and_paged(env):
+    items, total = all_pages(env.client, "/uavs", {}, limit=3)
+    assert total == 4 and [u["uav_id"] for u in items] == [0, 1, 2, 3]
+    page = env.client.get("/uavs", params={"limit": 2, "offset": 1}).json()
+    assert [u["uav_id"] for u in page["items"]] == [1, 2] and page["total"] == 4
 
 
 def test_alert_state_machine(env):
@@ -237,6 +243,11 @@ def test_alert_state_machine(env):
     assert env.client.get(f"/survivors/{survivor}", params=ops).json()["status"] == "responding"
     again = env.client.post(f"/alerts/{a1}/ack", params=ops, headers=responder)
     assert again.status_code == 200 and again.json() == acked  # idempotent, unchanged
+    same = env.client.post(f"/alerts/{a1}/ack", params=ops, headers=responder, json={"note": "team 3 en route"})
+    assert same.status_code == 200 and same.json() == acked
+    other = env.client.post(f"/alerts/{a1}/ack", params=ops, headers=responder, json={"note": "team 4 instead"})
+    assert other.status_code == 409 and "team 3 en route" in other.json()["detail"]
+    assert next(a for a in all_pages(env.client, "/alerts", ops)[0] if a["id"] == a1)["note"] == "team 3 en route"
     done = env.client.post(f"/alerts/{a1}/resolve", params=ops, headers=responder).json()
     assert done["state"] == "resolved" and done["resolved_by"] == "medic-1" and done["resolved_at"]
     assert env.client.get(f"/survivors/{survivor}", params=ops).json()["status"] == "resolved"

@@ -200,7 +200,7 @@ def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path)
         auth = {"Authorization": f"Bearer {READER}"}
         cov = httpx.get(f"{url}/coverage", headers=auth).json()
         assert cov["covered"] > 0 and cov["size_x"] == 12
-        assert wait_for(lambda: len(httpx.get(f"{url}/uavs", headers=auth).json()) == 3, timeout=5)
+        assert wait_for(lambda: httpx.get(f"{url}/uavs", headers=auth).json()["total"] == 3, timeout=5)
         with sqlite3.connect(tmp_path / "db.sqlite") as conn:
             assessed = conn.execute("SELECT COUNT(*) FROM damage_assessments").fetchone()[0]
             buildings = conn.execute("SELECT COUNT(*) FROM buildings").fetchone()[0]

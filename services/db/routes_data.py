@@ -255,15 +255,17 @@ def get_coverage(principal: Reader, session: Db, mission: MissionId,
                        map=np.round(reward.astype(np.float64), 2).tolist())
 
 
-@router.get("/damage", response_model=list[BuildingOut], tags=["damage"],
+@router.get("/damage", response_model=Page[BuildingOut], tags=["damage"],
             summary="Assessed buildings, severe first")
 def list_damage(principal: Reader, session: Db, mission: MissionId,
-                severity: Annotated[list[Severity] | None, Query(description="repeatable")] = None) -> Response:
-    query = select(*_columns(Building, BuildingOut)).where(Building.mission == mission)
+                severity: Annotated[list[Severity] | None, Query(description="repeatable")] = None,
+                limit: Limit = 50, offset: Offset = 0) -> Response:
+    conds = [Building.mission == mission]
     if severity:
-        query = query.where(Building.severity.in_(severity))
-    rows = session.execute(query.order_by(_SEVERITY_RANK, Building.building_id)).all()
-    return _json(_BUILDINGS.validate_python(_dicts(rows)), adapter=_BUILDINGS)
+        conds.append(Building.severity.in_(severity))
+    items, total = _page(session, Building, select(*_columns(Building, BuildingOut)), conds,
+                         (_SEVERITY_RANK, Building.building_id), limit, offset, _BUILDINGS)
+    return _json(Page[BuildingOut](items=items, total=total, limit=limit, offset=offset), total)
 
 
 @router.get("/alerts", response_model=Page[AlertOut], tags=["alerts"], summary="Alerts, most urgent first")
@@ -292,6 +294,9 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
         if alert is None or alert.mission != mission:
             raise HTTPException(404, detail=f"no alert {alert_id} in mission {mission!r}")
         if alert.state == noop:
+            if note is not None and note != alert.note:  # a silent 200 would drop the new note
+                raise HTTPException(409, detail=f"alert {alert_id} is already {noop} by {alert.acknowledged_by}"
+                                               f" with note {alert.note!r}: a new note goes with resolve")
             return alert
         if alert.state not in sources:
             raise HTTPException(409, detail=f"alert {alert_id} is {alert.state}: it cannot become {target}")
@@ -312,7 +317,8 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
 
 
 @router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"],
-             summary="Acknowledge an open alert (responder); acking again is a no-op")
+             summary="Acknowledge an open alert (responder); again without a note or with the same note: "
+                     "a no-op; with a different note: 409")
 def ack_alert(alert_id: int, principal: Responder, session: Db, mission: MissionId,
               body: Annotated[AckBody | None, Body()] = None) -> AlertOut:
     return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
@@ -327,7 +333,9 @@ def resolve_alert(alert_id: int, principal: Responder, session: Db, mission: Mis
                                                "resolved"))
 
 
-@router.get("/uavs", response_model=list[UavOut], tags=["uavs"], summary="Each UAV's last reported state")
-def list_uavs(principal: Reader, session: Db, mission: MissionId) -> Response:
-    rows = session.execute(select(*_columns(Uav, UavOut)).where(Uav.mission == mission).order_by(Uav.uav_id)).all()
-    return _json(_UAVS.validate_python(_dicts(rows)), adapter=_UAVS)
+@router.get("/uavs", response_model=Page[UavOut], tags=["uavs"], summary="Each UAV's last reported state")
+def list_uavs(principal: Reader, session: Db, mission: MissionId,
+              limit: Limit = 50, offset: Offset = 0) -> Response:
+    items, total = _page(session, Uav, select(*_columns(Uav, UavOut)), [Uav.mission == mission],
+                         (Uav.uav_id,), limit, offset, _UAVS)
+    return _json(Page[UavOut](items=items, total=total, limit=limit, offset=offset), total)
