@@ -391,3 +391,30 @@ def test_the_api_serves_the_same_contract_from_postgresql(postgres_db):
             assert c.get("/coverage").json()["size_x"] == data.mission["size_x"]
     finally:
         engine.dispose()
+
+
+@pytest.mark.parametrize("path", [
+    "/survivors?offset=9223372036854775808", "/survivors/9223372036854775808",
+    "/survivors/9223372036854775808/sightings", "/alerts?offset=99999999999999999999", "/damage?offset=-1",
+    "/uavs?limit=0", "/survivors/0"])
+def test_out_of_range_integers_are_a_422_with_a_reason(env, path):
+    r = env.client.get(path)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][0] in ("query", "path")
+
+
+def test_huge_alert_ids_and_model_versions_are_a_422(env):
+    for action in ("ack", "resolve"):
+        r = env.client.post(f"/alerts/{2**63}/{action}", headers=bearer(RESPONDER_TOKEN))
+        assert r.status_code == 422 and r.json()["detail"]
+    r = env.client.get(f"/models/m/{2**64}/content", headers=bearer(ADMIN_TOKEN))
+    assert r.status_code == 422
+
+
+@pytest.mark.parametrize("body", [b'{"note": "\\ud800"}', b'{"notes": "\\udfff"}', b'{"note": 1, "x": "\\ud83d"}'])
+def test_a_lone_surrogate_is_a_422_that_encodes(env, body):
+    alert = all_pages(env.client, "/alerts", {"mission": "ops", "state": "open"})[0][-1]["id"]
+    r = env.client.post(f"/alerts/{alert}/ack", params={"mission": "ops"}, content=body,
+                        headers={**bearer(RESPONDER_TOKEN), "Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"]
+    still_open = all_pages(env.client, "/alerts", {"mission": "ops", "state": "open"})[0]
+    assert alert in {a["id"] for a in still_open}

@@ -15,12 +15,15 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
@@ -120,6 +123,19 @@ async def _operational_error(_request: Request, exc: Exception) -> JSONResponse:
                         headers={"Retry-After": "1"})
 
 
+class _AsciiJSON(JSONResponse):
+    """JSON with every non-ASCII character escaped: a lone surrogate a client sent (valid in a JSON
+    string, not in UTF-8) is echoed back as ``\\udXXX`` instead of failing to encode."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, separators=(",", ":")).encode("ascii")
+
+
+async def _invalid_request(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return _AsciiJSON({"detail": jsonable_encoder(exc.errors())}, 422)
+
+
 def _health_routes(app: FastAPI) -> None:
     @app.get("/healthz", tags=["health"], summary="Liveness: the process answers")
     def healthz() -> dict[str, str]:
@@ -183,6 +199,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.state.metrics = Metrics()
     app.state.cache_stats = {}
     app.add_exception_handler(OperationalError, _operational_error)
+    app.add_exception_handler(RequestValidationError, _invalid_request)
     app.include_router(routes_data.router)
     app.include_router(routes_models.router)
     _health_routes(app)

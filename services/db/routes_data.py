@@ -17,7 +17,7 @@ from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Body, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, TypeAdapter
 from sqlalchemy import case, func, select, update
@@ -41,6 +41,7 @@ from services.db.models import (
     utcnow,
 )
 from services.db.schemas import (
+    MAX_ROW_ID,
     AckBody,
     AlertOut,
     BuildingOut,
@@ -85,7 +86,9 @@ MissionId = Annotated[str, Depends(mission_of)]
 Reader = Annotated[Principal, Depends(require("reader"))]
 Responder = Annotated[Principal, Depends(require("responder"))]
 Limit = Annotated[int, Query(ge=1, le=500, description="page size")]
-Offset = Annotated[int, Query(ge=0, description="rows to skip")]
+Offset = Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="rows to skip")]
+#: a row id in a path: bounded by SQLite's INTEGER, so a huge one is a 422, never an OverflowError
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="row id")]
 Emotion = Literal[(*EMOTIONS, "unknown")]
 SurvivorStatus = Literal[SURVIVOR_STATUSES]
 AlertState = Literal[ALERT_STATES]
@@ -202,7 +205,7 @@ def _survivor(session: Session, mission: str, survivor_id: int) -> Survivor:
 
 @router.get("/survivors/{survivor_id}", response_model=SurvivorOut, tags=["survivors"],
             summary="One survivor; an admin may ask for the face encoding")
-def get_survivor(survivor_id: int, principal: Reader, session: Db, mission: MissionId,
+def get_survivor(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId,
                  include_encoding: Annotated[bool, Query(description="admin only")] = False) -> SurvivorOut:
     if include_encoding and not principal.can("admin"):
         raise HTTPException(403, detail="include_encoding needs the 'admin' role: face encodings are biometric")
@@ -217,7 +220,7 @@ def get_survivor(survivor_id: int, principal: Reader, session: Db, mission: Miss
 
 @router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],
             summary="A survivor's sightings, oldest first")
-def list_sightings(survivor_id: int, principal: Reader, session: Db, mission: MissionId,
+def list_sightings(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId,
                    limit: Limit = 50, offset: Offset = 0) -> Response:
     _survivor(session, mission, survivor_id)
     items, total = _page(session, Sighting, select(*_columns(Sighting, SightingOut)),
@@ -319,7 +322,7 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
 @router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"],
              summary="Acknowledge an open alert (responder); again without a note or with the same note: "
                      "a no-op; with a different note: 409")
-def ack_alert(alert_id: int, principal: Responder, session: Db, mission: MissionId,
+def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
               body: Annotated[AckBody | None, Body()] = None) -> AlertOut:
     return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
                                                "acknowledged"))
@@ -327,7 +330,7 @@ def ack_alert(alert_id: int, principal: Responder, session: Db, mission: Mission
 
 @router.post("/alerts/{alert_id}/resolve", response_model=AlertOut, tags=["alerts"],
              summary="Resolve an open or acknowledged alert (responder)")
-def resolve_alert(alert_id: int, principal: Responder, session: Db, mission: MissionId,
+def resolve_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
                   body: Annotated[ResolveBody | None, Body()] = None) -> AlertOut:
     return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
                                                "resolved"))

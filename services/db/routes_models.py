@@ -20,7 +20,7 @@ from sqlalchemy.orm import load_only
 from services.db.auth import Principal, require
 from services.db.models import Model
 from services.db.routes_data import Db
-from services.db.schemas import ModelOut
+from services.db.schemas import MAX_ROW_ID, ModelOut
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
@@ -82,7 +82,7 @@ def latest_model(name: ModelName, principal: Admin, session: Db) -> ModelOut:
 @router.get("/models/{name}/{version}/content", response_class=Response, summary="A version's bytes (admin)",
             responses={200: {"content": {"application/octet-stream": {}},
                              "headers": {"X-Content-SHA256": {"description": "hex SHA-256 of the body"}}}})
-def model_content(name: ModelName, version: Annotated[int, Path(ge=1)], principal: Admin,
+def model_content(name: ModelName, version: Annotated[int, Path(ge=1, le=MAX_ROW_ID)], principal: Admin,
                   session: Db) -> Response:
     row = session.scalars(select(Model).where(Model.name == name, Model.version == version)).first()
     if row is None:

@@ -15,6 +15,19 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 T = TypeVar("T")
 
+#: the largest id or offset a client may send: SQLite's INTEGER is 64-bit signed
+MAX_ROW_ID = 2**63 - 1
+
+
+def _encodable(text: str | None) -> str | None:
+    """Refuse text that UTF-8 cannot hold (a lone surrogate, valid as a JSON escape): stored, it
+    would fail in the database driver instead of in validation."""
+    if text is not None:
+        try:
+            text.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            raise ValueError(f"not valid Unicode text at character {exc.start}") from None
+    return text
 
 def _utc(value: datetime | None) -> datetime | None:
     """SQLite hands timestamps back without their zone; every timestamp the database writes is UTC."""
@@ -135,7 +148,8 @@ class Page(BaseModel, Generic[T]):
 
 class _NoteBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    note: str | None = Field(None, max_length=500, description="free text kept on the alert (latest wins)")
+    note: Annotated[str | None, AfterValidator(_encodable)] = Field(
+        None, max_length=500, description="free text kept on the alert")
 
 
 class AckBody(_NoteBody):
