@@ -254,6 +254,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if (argv if argv is not None else sys.argv[1:])[:1] in (["env"], ["uav"], ["aggregator"], ["db"], ["perception"]):
+        from services.common.process import shutdown_event
+
+        shutdown_event()  # before a bus service's heavy imports: a SIGTERM while it starts is a clean stop
     args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from conftest import wait_for
@@ -95,6 +96,26 @@ def test_sigterm_stops_every_service_within_5_s(router):
         assert p.poll() is None
         assert stop(p) < 5.0
         assert p.returncode == 0
+
+
+def _catches_sigterm(pid: int) -> bool:
+    status = Path(f"/proc/{pid}/status").read_text()
+    caught = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:")), 16)
+    return bool(caught & (1 << (signal.SIGTERM - 1)))
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads signal masks from Linux's /proc")
+@pytest.mark.parametrize("service", ["uav", "env"])
+def test_sigterm_while_a_service_is_still_importing_exits_0(router, service):
+    proc = uav(router, "0", "m4") if service == "uav" else env(router, "m4", 1)
+    try:
+        assert wait_for(lambda: proc.poll() is not None or _catches_sigterm(proc.pid), 60)
+        maps = Path(f"/proc/{proc.pid}/maps").read_text()
+        assert "libtorch" not in maps  # the handler came before the heavy imports
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 0, proc.stderr.read()
+    finally:
+        stop(proc)
 
 
 @pytest.mark.parametrize("args, needle", [

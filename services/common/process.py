@@ -19,9 +19,20 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+_STOP = threading.Event()
+_installed = False
+
+
 def shutdown_event() -> threading.Event:
-    """An event set by SIGTERM or SIGINT (call from the main thread)."""
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
+    """The process's one stop event, set by SIGTERM or SIGINT (call from the main thread).
+
+    ``dreus`` installs it before it imports a service (torch, ultralytics: seconds on a busy machine),
+    so a service told to stop while it is still starting records the signal instead of dying by it,
+    and exits 0 as soon as its loop first looks.
+    """
+    global _installed
+    if not _installed and threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: _STOP.set())
+        _installed = True
+    return _STOP

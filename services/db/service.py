@@ -228,8 +228,8 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
         server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
         # uvicorn handles SIGTERM / SIGINT while it serves, then re-raises the signal to the handler that was
         # there before: this one only records it, so the queue is drained and the process exits 0
-        shutdown_event()
-        server.run(sockets=[sock])
+        if not shutdown_event().is_set():  # a SIGTERM during start-up: stop without serving
+            server.run(sockets=[sock])
     finally:
         service.stop()
         if bus is not None:
