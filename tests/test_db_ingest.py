@@ -194,3 +194,33 @@ def test_a_write_the_database_refuses_goes_to_dead_letters_without_blocking_the_
     assert codec.decode(dead.payload, codec.DamageAssessment).building_id == 1
     assert len(ing.known) == 2 and ing.stats()["batch_errors"] == 1 and ing.stats()["dead_letters"] == 1
     assert ing.apply([bad]) == {("env", "0"): ["clash"]} and ing.stats()["dead_letters"] == 1  # a resend: acked
+
+
+@pytest.mark.parametrize("bad", ["tick", "severity"])
+def test_a_write_that_raises_outside_sqlalchemy_is_dead_lettered_and_its_neighbours_acked(db, bad):
+    """50 good sightings beside one whose tick overflows SQLite's INTEGER, or 20 damage assessments
+    beside one with an unknown severity: every good write is applied and acked, the bad one is acked
+    as dead, and a resend of the whole batch applies nothing twice."""
+    ing = Ingestor(db, MissionInfo("m1", 64, 64))
+    if bad == "tick":
+        good = [sighting(1 + i % 60, 2, float(i), write_id=f"g{i}") for i in range(50)]
+        wrong = sighting(5, 5, 1.0, write_id="bad")
+        wrong.msg.tick = 2**64 - 1
+    else:
+        good = [Write("damage", ("env", "0"), codec.DamageAssessment(schema=1, write_id=f"g{i}", building_id=i,
+                                                                      severity=1 + i % 3, uav_id=0, tick=1, x=1, y=1))
+                for i in range(20)]
+        wrong = Write("damage", ("env", "0"), codec.DamageAssessment(schema=1, write_id="bad", building_id=99,
+                                                                      severity=4, uav_id=0, tick=1, x=1, y=1))
+    batch = [*good[: len(good) // 2], wrong, *good[len(good) // 2:]]
+    acks = ing.apply(batch)
+    assert sorted(sum(acks.values(), [])) == sorted([w.write_id for w in good] + ["bad"])
+    table = m.Sighting if bad == "tick" else m.DamageAssessment
+    assert count(db, table) == len(good)
+    with db() as s:
+        dead = s.execute(select(m.DeadLetter)).scalar_one()
+    assert dead.write_id == "bad" and dead.reason
+    assert ing.stats()["dead_letters"] == 1
+    again = ing.apply(batch)  # the sender never got the acks: everything is acked again, nothing applied twice
+    assert sorted(sum(again.values(), [])) == sorted(sum(acks.values(), []))
+    assert count(db, table) == len(good) and count(db, m.DeadLetter) == 1

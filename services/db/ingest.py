@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy import case, insert, select, update
-from sqlalchemy.exc import OperationalError, SQLAlchemyError
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import codec
@@ -112,8 +112,9 @@ class Ingestor:
         """Apply a batch in one transaction; return the write ids to ack, by sender.
 
         A transient failure (the database locked, a lost connection, a full disk) raises: nothing is
-        acked and the senders resend. A batch refused for its data (a constraint violation) is
-        retried one write at a time; a write that still fails goes to ``dead_letters`` with the
+        acked and the senders resend. A batch refused for its data (a constraint violation, a value
+        out of a column's range, an unknown enum: any other exception) is retried one write at a time;
+        a write that still fails goes to ``dead_letters`` with the
         reason, and is acked, so that one bad write neither blocks the others nor returns forever.
         """
         acks: dict[tuple[str, str], list[str]] = {}
@@ -126,7 +127,7 @@ class Ingestor:
             self.counts["batch_errors"] += 1
             self.load()  # memory may be ahead of the rolled-back database
             raise
-        except SQLAlchemyError:
+        except Exception:  # noqa: BLE001 - the data: a constraint, an unknown enum, an out-of-range integer
             self.counts["batch_errors"] += 1
             self.load()
             for w in writes:
@@ -135,7 +136,7 @@ class Ingestor:
                 except OperationalError:
                     self.load()
                     raise
-                except SQLAlchemyError as exc:
+                except Exception as exc:  # noqa: BLE001 - this write's own data: dead-lettered, acked
                     self.load()
                     self._dead_letter(w, exc)
         return acks

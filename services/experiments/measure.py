@@ -71,15 +71,19 @@ def trace_episode(world: World, policy, seed: int) -> dict:
     """One evaluation episode step by step: survivors found, coverage %, collisions and detections.
 
     Returns the world's full end-of-episode metrics plus the per-step series and
-    ``steps_to_90``: the first step at which 90 % of the survivors had been found (None if never).
+    ``steps_to_90``: the first step at which 90 % of the survivors had been found (None if never);
+    ``altitude_share``: the share of UAV-steps flown at each altitude (where the camera sees most
+    is a policy's choice, and it explains survivors found).
     """
     obs, _ = world.reset(seed)
     policy.reset(seed)
     trace, collisions = StepTrace(), []
+    altitude = np.zeros(world.cfg.size_z, dtype=np.int64)
     t0, done = time.perf_counter(), False
     while not done:
         obs, _, terminated, truncated, info = world.step(policy.act(obs))
         trace.add(world)
+        altitude += np.bincount(world.pos[: world.uavs_per_env, 2], minlength=world.cfg.size_z)
         collisions.append(int((info["collisions"] > 0).sum() + info["strikes"].sum()))
         done = bool(terminated.all() or truncated.all())
     metrics = world.metrics()
@@ -92,6 +96,7 @@ def trace_episode(world: World, policy, seed: int) -> dict:
             "collisions_per_step": collisions,
             "detections_per_step": trace.detections_per_step,
             "steps_to_90": None if step90 is None else step90 + 1,
+            "altitude_share": (altitude / max(altitude.sum(), 1)).round(4).tolist(),  # UAV-steps at each z
             "agent_steps_per_s": world.n_agents * metrics["steps"] / (time.perf_counter() - t0),
         }
     )
