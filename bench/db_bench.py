@@ -96,7 +96,7 @@ class Metrics(threading.Thread):
 
 def feed(router: str, tmp: Path, ident: str, count: int, rate: float, survivors: int, t0: float) -> dict:
     argv = [*CLI, "db", "feed", "--router", router, "--mission", "bench", "--id", ident, "--count", str(count),
-            "--rate", str(rate), "--survivors", str(survivors), "--size", "128", "--uavs", "150", "--chunk", "500",
+            "--rate", str(rate), "--survivors", str(survivors), "--scenario", "paper", "--chunk", "500",
             "--seed", "0", "--t0", str(t0), "--outbox", str(tmp / f"outbox-{ident}.sqlite"),
             "--truth", str(tmp / f"truth-{ident}.csv"), "--wait-acks", "120", "--retry", "5"]
     out = subprocess.run(argv, capture_output=True, text=True, timeout=900)

@@ -42,7 +42,7 @@ def start_db(router: str, mission: str, db: Path, log: Path, *extra: str, env: d
 
 def feed(router: str, mission: str, tmp: Path, count: int, rate: float, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([*PY, "db", "feed", "--router", router, "--mission", mission, "--count", str(count),
-                             "--rate", str(rate), "--survivors", "40", "--size", "12", "--outbox",
+                             "--rate", str(rate), "--survivors", "40", "--scenario", "tiny", "--outbox",
                              str(tmp / "feed-outbox.sqlite"), "--truth", str(tmp / "truth.csv"), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
@@ -219,6 +219,8 @@ def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path)
     (["db", "serve", "--db", "sqlite:///x.sqlite", "--no-bus", "--port", "70000"], "port"),
     (["router", "--listen", "tcp/127.0.0.1:0", "--swarm-users", "a"], "needs --credentials"),
     (["db", "feed", "--count", "0", "--outbox", "o.sqlite"], "count"),
+    (["db", "feed", "--scenario", "tiny", "--size", "13", "--outbox", "o.sqlite"], "size: 13 does not fit"),
+    (["db", "feed", "--scenario", "tiny", "--uavs", "4", "--outbox", "o.sqlite"], "uavs: 4 is more than"),
 ])
 def test_bad_database_arguments_exit_2_with_one_line(args, needle, tmp_path):
     out = subprocess.run([*PY, *args], capture_output=True, text=True, timeout=60, cwd=tmp_path,

@@ -37,7 +37,7 @@ import zenoh
 from services.common import codec
 from services.common.config import ConfigError, check, rng_field
 from services.common.keys import Keys, check_name
-from services.common.logs import event, get_logger
+from services.common.logs import Throttle, event, get_logger
 from services.common.process import DEFAULT_ENDPOINT, check_endpoint
 from services.common.shaper import LinkRule, LinkShaper
 
@@ -116,7 +116,7 @@ class Bus:
         self.shaper = shaper
         self.log = log or get_logger(f"{role}.{ident}")
         self.counts: Counter[str] = Counter()
-        self._last_warn: dict[str, float] = {}
+        self._warned = Throttle(1.0)
         self._publishers: dict[str, Any] = {}
         self._declared: list[Any] = []
         self._resync_stops: list[threading.Event] = []
@@ -244,14 +244,14 @@ class Bus:
             except codec.DecodeError as exc:
                 self.counts[f"dropped:{key}"] += 1
                 self.counts["dropped"] += 1
-                self._warn(key, "dropped a malformed message", key=k, reason=str(exc))
+                self.warn(key, "dropped a malformed message", key=k, reason=str(exc))
                 return
             self.counts["received"] += 1
             try:
                 handler(k, msg)
             except Exception as exc:  # noqa: BLE001 - a handler bug must not kill the service
                 self.counts["handler_errors"] += 1
-                self._warn(f"handler:{key}", "handler failed", key=k, error=f"{type(exc).__name__}: {exc}")
+                self.warn(f"handler:{key}", "handler failed", key=k, error=f"{type(exc).__name__}: {exc}")
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
@@ -265,7 +265,7 @@ class Bus:
                 msg = handler(str(query.key_expr))
             except Exception as exc:  # noqa: BLE001 - a handler bug must not kill the service
                 self.counts["handler_errors"] += 1
-                self._warn(f"queryable:{key}", "queryable failed", key=key, error=f"{type(exc).__name__}: {exc}")
+                self.warn(f"queryable:{key}", "queryable failed", key=key, error=f"{type(exc).__name__}: {exc}")
                 return
             if msg is not None:
                 query.reply(key, codec.encode(msg), encoding=codec.encoding_of(msg))
@@ -282,13 +282,12 @@ class Bus:
                 out.append(codec.decode(reply.ok.payload.to_bytes(), msg_type, str(reply.ok.encoding)))
             except codec.DecodeError as exc:
                 self.counts["dropped"] += 1
-                self._warn(f"query:{key}", "dropped a malformed reply", key=key, reason=str(exc))
+                self.warn(f"query:{key}", "dropped a malformed reply", key=key, reason=str(exc))
         return out
 
-    def _warn(self, topic: str, msg: str, **fields: object) -> None:
-        now = time.monotonic()
-        if now - self._last_warn.get(topic, -1e9) >= 1.0:  # at most one line a second per topic
-            self._last_warn[topic] = now
+    def warn(self, topic: str, msg: str, **fields: object) -> None:
+        """A warning logged at most once a second per ``topic`` (the counts say how many there were)."""
+        if self._warned.due(topic):
             event(self.log, msg, level=logging.WARNING, count=self.counts["dropped"], **fields)
 
     # ------------------------------------------------------------------ liveliness

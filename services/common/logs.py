@@ -41,3 +41,19 @@ def get_logger(service: str, level: int = logging.INFO) -> logging.Logger:
 def event(log: logging.Logger, msg: str, level: int = logging.INFO, **fields: object) -> None:
     """Log ``msg`` with extra structured fields."""
     log.log(level, msg, extra={"fields": fields})
+
+
+class Throttle:
+    """At most one log line per key per ``every_s``: a flood of one bad message costs one line a
+    minute, while its count (kept by the caller, on ``/metrics``) stays exact."""
+
+    def __init__(self, every_s: float = 60.0) -> None:
+        self.every_s = every_s
+        self._last: dict[str, float] = {}
+
+    def due(self, key: str) -> bool:
+        now = time.monotonic()
+        if now - self._last.get(key, -self.every_s) < self.every_s:
+            return False
+        self._last[key] = now
+        return True

@@ -36,8 +36,9 @@ class FeedConfig:
     count: int = rng_field(1000, 1, 10**9, doc="sightings to send")
     rate: float = rng_field(1000.0, 0.0, 1e7, doc="sightings per second (0: as fast as possible)")
     survivors: int = rng_field(100, 1, 10**6)
-    uavs: int = rng_field(10, 1, 100_000)
-    size: int = rng_field(128, 4, 100_000, doc="grid edge in cells")
+    scenario: str = "small"  # the mission's preset, as for ``db serve``: its grid and its swarm
+    uavs: int = rng_field(0, 0, 100_000, doc="UAV ids drawn from 0..uavs-1 (0: the scenario's swarm)")
+    size: int = rng_field(0, 0, 100_000, doc="people stand in the size x size corner (0: the scenario's grid)")
     face_share: float = rng_field(0.8, 0.0, 1.0, doc="share of sightings with a face")
     seed: int = rng_field(0, 0, 2**32 - 1, doc="the people (faces, moods, places); the stream also uses ident")
     t0: float = rng_field(0.0, 0.0, 1e9, doc="world time of the first sighting (s)")
@@ -51,6 +52,17 @@ class FeedConfig:
     def __post_init__(self) -> None:
         check(self)
         check_name("ident", self.ident)
+        from services.env.config import load_scenario
+
+        world = load_scenario(self.scenario)
+        edge = min(world.size_x, world.size_y)
+        if self.size > edge or (0 < self.size < 4):
+            raise ConfigError(f"size: {self.size} does not fit the {world.size_x} x {world.size_y} grid of "
+                              f"{world.name} (4..{edge}, or 0 for all of it)")
+        if self.uavs > world.uavs:
+            raise ConfigError(f"uavs: {self.uavs} is more than the {world.uavs} UAVs of {world.name}")
+        object.__setattr__(self, "size", self.size or edge)
+        object.__setattr__(self, "uavs", self.uavs or world.uavs)
         if not self.outbox:
             raise ConfigError("outbox: a feed needs an outbox file (--outbox)")
 
@@ -113,8 +125,9 @@ def add_cli(dsub: argparse._SubParsersAction) -> None:
     f.add_argument("--count", type=int, default=1000)
     f.add_argument("--rate", type=float, default=1000.0, help="sightings/s (0: as fast as possible)")
     f.add_argument("--survivors", type=int, default=100)
-    f.add_argument("--uavs", type=int, default=10)
-    f.add_argument("--size", type=int, default=128)
+    f.add_argument("--scenario", default="small", help="the mission's preset (as for db serve): grid and swarm")
+    f.add_argument("--uavs", type=int, default=0, help="sending UAV ids 0..N-1 (default: the scenario's swarm)")
+    f.add_argument("--size", type=int, default=0, help="people in the SIZE x SIZE corner (default: the whole grid)")
     f.add_argument("--face-share", type=float, default=0.8)
     f.add_argument("--seed", type=int, default=0, help="the people; senders with one seed see the same people")
     f.add_argument("--t0", type=float, default=0.0, help="world time of the first sighting (s)")
@@ -126,7 +139,7 @@ def add_cli(dsub: argparse._SubParsersAction) -> None:
     f.add_argument("--retry", type=float, default=2.0, dest="retry_s", help="first resend after this (s)")
     f.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
-        FeedConfig(count=a.count, rate=a.rate, survivors=a.survivors, uavs=a.uavs, size=a.size,
+        FeedConfig(count=a.count, rate=a.rate, survivors=a.survivors, scenario=a.scenario, uavs=a.uavs, size=a.size,
                    face_share=a.face_share, seed=a.seed, t0=a.t0, ident=a.ident, outbox=str(Path(a.outbox)),
                    truth=a.truth, chunk=a.chunk, wait_acks_s=a.wait_acks,
                    retry_s=a.retry_s)))

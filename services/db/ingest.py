@@ -34,7 +34,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import codec
 from services.common.config import ConfigError
-from services.common.logs import event
+from services.common.logs import Throttle, event
+from services.db import admit
 from services.db import models as m
 from services.db.identify import Known, MatchConfig
 from services.db.priority import PriorityConfig
@@ -43,6 +44,9 @@ from services.db.survivors import IN_CHUNK, Survivors
 log = logging.getLogger("dreus.db.ingest")
 
 KINDS = ("sighting", "cells", "damage", "state")
+#: failures of the code, not of a write's data: never dead-lettered (the batch stays unacked, in the outboxes)
+_BUGS = (AttributeError, NameError, ImportError, AssertionError)
+LOG_EVERY_S = 60.0  # a refusal reason is logged at most this often (its count is on /metrics)
 _SEVERITY = {codec.DamageAssessment.MINOR: "minor", codec.DamageAssessment.MODERATE: "moderate",
              codec.DamageAssessment.SEVERE: "severe"}
 _STATUS = {codec.UavState.FLYING: "flying", codec.UavState.HOVERING: "hovering", codec.UavState.LOST: "lost"}
@@ -77,10 +81,14 @@ class Ingestor:
     """The database side of the bus writes for one mission (see the module docstring)."""
 
     def __init__(self, sessions: sessionmaker[Session], info: MissionInfo, match_cfg: MatchConfig | None = None,
-                 priority_cfg: PriorityConfig | None = None) -> None:
+                 priority_cfg: PriorityConfig | None = None, limits: admit.Limits | None = None) -> None:
+        """``limits`` (the scenario's grid, swarm and clock bounds) turn on the mission checks of
+        ``admit.py``; without them only the grid's cell indices are checked."""
         self.sessions, self.info = sessions, info
         self.match_cfg, self.priority_cfg = match_cfg or MatchConfig(), priority_cfg or PriorityConfig()
+        self.limits = limits
         self.counts: Counter[str] = Counter()
+        self._logged = Throttle(LOG_EVERY_S)  # by refusal reason
         self.load()
 
     # ------------------------------------------------------------------ state from the database
@@ -102,6 +110,7 @@ class Ingestor:
             self.survivors = Survivors(info.mission, self.match_cfg, self.priority_cfg, self.counts)
             self.survivors.load(s)
             self.survivors.now_s = row.last_time_s or 0.0
+        self.clock = admit.Clock(self.tick, self.episode, self.survivors.now_s, known=self.tick > 0)
         self.map_last = np.full(info.size_x * info.size_y, -1, dtype=np.int64)
         self.episode_start = min((c.first_tick for c in cells), default=None)  # None: no cell of the episode yet
         if cells:
@@ -111,19 +120,24 @@ class Ingestor:
     def apply(self, writes: list[Write]) -> dict[tuple[str, str], list[str]]:
         """Apply a batch in one transaction; return the write ids to ack, by sender.
 
-        A transient failure (the database locked, a lost connection, a full disk) raises: nothing is
-        acked and the senders resend. A batch refused for its data (a constraint violation, a value
-        out of a column's range, an unknown enum: any other exception) is retried one write at a time;
-        a write that still fails goes to ``dead_letters`` with the
-        reason, and is acked, so that one bad write neither blocks the others nor returns forever.
+        First the mission's checks (``admit.py``): a write that makes no sense for the mission (off
+        the grid, an unknown UAV, far ahead of its clock) goes to ``dead_letters`` with the reason and
+        is acked. A transient failure (the database locked, a lost connection, a full disk) raises:
+        nothing is acked and the senders resend. A batch refused for its data (a constraint violation,
+        a value out of a column's range, an unknown enum: any other exception) is retried one write at
+        a time; a write that still fails goes to ``dead_letters`` with the reason, and is acked, so
+        that one bad write neither blocks the others nor returns forever.
         """
         acks: dict[tuple[str, str], list[str]] = {}
-        for w in writes:
+        writes, refused = self._admit(writes)
+        for w in [*writes, *(w for w, _ in refused)]:
             if w.write_id:
                 acks.setdefault(w.sender, []).append(w.write_id)
+        for w, reason in refused:
+            self._dead_letter(w, reason)
         try:
             self._apply(writes)
-        except OperationalError:
+        except (OperationalError, *_BUGS):
             self.counts["batch_errors"] += 1
             self.load()  # memory may be ahead of the rolled-back database
             raise
@@ -133,13 +147,29 @@ class Ingestor:
             for w in writes:
                 try:
                     self._apply([w])
-                except OperationalError:
+                except (OperationalError, *_BUGS):
                     self.load()
                     raise
                 except Exception as exc:  # noqa: BLE001 - this write's own data: dead-lettered, acked
                     self.load()
                     self._dead_letter(w, exc)
+        if writes:
+            self.clock.advance(self.tick, self.episode, self.survivors.now_s)
         return acks
+
+    def _admit(self, writes: list[Write]) -> tuple[list[Write], list[tuple[Write, str]]]:
+        """Split off the writes the mission cannot take (``admit.problem``), each with its reason."""
+        if self.limits is None:
+            return writes, []
+        ok, refused = [], []
+        for w in writes:
+            reason = admit.problem(w.kind, w.msg, self.limits, self.clock)
+            if reason is None:
+                ok.append(w)
+            else:
+                self.counts[f"rejected_{w.kind}_{admit.tag(reason)}"] += 1
+                refused.append((w, f"refused: {reason}"))
+        return ok, refused
 
     def _apply(self, writes: list[Write]) -> None:
         with self.sessions.begin() as s:
@@ -159,8 +189,8 @@ class Ingestor:
             self.counts[f"applied_{w.kind}"] += 1
         self.counts["duplicates"] += sum(1 for w in writes if w.write_id) - sum(1 for w in fresh if w.write_id)
 
-    def _dead_letter(self, w: Write, exc: Exception) -> None:
-        reason = f"{type(exc).__name__}: {str(exc).splitlines()[0]}"[:1000]
+    def _dead_letter(self, w: Write, exc: Exception | str) -> None:
+        reason = (exc if isinstance(exc, str) else f"{type(exc).__name__}: {str(exc).splitlines()[0]}")[:1000]
         with self.sessions.begin() as s:
             if w.write_id and not self._fresh(s, [w]):
                 return  # applied after all (by an earlier write of the same batch)
@@ -169,8 +199,10 @@ class Ingestor:
                                    payload=codec.encode(w.msg, check=False)))
                 s.add(m.AppliedWrite(write_id=w.write_id, kind="dead"))
         self.counts["dead_letters"] += 1
-        event(log, "write refused by the database (kept in dead_letters)", level=logging.ERROR,
-              write_id=w.write_id, kind=w.kind, reason=reason)
+        tag = reason.split(":", 2)[1].strip() if reason.startswith("refused:") else reason.split(":", 1)[0]
+        if self._logged.due(tag):
+            event(log, "write refused by the database (kept in dead_letters)", level=logging.ERROR,
+                  write_id=w.write_id, kind=w.kind, reason=reason, refused_so_far=self.counts["dead_letters"])
 
     def _fresh(self, s: Session, writes: list[Write]) -> list[Write]:
         ids = list({w.write_id for w in writes if w.write_id})

@@ -27,6 +27,7 @@ from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
+from services.db import admit
 from services.db.engine import check_url, open_db
 from services.db.identify import MatchConfig
 from services.db.ingest import Ingestor, MissionInfo, Write
@@ -85,7 +86,7 @@ class DbService:
         match_cfg = MatchConfig(cell_m=w.cell_m, reacquaintance_s=w.reacquaintance_s)
         self.ingest = Ingestor(self.sessions, MissionInfo(mission, w.size_x, w.size_y, scenario=w.name,
                                                           cell_m=w.cell_m, initial_cell_reward=w.initial_cell_reward),
-                               match_cfg)
+                               match_cfg, limits=admit.Limits.of(w))
         self._writer = threading.Thread(target=self._write_loop, name="db-writer", daemon=True)
         self._writer.start()
         k = bus.keys
@@ -120,6 +121,12 @@ class DbService:
             self.refused += 1  # not acked: the sender's outbox resends it
 
     def _on_tick(self, key: str, msg: codec.Tick) -> None:
+        reason = admit.tick_problem(msg, self._mission, self.ingest.limits, self.ingest.clock)
+        if reason is not None:
+            self.bus.counts[f"rejected_tick_{admit.tag(reason)}"] += 1
+            self.bus.warn(f"tick:{admit.tag(reason)}", "refused a tick", key=key, reason=reason)
+            return
+        self.ingest.clock.advance(msg.tick, msg.episode, msg.world_time_s)
         self.world_time_s = max(self.world_time_s, msg.world_time_s)
 
     def _write_loop(self) -> None:
