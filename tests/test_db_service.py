@@ -10,6 +10,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -234,3 +235,37 @@ def test_the_database_refuses_to_start_without_api_tokens(tmp_path):
     out = subprocess.run([*PY, "db", "serve", "--db", f"sqlite:///{tmp_path / 'x.sqlite'}", "--no-bus"],
                          capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 2 and "token" in out.stderr
+
+
+def _closed_by_server(sock: socket.socket) -> bool:
+    try:
+        return sock.recv(1, socket.MSG_DONTWAIT) == b""
+    except BlockingIOError:
+        return False
+    except OSError:
+        return True
+
+
+def test_slow_clients_are_shed_and_healthz_keeps_answering(router, tmp_path):
+    """300 connections from one address that never finish their headers: the server keeps only
+    --max-per-client of them, closes those at the header deadline, and answers everyone else."""
+    db, url = start_db(router, "m5", tmp_path / "db.sqlite", tmp_path / "db.log", "--header-timeout", "3",
+                       "--max-per-client", "20")
+    port = int(url.rsplit(":", 1)[1])
+    slow = []
+    try:
+        for _ in range(300):
+            s = socket.create_connection(("127.0.0.1", port), timeout=5, source_address=("127.0.0.2", 0))
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: db\r\nX-Slow: ")  # never ends its headers
+            slow.append(s)
+        assert httpx.get(f"{url}/healthz", timeout=5).status_code == 200  # another client is served
+        assert wait_for(lambda: sum(not _closed_by_server(s) for s in slow) <= 20, timeout=30)
+        assert wait_for(lambda: all(_closed_by_server(s) for s in slow), timeout=30)  # the header deadline
+        assert httpx.get(f"{url}/healthz", timeout=5).status_code == 200
+        shed = metrics(url)
+        assert shed["dreus_db_http_refused_max_per_client"] >= 280 and shed["dreus_db_http_refused_header_timeout"] >= 1
+    finally:
+        for s in slow:
+            s.close()
+        stop(db)
+    assert db.returncode == 0

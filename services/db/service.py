@@ -29,6 +29,7 @@ from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 from services.db import admit
 from services.db.engine import check_url, open_db
+from services.db.http_guard import ConnectionLimits
 from services.db.identify import MatchConfig
 from services.db.ingest import Ingestor, MissionInfo, Write
 
@@ -50,6 +51,7 @@ class DbServiceConfig:
     queue_max: int = rng_field(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
     refresh_s: float = rng_field(2.0, 0.05, 3600.0, doc="re-score priorities this often")
     cache_ms: int = rng_field(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
+    connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
 
     def __post_init__(self) -> None:
         check(self)
@@ -71,6 +73,7 @@ class DbService:
         self.ingest: Ingestor | None = None
         self.world_time_s = 0.0
         self.refused = 0
+        self.http_refused: dict[str, int] = {}  # connections shed by http_guard, by reason
         self._stop = threading.Event()
         self._writer: threading.Thread | None = None
         self._mission = ""
@@ -195,6 +198,7 @@ class DbService:
     def stats(self) -> dict[str, float | int]:
         out: dict[str, float | int] = dict(self.ingest.stats()) if self.ingest else {}
         out.update(queue_depth=self.queue.qsize(), refused_queue_full=self.refused)
+        out.update({f"http_refused_{k}": v for k, v in self.http_refused.items()})
         if self.bus is not None:
             out.update({f"bus_{k}": v for k, v in self.bus.counts.items() if isinstance(v, int)})
         return out
@@ -232,7 +236,11 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
         port = sock.getsockname()[1]
         print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
                           "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
+        limits = cfg.connections
+        protocol = limits.protocol()
+        service.http_refused = protocol.refused  # on /metrics as dreus_db_http_refused_<reason>
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, http=protocol,
+                                               timeout_keep_alive=limits.keepalive_s))
         # uvicorn handles SIGTERM / SIGINT while it serves, then re-raises the signal to the handler that was
         # there before: this one only records it, so the queue is drained and the process exits 0
         if not shutdown_event().is_set():  # a SIGTERM during start-up: stop without serving
@@ -280,11 +288,19 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--batch-max", type=int, default=2000)
     s.add_argument("--batch-wait-ms", type=int, default=50)
     s.add_argument("--cache-ms", type=int, default=500, help="serve list responses up to this old (0: never)")
+    c = ConnectionLimits()
+    s.add_argument("--header-timeout", type=float, default=c.header_timeout_s, metavar="S",
+                   help="close a connection whose request headers are not complete after S seconds")
+    s.add_argument("--keepalive", type=float, default=c.keepalive_s, metavar="S", help="idle keep-alive limit")
+    s.add_argument("--max-connections", type=int, default=c.max_connections, help="open connections in all")
+    s.add_argument("--max-per-client", type=int, default=c.max_per_client, help="open connections per address")
     s.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         DbServiceConfig(db=a.db, scenario=a.scenario, host=a.host, port=a.port, tokens=a.tokens, cors=tuple(a.cors),
                         bus=not a.no_bus, batch_max=a.batch_max, batch_wait_ms=a.batch_wait_ms,
-                        cache_ms=a.cache_ms)))
+                        cache_ms=a.cache_ms,
+                        connections=ConnectionLimits(a.header_timeout, a.keepalive, a.max_connections,
+                                                     a.max_per_client))))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
     mg.add_argument("--db", default=DbServiceConfig.db)
     mg.set_defaults(func=cmd_migrate)
