@@ -89,7 +89,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                         train_freq=args.train_freq, target_update=args.target_update,
                         eps_decay_steps=args.eps_decay_steps, double=args.double, shield=not args.no_shield,
                         phi=args.phi, phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
-                        srmb_size=args.srmb_size, srmb=not args.no_srmb)
+                        srmb_size=args.srmb_size, srmb=not args.no_srmb,
+                        altitude_band=tuple(args.altitude_band or ()))
         agg = AggregatorConfig(name=args.aggregator, k=args.k, fraction=args.fraction, weighted=args.weighted,
                                seed=args.seed)
         cfg = TrainConfig(scenario=args.scenario, overrides=overrides, episodes=args.episodes or 100,
@@ -226,6 +227,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     tr.add_argument("--no-shield", action="store_true",
                     help="let the learner pick moves its observation shows blocked (the paper's setting)")
     tr.add_argument("--no-srmb", action="store_true", help="plain DQN: no sorter, no SRMB (the paper's DRL, FDRL)")
+    tr.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
+                    help="the learners never climb above HI nor descend below LO (a survey band for the camera)")
     tr.add_argument("--tensorboard", metavar="DIR", help="also write the per-episode scalars as TensorBoard events")
     tr.set_defaults(func=cmd_train)
 

@@ -82,3 +82,53 @@ def test_unstick_moves_only_uavs_whose_last_move_was_refused():
     assert torch.equal(other(moved, again, blocked), out)
     unstick.reset()
     assert torch.equal(unstick(moved, again, blocked), again)
+
+
+def test_an_altitude_band_keeps_learners_inside_it_and_masks_their_targets():
+    """Learners that take off outside the band never move away from it, and once in it never leave
+    it, exploring (epsilon 1) or greedy (epsilon 0); the target masks the same moves."""
+    from services.env.observe import band_moves
+
+    cfg = load_scenario("small", uavs=12)
+    world = World(cfg, seed=5)
+    learner = BatchedDQN(world.n_agents, world.layout, cfg.size_z, DQNConfig(altitude_band=(3, 4)), seed=5)
+    obs, _ = world.reset(seed=5)
+    assert ((world.pos[:, 2] < 3) | (world.pos[:, 2] > 4)).any()  # some take off outside the band
+    inside_since = np.full(world.n_agents, -1)
+    for t in range(cfg.max_steps):
+        eps = 1.0 if t < 70 else 0.0
+        action = learner.act(torch.from_numpy(obs), epsilon=eps)
+        band = band_moves(obs, world.layout, cfg.size_z, (3, 4))
+        assert not band[np.arange(world.n_agents), action.numpy()].any()
+        assert np.array_equal(band, band_moves(torch.from_numpy(obs), world.layout, cfg.size_z, (3, 4)).numpy())
+        before = world.pos[:, 2].copy()
+        obs, *_ = world.step(action.numpy())
+        z = world.pos[:, 2]
+        assert not ((before < 3) & (z < before)).any() and not ((before > 4) & (z > before)).any()
+        inside_since[(inside_since < 0) & (z >= 3) & (z <= 4)] = t
+        assert ((z >= 3) & (z <= 4))[inside_since >= 0].all()  # once in the band, never out of it
+    assert (inside_since >= 0).mean() > 0.8  # random climbing gets most of them there
+    top = torch.from_numpy(obs)[(world.pos[:, 2] == 4)]
+    if len(top):
+        blocked = learner.blocked(top)
+        assert blocked[:, 0].all() and not blocked[:, 1].all()  # at the top: no climbing; descending is allowed
+
+
+def test_a_checkpoint_trained_in_a_band_is_evaluated_in_it(tmp_path):
+    from services.train.checkpoint import load_policy
+    from services.train.trainer import TrainConfig, Trainer
+    from services.uav.policies import make_policy
+
+    cfg = TrainConfig(scenario="tiny", episodes=1, seed=1, threads=1, dqn=DQNConfig(altitude_band=(2, 3)))
+    Trainer(cfg, tmp_path).run()
+    world_cfg = cfg.world_config()
+    assert load_policy(tmp_path / "model.pt", world_cfg)[1] == (2, 3)
+    policy = make_policy("dqn", world_cfg, 0, str(tmp_path / "model.pt"))
+    world = World(world_cfg, seed=2)
+    obs, _ = world.reset(seed=2)
+    entered = np.zeros(world.n_agents, dtype=bool)
+    for _ in range(world_cfg.max_steps):
+        obs, *_ = world.step(policy.act(obs))
+        z = world.pos[:, 2]
+        entered |= (z >= 2) & (z <= 3)
+        assert ((z >= 2) & (z <= 3))[entered].all()

@@ -20,8 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.env.actions import DELTAS, HOVER
+from services.env.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
+
+UP, DOWN = 0, 1  # action indices of the vertical moves (DELTAS)
 
 # bits of the volume's cell code
 BOUNDARY, BUILDING, DEBRIS, SURVIVOR, UAV = 1, 2, 4, 8, 16
@@ -120,3 +122,18 @@ def blocked_moves(obs, layout: ObsLayout):
     blocked = (obs[..., obstacle] > 0) | (obs[..., uav] > 0)
     blocked[..., HOVER] = False
     return blocked
+
+
+def band_moves(obs, layout: ObsLayout, size_z: int, band: tuple[int, int]):
+    """(..., 11) True for the vertical moves that would leave the altitude band ``(lo, hi)``: up at
+    or above ``hi``, down at or below ``lo``. Below the band a UAV may still climb into it, above it
+    descend, and horizontal moves are never blocked (they dodge obstacles within the band).
+
+    Like ``blocked_moves`` it reads only the UAV's own position (the observation's last segment).
+    """
+    z = obs[..., layout.slices["position"].start + 2] * (size_z - 1)
+    lo, hi = band
+    out = obs[..., :N_ACTIONS] != obs[..., :N_ACTIONS]  # all False, numpy or torch alike
+    out[..., UP] = z >= hi - 0.5
+    out[..., DOWN] = z <= lo + 0.5
+    return out

@@ -55,7 +55,8 @@ def load(path: str | Path, kind: str | tuple[str, ...]) -> dict:
 def _header(kind: str, trainer: Trainer) -> dict[str, Any]:
     return {"format": "dreus", "version": FORMAT_VERSION, "kind": kind,
             "world": dataclasses.asdict(trainer.world_cfg), "sizes": trainer.learner.sizes,
-            "episode": trainer.episode, "aggregator": trainer.cfg.aggregator.name}
+            "episode": trainer.episode, "aggregator": trainer.cfg.aggregator.name,
+            "altitude_band": list(trainer.cfg.dqn.altitude_band)}  # a constraint the policy flies under
 
 
 def save_model(path: Path, trainer: Trainer) -> None:
@@ -100,7 +101,13 @@ def _norm(v: Any) -> Any:
 
 
 def load_policy_params(path: str | Path, cfg: WorldConfig) -> dict[str, torch.Tensor]:
-    """Stacked parameters for ``cfg.uavs`` UAVs from a checkpoint, checked against ``cfg``.
+    """Stacked parameters for ``cfg.uavs`` UAVs from a checkpoint (``load_policy`` without the band)."""
+    return load_policy(path, cfg)[0]
+
+
+def load_policy(path: str | Path, cfg: WorldConfig) -> tuple[dict[str, torch.Tensor], tuple[int, ...]]:
+    """Stacked parameters for ``cfg.uavs`` UAVs from a checkpoint, checked against ``cfg``, and the
+    altitude band the policy was trained under (``()``: none; it must fly under the same one).
 
     A ``model.pt`` gives the global model (every UAV the same network) when the run aggregated;
     a ``resume.pt`` gives every UAV's own network as the swarm last flew it (between two
@@ -117,12 +124,13 @@ def load_policy_params(path: str | Path, cfg: WorldConfig) -> dict[str, torch.Te
         differs.append(f"observation size: {obj['sizes'][0]} then, {layout.size} now")
     if differs:
         raise ConfigError(f"checkpoint: {path} does not fit scenario {cfg.name} ({'; '.join(differs)})")
+    band = tuple(obj.get("altitude_band", ()))
     if "global" in obj:
-        return {k: v.unsqueeze(0).expand(cfg.uavs, *v.shape).clone() for k, v in obj["global"].items()}
+        return {k: v.unsqueeze(0).expand(cfg.uavs, *v.shape).clone() for k, v in obj["global"].items()}, band
     stacked = obj["stacked"]
     n = next(iter(stacked.values())).shape[0]
     if n != cfg.uavs:
         raise ConfigError(f"checkpoint: {path} holds {n} separate UAV networks (trained without "
                           f"aggregation); scenario {cfg.name} has {cfg.uavs} UAVs")
     assert qnet.architecture(stacked) == obj["sizes"]
-    return stacked
+    return stacked, band

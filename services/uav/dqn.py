@@ -22,7 +22,7 @@ from torch import Tensor
 
 from services.common.config import check, rng_field
 from services.env.actions import N_ACTIONS
-from services.env.observe import ObsLayout, blocked_moves
+from services.env.observe import ObsLayout, band_moves, blocked_moves
 from services.uav import qnet
 from services.uav.replay import Replay, SignificanceSorter
 from services.uav.unstick import Unstick
@@ -54,6 +54,7 @@ class DQNConfig:
     shield: bool = True  # never pick a move the observation shows blocked (acting and targets)
     srmb: bool = True  # False: plain DQN (the paper's DRL): no sorter, one regular buffer of both sizes
     common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)
+    altitude_band: tuple = ()  # (lo, hi): never climb above hi nor descend below lo (the camera's survey band)
 
     def __post_init__(self) -> None:
         check(self)
@@ -64,6 +65,11 @@ class DQNConfig:
             raise ConfigError(f"hidden: expected layer widths in [1, 65536], got {self.hidden!r}")
         if self.eps_end > self.eps_start:
             raise ConfigError(f"eps_end: {self.eps_end} is above eps_start {self.eps_start}")
+        band = tuple(self.altitude_band)
+        if band and not (len(band) == 2 and all(isinstance(z, int) and not isinstance(z, bool) for z in band)
+                         and 1 <= band[0] <= band[1]):
+            raise ConfigError(f"altitude_band: expected (lo, hi) with 1 <= lo <= hi, got {self.altitude_band!r}")
+        object.__setattr__(self, "altitude_band", band)
 
 
 class BatchedDQN:
@@ -73,7 +79,7 @@ class BatchedDQN:
                  init_seed: int | None = None) -> None:
         """``init_seed`` draws the initial networks from a generator of their own (UAV processes with
         different ``seed`` then still start from one common network); by default ``seed``'s stream."""
-        self.cfg, self.n_agents, self.layout = cfg, n_agents, layout
+        self.cfg, self.n_agents, self.layout, self.size_z = cfg, n_agents, layout, size_z
         self.generator = torch.Generator().manual_seed(seed)
         self.sizes = qnet.layer_sizes(layout.size, tuple(cfg.hidden), N_ACTIONS)
         init_gen = self.generator if init_seed is None else torch.Generator().manual_seed(init_seed)
@@ -93,6 +99,15 @@ class BatchedDQN:
         self.local_training = True  # False under FedSGD: the agents only send gradients
 
     # ------------------------------------------------------------------ acting
+    def blocked(self, obs: Tensor) -> Tensor | None:
+        """(..., 11) moves never taken nor bootstrapped from: those the observation shows blocked
+        (the shield) and those leaving the altitude band; None when neither is on."""
+        blocked = blocked_moves(obs, self.layout) if self.cfg.shield else None
+        if self.cfg.altitude_band:
+            band = band_moves(obs, self.layout, self.size_z, self.cfg.altitude_band)
+            blocked = band if blocked is None else blocked | band
+        return blocked
+
     @property
     def epsilon(self) -> float:
         c = self.cfg
@@ -111,7 +126,7 @@ class BatchedDQN:
         """
         eps = self.epsilon if epsilon is None else epsilon
         q = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1)
-        blocked = blocked_moves(obs, self.layout) if self.cfg.shield else None
+        blocked = self.blocked(obs)
         greedy = q.argmax(dim=1) if blocked is None else self.unstick.greedy(q, obs, blocked)
         if eps <= 0:
             return greedy
@@ -162,7 +177,7 @@ class BatchedDQN:
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
             next_target = qnet.forward(self.target, next_obs)
-            blocked = blocked_moves(next_obs, self.layout) if c.shield else None
+            blocked = self.blocked(next_obs)
             if blocked is not None:  # the value of the next state is that of a move it would take
                 next_target = next_target.masked_fill(blocked, -torch.inf)
             if c.double:

@@ -21,7 +21,7 @@ import numpy as np
 
 from services.env.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
-from services.env.observe import ObsLayout, blocked_moves
+from services.env.observe import ObsLayout, band_moves, blocked_moves
 
 
 class Policy(Protocol):
@@ -202,13 +202,13 @@ class DQNPolicy:
     def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True) -> None:
         import torch
 
-        from services.train.checkpoint import load_policy_params
+        from services.train.checkpoint import load_policy
         from services.uav import qnet
         from services.uav.unstick import Unstick
 
         self._torch, self._qnet = torch, qnet
-        self.params = load_policy_params(checkpoint, cfg)
-        self.layout, self.shield = ObsLayout.of(cfg), shield
+        self.params, self.band = load_policy(checkpoint, cfg)  # the band it learned under, if any
+        self.layout, self.shield, self.size_z = ObsLayout.of(cfg), shield, cfg.size_z
         self.unstick = Unstick(self.layout, torch.Generator().manual_seed(seed or 0))
 
     def reset(self, seed: int | None = None) -> None:
@@ -220,9 +220,11 @@ class DQNPolicy:
         with self._torch.no_grad():
             obs_t = self._torch.from_numpy(obs)
             q = self._qnet.forward(self.params, obs_t.unsqueeze(1)).squeeze(1)
+            band = band_moves(obs_t, self.layout, self.size_z, self.band) if self.band else None
             if not self.shield:
-                return q.argmax(dim=1).numpy()
-            return self.unstick.greedy(q, obs_t, blocked_moves(obs_t, self.layout)).numpy()
+                return (q if band is None else q.masked_fill(band, -self._torch.inf)).argmax(dim=1).numpy()
+            blocked = blocked_moves(obs_t, self.layout)
+            return self.unstick.greedy(q, obs_t, blocked if band is None else blocked | band).numpy()
 
 
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}

@@ -12,6 +12,7 @@ answers, the UAVs keep flying and learning with their local models.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from services.common.logs import event
 from services.common.process import shutdown_event
 from services.env.config import load_scenario
 from services.env.observe import ObsLayout
-from services.train.checkpoint import load_policy_params
+from services.train.checkpoint import load_policy
 from services.uav.dqn import BatchedDQN, DQNConfig
 
 
@@ -74,11 +75,12 @@ class UavService:
                               f"(0..{world_cfg.uavs - 1})")
         self.ids = list(cfg.ids)
         self.row = {u: r for r, u in enumerate(self.ids)}
-        self.learner = BatchedDQN(len(self.ids), ObsLayout.of(world_cfg), world_cfg.size_z, cfg.dqn,
+        full, band = load_policy(cfg.checkpoint, world_cfg) if cfg.checkpoint else (None, ())
+        dqn = cfg.dqn if cfg.dqn.altitude_band or not band else dataclasses.replace(cfg.dqn, altitude_band=band)
+        self.learner = BatchedDQN(len(self.ids), ObsLayout.of(world_cfg), world_cfg.size_z, dqn,
                                   seed=cfg.seed + self.ids[0], init_seed=cfg.seed)
         self.learner.local_training = cfg.submit == "models"
-        if cfg.checkpoint:
-            full = load_policy_params(cfg.checkpoint, world_cfg)
+        if full is not None:  # a checkpoint's band goes with its policy unless the flag names one
             self.learner.load_params({k: v[self.ids] for k, v in full.items()})
             self.learner.sync_target()
         self._cond = threading.Condition()
@@ -231,11 +233,14 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--submit", choices=("models", "gradients"), default="models",
                    help="send local networks (FedAvg, FedMA) or gradients at the global model (FedSGD)")
     p.add_argument("--eps-start", type=float, help="initial exploration (default 1, or 0.05 from a checkpoint)")
+    p.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
+                   help="fly between these altitudes (default: the checkpoint's band, if it was trained with one)")
     p.set_defaults(func=lambda a: main(
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         UavServiceConfig(ids=parse_ids(a.ids), scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
                          k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn, submit=a.submit,
-                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a)))))
+                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a),
+                                       altitude_band=tuple(a.altitude_band or ())))))
 
 
 def _eps(a: argparse.Namespace) -> float:
