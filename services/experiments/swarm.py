@@ -347,6 +347,29 @@ MEASURES = (
 )
 
 
+def ahead_claims(learned: list[dict], policies: dict[str, list[dict]], n: int, n_surv: int,
+                 who: str = "the learned swarm") -> list[Claim]:
+    """The issue's bar: ahead of greedy and of lawnmower on every measure of ``MEASURES`` (beyond the
+    spread, same held-out seeds), and fewer collisions than lawnmower."""
+    claims = []
+    for name in ("greedy", "lawnmower"):
+        verdicts = []
+        for label, get, higher in MEASURES:
+            ours, theirs = get(learned, n_surv), get(policies[name], n_surv)
+            verdicts.append((label, margin_verdict(ours, theirs) if higher else margin_verdict(theirs, ours)))
+        ahead = [label for label, v in verdicts if v == "agrees"]
+        claims.append(Claim(
+            f"(the issue) with {n} UAVs {who} is ahead of {name} on coverage, survivors found and "
+            "steps to 90 % of both",
+            "ahead by more than the spread on " + (", ".join(ahead) if ahead else "none") + "; "
+            + ", ".join(f"{label}: {v}" for label, v in verdicts if v != "agrees"),
+            "agrees" if len(ahead) == len(verdicts) else "differs" if not ahead else "partly"))
+    coll = [e["collisions"] for e in learned], [e["collisions"] for e in policies["lawnmower"]]
+    claims.append(Claim(f"(the issue) with {n} UAVs {who} collides less than lawnmower",
+                        f"{pm(spread(coll[0]), 0)} vs {pm(spread(coll[1]), 0)}", margin_verdict(coll[1], coll[0])))
+    return claims
+
+
 def baselines(ctx: Context) -> Report:
     """The trained swarm of every size against random, greedy and lawnmower on the same held-out seeds."""
     fig, axes = figures.figure(2)
@@ -370,22 +393,7 @@ def baselines(ctx: Context) -> Report:
         report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: same held-out seeds for every policy (epsilon 0)",
                                    [*EVAL_HEADER, "mean steps to 90 % covered"], rows_t))
         learned = policies["SRMB-FDRL swarm"]
-        for name in ("greedy", "lawnmower"):
-            verdicts = []
-            for label, get, higher in MEASURES:
-                ours, theirs = get(learned, n_surv), get(policies[name], n_surv)
-                verdicts.append((label, margin_verdict(ours, theirs) if higher else margin_verdict(theirs, ours)))
-            ahead = [label for label, v in verdicts if v == "agrees"]
-            report.claims.append(Claim(
-                f"(the issue) with {n} UAVs the learned swarm is ahead of {name} on coverage, survivors found and "
-                "steps to 90 % of both",
-                "ahead by more than the spread on " + (", ".join(ahead) if ahead else "none") + "; "
-                + ", ".join(f"{label}: {v}" for label, v in verdicts if v != "agrees"),
-                "agrees" if len(ahead) == len(verdicts) else "differs" if not ahead else "partly"))
-        coll = [e["collisions"] for e in learned], [e["collisions"] for e in policies["lawnmower"]]
-        report.claims.append(Claim(f"(the issue) with {n} UAVs the learned swarm collides less than lawnmower",
-                                   f"{pm(spread(coll[0]), 0)} vs {pm(spread(coll[1]), 0)}",
-                                   margin_verdict(coll[1], coll[0])))
+        report.claims.extend(ahead_claims(learned, policies, n, n_surv))
         report.claims.append(_headline_claim(ctx, learned, policies["random"], n))
         report.data[f"training_episodes_u{n}"] = len(rows)
         report.data[f"evaluations_u{n}"] = {name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct",
