@@ -341,6 +341,32 @@ def test_openapi_lists_the_routes(env):
     assert httpx.get(env.url + "/docs").status_code == 200
 
 
+def test_openapi_declares_the_bearer_scheme_and_every_error(env):
+    """What a client generator needs: how to authorise, and every status a route can answer, each
+    with the one error body ({"detail": ...})."""
+    spec = httpx.get(env.url + "/openapi.json").json()
+    schemes = spec["components"]["securitySchemes"]
+    assert [s["scheme"].lower() for s in schemes.values() if s["type"] == "http"] == ["bearer"]
+    public = {"/healthz", "/readyz", "/metrics", "/openapi.json"}
+    extra = {"/survivors/{survivor_id}": {"404"}, "/survivors/{survivor_id}/sightings": {"404"},
+             "/alerts/{alert_id}/ack": {"404", "409", "413"}, "/alerts/{alert_id}/resolve": {"404", "409", "413"},
+             "/models/{name}": {"409", "413"}, "/models/{name}/latest": {"404"},
+             "/models/{name}/{version}/content": {"404"}}
+    for path, ops in spec["paths"].items():
+        if path in public:
+            continue
+        for method, op in ops.items():
+            assert op.get("security"), f"{method} {path} declares no security"
+            codes = set(op["responses"])
+            assert {"401", "403", "422", "503"} | extra.get(path, set()) <= codes, (path, codes)
+            for code in codes - {"200", "201"}:
+                ref = op["responses"][code]["content"]["application/json"]["schema"]["$ref"]
+                assert ref.endswith("/ErrorOut"), (path, code, ref)
+    # the bbox that the schema allows but the route refuses answers in the documented shape
+    r = env.client.get("/survivors", params={"bbox": "1,2"})
+    assert r.status_code == 422 and isinstance(r.json()["detail"], str)
+
+
 PREFLIGHT = {"Origin": "https://ops.example", "Access-Control-Request-Method": "GET",
              "Access-Control-Request-Headers": "authorization"}
 

@@ -26,9 +26,11 @@ import re
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import yaml
-from fastapi import HTTPException, Request
+from fastapi import Depends, HTTPException, Request
+from fastapi.security import HTTPBearer
 
 from services.common.config import ConfigError
 
@@ -177,6 +179,11 @@ def principal_from(request: Request, auth: AuthConfig) -> Principal:
     return principal
 
 
+#: the bearer scheme, declared so that the OpenAPI document (and its /docs page) knows how to authorise;
+#: it reads nothing itself (auto_error off): ``principal_from`` checks the header, in constant time
+BEARER = HTTPBearer(auto_error=False, description="an API token: `Authorization: Bearer <token>`")
+
+
 def require(role: str) -> Callable[[Request], Principal]:
     """A FastAPI dependency: the request's :class:`Principal`, if its role includes ``role``.
 
@@ -186,7 +193,8 @@ def require(role: str) -> Callable[[Request], Principal]:
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r} (one of {', '.join(ROLES)})")
 
-    async def dependency(request: Request) -> Principal:  # async: hashing is cheap, skip the thread pool
+    async def dependency(request: Request, _scheme: Annotated[object, Depends(BEARER)] = None) -> Principal:
+        # async: hashing is cheap, skip the thread pool; ``BEARER`` only declares the scheme in OpenAPI
         principal = principal_from(request, request.app.state.auth)
         if not principal.can(role):
             raise HTTPException(403, detail=f"this needs the {role!r} role (token {principal.name!r} is "

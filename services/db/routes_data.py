@@ -51,9 +51,10 @@ from services.db.schemas import (
     SightingOut,
     SurvivorOut,
     UavOut,
+    errors,
 )
 
-router = APIRouter()
+router = APIRouter(responses=errors(401, 403, 422, 503))
 
 
 async def get_session(request: Request) -> AsyncIterator[Session]:
@@ -203,7 +204,7 @@ def _survivor(session: Session, mission: str, survivor_id: int) -> Survivor:
     return row
 
 
-@router.get("/survivors/{survivor_id}", response_model=SurvivorOut, tags=["survivors"],
+@router.get("/survivors/{survivor_id}", response_model=SurvivorOut, tags=["survivors"], responses=errors(404),
             summary="One survivor; an admin may ask for the face encoding")
 def get_survivor(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId,
                  include_encoding: Annotated[bool, Query(description="admin only")] = False) -> SurvivorOut:
@@ -219,6 +220,7 @@ def get_survivor(survivor_id: RowId, principal: Reader, session: Db, mission: Mi
 
 
 @router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],
+            responses=errors(404),
             summary="A survivor's sightings, oldest first")
 def list_sightings(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId,
                    limit: Limit = 50, offset: Offset = 0) -> Response:
@@ -319,7 +321,7 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
     raise HTTPException(409, detail=f"alert {alert_id} changed concurrently; retry")
 
 
-@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"],
+@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"], responses=errors(404, 409, 413),
              summary="Acknowledge an open alert (responder); again without a note or with the same note: "
                      "a no-op; with a different note: 409")
 def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
@@ -329,6 +331,7 @@ def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: Missi
 
 
 @router.post("/alerts/{alert_id}/resolve", response_model=AlertOut, tags=["alerts"],
+             responses=errors(404, 409, 413),
              summary="Resolve an open or acknowledged alert (responder)")
 def resolve_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
                   body: Annotated[ResolveBody | None, Body()] = None) -> AlertOut:

@@ -20,13 +20,13 @@ from sqlalchemy.orm import load_only
 from services.db.auth import Principal, require
 from services.db.models import Model
 from services.db.routes_data import Db
-from services.db.schemas import MAX_ROW_ID, ModelOut
+from services.db.schemas import MAX_ROW_ID, ModelOut, errors
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
 NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 _RETRIES = 5
 
-router = APIRouter(tags=["models"])
+router = APIRouter(tags=["models"], responses=errors(401, 403, 422, 503))
 Admin = Annotated[Principal, Depends(require("admin"))]
 ModelName = Annotated[str, Path(pattern=NAME_PATTERN, description="1-64 of A-Z a-z 0-9 _ . -")]
 _META = load_only(Model.name, Model.version, Model.sha256, Model.size, Model.created_at, Model.created_by)
@@ -52,6 +52,7 @@ _BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes
 
 
 @router.put("/models/{name}", status_code=201, response_model=ModelOut, openapi_extra=_BODY_DOC,
+            responses=errors(409, 413),
             summary="Upload a new version of a model (admin)")
 def put_model(name: ModelName, principal: Admin, content: Annotated[bytes, Depends(_model_body)],
               session: Db) -> ModelOut:
@@ -70,7 +71,8 @@ def put_model(name: ModelName, principal: Admin, content: Annotated[bytes, Depen
     raise HTTPException(409, detail=f"model {name!r}: concurrent uploads kept taking the next version; retry")
 
 
-@router.get("/models/{name}/latest", response_model=ModelOut, summary="Latest version's metadata (admin)")
+@router.get("/models/{name}/latest", response_model=ModelOut, summary="Latest version's metadata (admin)",
+            responses=errors(404))
 def latest_model(name: ModelName, principal: Admin, session: Db) -> ModelOut:
     row = session.scalars(select(Model).options(_META).where(Model.name == name)
                           .order_by(Model.version.desc()).limit(1)).first()
@@ -80,7 +82,7 @@ def latest_model(name: ModelName, principal: Admin, session: Db) -> ModelOut:
 
 
 @router.get("/models/{name}/{version}/content", response_class=Response, summary="A version's bytes (admin)",
-            responses={200: {"content": {"application/octet-stream": {}},
+            responses={**errors(404), 200: {"content": {"application/octet-stream": {}},
                              "headers": {"X-Content-SHA256": {"description": "hex SHA-256 of the body"}}}})
 def model_content(name: ModelName, version: Annotated[int, Path(ge=1, le=MAX_ROW_ID)], principal: Admin,
                   session: Db) -> Response:

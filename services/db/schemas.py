@@ -139,6 +139,21 @@ class ModelOut(_Out):
     created_by: str
 
 
+class ErrorOut(BaseModel):
+    """Every error's body: a reason a person can read, or (422) the list of what failed validation."""
+
+    detail: str | list[dict] = Field(description="why the request failed")
+
+
+def errors(*codes: int) -> dict[int, dict]:
+    """OpenAPI ``responses`` for these error statuses, each with the one error body."""
+    text = {401: "no token, or an unknown one (WWW-Authenticate: Bearer)", 403: "the token's role is too low",
+            404: "no such row in this mission", 409: "the row's state forbids it (retry or read it first)",
+            413: "the body is over the size limit", 422: "a parameter or the body is invalid",
+            503: "the database is unavailable (Retry-After)"}
+    return {c: {"model": ErrorOut, "description": text[c]} for c in codes}
+
+
 class Page(BaseModel, Generic[T]):
     items: list[T]
     total: int = Field(description="rows matching the filters, over all pages")
