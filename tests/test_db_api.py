@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import socket
 from dataclasses import dataclass
 
@@ -297,6 +298,28 @@ def test_model_larger_than_allowed_is_413_before_the_body(env):
                      f"Content-Length: {257 * 1024 * 1024}\r\n\r\n".encode())
         head = sock.recv(4096)
     assert head.startswith(b"HTTP/1.1 413")
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        status = f.read()
+    return int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmRSS:"))) / 1024
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads the resident set from Linux's /proc")
+def test_a_chunked_upload_over_the_cap_is_413_and_never_held_in_memory(env):
+    """No Content-Length to refuse early: the body is read up to the cap, to disk, not to memory
+    (the server runs in this process, so its resident set is ours)."""
+    def body():
+        chunk = b"\0" * (1 << 20)
+        for _ in range(300):
+            yield chunk
+
+    before = _rss_mb()
+    r = env.client.put("/models/big", content=body(), headers=bearer(ADMIN_TOKEN), timeout=120)
+    assert r.status_code == 413 and "larger than" in r.json()["detail"]
+    assert _rss_mb() - before < 100  # the old in-memory buffer grew by the whole 256 MB cap
+    assert env.client.get("/models/big/latest", headers=bearer(ADMIN_TOKEN)).status_code == 404
 
 
 def test_health_ready_and_metrics(env):

@@ -26,6 +26,15 @@ def keep_freed_memory(threshold: int = 1 << 30) -> bool:
         return False
 
 
+def release_freed_memory() -> bool:
+    """Hand freed heap memory back to the system (glibc's malloc_trim), e.g. after a large upload a
+    long-running server will not see again; False where not glibc."""
+    try:
+        return bool(ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0))
+    except (OSError, AttributeError, TypeError):
+        return False
+
+
 MADV_HUGEPAGE = 14
 HUGE_PAGE = 1 << 21
 

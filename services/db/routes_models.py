@@ -2,14 +2,16 @@
 
 A model is uploaded as the raw request body, not as multipart or JSON: it is one opaque blob (face,
 emotion or DRL weights), and base64 would cost a third more bytes on a link the swarm shares. The body
-is streamed into memory with a hard cap (:data:`MAX_MODEL_BYTES`); the API's middleware also refuses an
-oversized ``Content-Length`` before a byte is read. Versions are ``previous max + 1`` per name; two
+is streamed to a spooled temporary file with a hard cap (:data:`MAX_MODEL_BYTES`); the API's middleware
+also refuses an oversized ``Content-Length`` before a byte is read. Versions are ``previous max + 1`` per name; two
 uploads racing for the same version meet the ``(name, version)`` unique constraint and the loser retries.
 """
 
 from __future__ import annotations
 
 import hashlib
+import tempfile
+from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response
@@ -17,6 +19,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import load_only
 
+from services.common.memory import release_freed_memory
 from services.db.auth import Principal, require
 from services.db.models import Model
 from services.db.routes_data import Db
@@ -32,18 +35,31 @@ ModelName = Annotated[str, Path(pattern=NAME_PATTERN, description="1-64 of A-Z a
 _META = load_only(Model.name, Model.version, Model.sha256, Model.size, Model.created_at, Model.created_by)
 
 
-async def _model_body(request: Request) -> bytes:
-    """The raw request body, at most MAX_MODEL_BYTES (else 413), non-empty (else 422)."""
-    chunks: list[bytes] = []
-    size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > MAX_MODEL_BYTES:
-            raise HTTPException(413, detail=f"model larger than {MAX_MODEL_BYTES} bytes")
-        chunks.append(chunk)
-    if size == 0:
-        raise HTTPException(422, detail="empty model: send the model's bytes as the request body")
-    return b"".join(chunks)
+@dataclass(frozen=True)
+class _Upload:
+    content: bytes
+    sha256: str
+
+
+async def _model_body(request: Request) -> _Upload:
+    """The raw request body, at most MAX_MODEL_BYTES (else 413), non-empty (else 422).
+
+    Streamed into a spooled temporary file (memory up to 1 MB, then disk) and hashed as it arrives,
+    so a refused upload (chunked, with no Content-Length to refuse it early) never sits in memory;
+    after an upload the freed heap is handed back to the system.
+    """
+    digest, size = hashlib.sha256(), 0
+    with tempfile.SpooledTemporaryFile(max_size=1 << 20) as spool:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > MAX_MODEL_BYTES:
+                raise HTTPException(413, detail=f"model larger than {MAX_MODEL_BYTES} bytes")
+            digest.update(chunk)
+            spool.write(chunk)
+        if size == 0:
+            raise HTTPException(422, detail="empty model: send the model's bytes as the request body")
+        spool.seek(0)
+        return _Upload(spool.read(), digest.hexdigest())
 
 
 _BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes",
@@ -54,9 +70,17 @@ _BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes
 @router.put("/models/{name}", status_code=201, response_model=ModelOut, openapi_extra=_BODY_DOC,
             responses=errors(409, 413),
             summary="Upload a new version of a model (admin)")
-def put_model(name: ModelName, principal: Admin, content: Annotated[bytes, Depends(_model_body)],
+def put_model(name: ModelName, principal: Admin, upload: Annotated[_Upload, Depends(_model_body)],
               session: Db) -> ModelOut:
-    digest = hashlib.sha256(content).hexdigest()
+    try:
+        return _store(name, principal, upload, session)
+    finally:
+        del upload
+        release_freed_memory()
+
+
+def _store(name: str, principal: Principal, upload: _Upload, session) -> ModelOut:
+    content, digest = upload.content, upload.sha256
     for _ in range(_RETRIES):
         latest = session.scalar(select(func.max(Model.version)).where(Model.name == name)) or 0
         row = Model(name=name, version=latest + 1, sha256=digest, size=len(content), content=content,
