@@ -170,9 +170,18 @@ def test_only_authenticated_swarm_users_write_into_the_database(tmp_path):
             with client(router, "m4", user="watcher", password="watcher-secret-1") as watcher, \
                     client(router, "m4", user="swarm", password="swarm-secret-1") as uav:
                 time.sleep(0.5)
+                seen: dict[str, list] = {"sighting": [], "state": []}
+                watcher.subscribe(watcher.keys.sightings("*", "*"), codec.Sighting,
+                                  lambda k, m: seen["sighting"].append(m))
+                watcher.subscribe(watcher.keys.uav("*", "state"), codec.UavState, lambda k, m: seen["state"].append(m))
                 watcher.publish(watcher.keys.sightings("uav", 1), codec.Sighting(write_id="forged", confidence=1))
-                uav.publish(uav.keys.sightings("uav", 1), codec.Sighting(write_id="real", confidence=1))
+                uav.publish(uav.keys.sightings("uav", 1), codec.Sighting(write_id="real", confidence=1,
+                                                                          encoding=[0.1] * 128))
+                uav.publish(uav.keys.uav(1, "state"), codec.UavState(uav_id=1, tick=1, status=codec.UavState.FLYING))
                 assert wait_for(lambda: "real" in committed(tmp_path / "db.sqlite"), timeout=10)
+                assert wait_for(lambda: seen["state"], timeout=10)  # an observer receives the mission's state
+                # and never the swarm's sighting, which carries a face encoding (its own forged one it sees locally)
+                assert [m.write_id for m in seen["sighting"]] in ([], ["forged"])
                 time.sleep(0.5)
                 assert committed(tmp_path / "db.sqlite") == ["real"]
                 assert watcher.query(watcher.keys.db_map, codec.RewardMap)  # observers may still read

@@ -27,17 +27,26 @@ READ_IN = ["declare_subscriber", "query", "declare_liveliness_subscriber", "live
 READ_OUT = ["put", "delete", "reply", "liveliness_token"]
 
 
+#: what an observer receives: the mission's state, never a face (sightings carry face encodings;
+#: perception jobs and results carry frames, face crops and encodings; camera frames show people)
+OBSERVABLE = ["dreus/*/world/**", "dreus/*/uav/*/state", "dreus/*/cells/**", "dreus/*/damage/**", "dreus/*/acks/**",
+              "dreus/*/db/**", "dreus/*/alive/**", "dreus/*/chaos/**", "dreus/*/fl/**", "dreus/*/perception/stats",
+              "dreus/*/perception/persons"]
+
+
 def swarm_acl(swarm: list[str], observers: list[str]) -> dict:
     """Zenoh access control for an authenticated bus: ``swarm`` users may do everything; ``observers``
     (every other user in the credentials file) may only subscribe and query, so nothing they put,
-    a forged sighting or a fake ack, reaches the database or the swarm. Anything else is denied."""
+    a forged sighting or a fake ack, reaches the database or the swarm, and they receive only the
+    keys of ``OBSERVABLE``: no face encoding or crop reaches them (REST readers never see one either).
+    Anything else is denied."""
     acl = {"enabled": True, "default_permission": "deny",
            "rules": [{"id": "swarm", "permission": "allow", "flows": ["ingress", "egress"], "messages": ALL_MESSAGES,
                       "key_exprs": ["**"]},
                      {"id": "observe-in", "permission": "allow", "flows": ["ingress"], "messages": READ_IN,
                       "key_exprs": ["dreus/**"]},
                      {"id": "observe-out", "permission": "allow", "flows": ["egress"], "messages": READ_OUT,
-                      "key_exprs": ["dreus/**"]}],
+                      "key_exprs": OBSERVABLE}],
            "subjects": [{"id": "swarm", "usernames": list(swarm)}],
            "policies": [{"rules": ["swarm"], "subjects": ["swarm"]}]}
     if observers:
