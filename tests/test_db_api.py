@@ -122,13 +122,19 @@ def test_pages_are_disjoint_and_cover_everything(env):
 
 @pytest.mark.parametrize("params", [
     {"emotion": "joy"}, {"status": "lost"}, {"min_priority": 1.5}, {"min_priority": -0.1}, {"limit": 0},
-    {"limit": 501}, {"offset": -1}, {"sort": "name"}, {"bbox": "1,2,3"}, {"bbox": "a,b,c,d"}, {"bbox": "5,0,1,3"},
-    {"bbox": "0,5,3,1"}, {"bbox": "0,0,inf,3"}, {"since": "nan"}])
+    {"limit": 501}, {"offset": -1}, {"sort": "name"}, {"bbox": "1,2,3"}, {"bbox": "a,b,c,d"}, {"bbox": ""},
+    {"bbox": "0,0,inf,3"}, {"bbox": "0,0,1e999,3"}, {"bbox": "0,0,nan,3"}, {"since": "nan"}])
 def test_bad_survivor_queries_are_422_with_a_reason(env, params):
     r = env.client.get("/survivors", params=params)
     assert r.status_code == 422
     detail = r.json()["detail"]
     assert detail and (isinstance(detail, list) or "bbox" in detail)
+
+
+def test_a_bbox_is_two_opposite_corners_in_any_order(env):
+    want = all_pages(env.client, "/survivors", {"bbox": "2,3,9.5,8"})[0]
+    for corners in ("9.5,8,2,3", "2,8,9.5,3", " 9.5 , 3 , 2 , 8 "):
+        assert all_pages(env.client, "/survivors", {"bbox": corners})[0] == want
 
 
 def test_survivor_detail_and_mission_scoping(env):
@@ -385,9 +391,9 @@ def test_openapi_declares_the_bearer_scheme_and_every_error(env):
             for code in codes - {"200", "201"}:
                 ref = op["responses"][code]["content"]["application/json"]["schema"]["$ref"]
                 assert ref.endswith("/ErrorOut"), (path, code, ref)
-    # the bbox that the schema allows but the route refuses answers in the documented shape
+    # a bbox the schema's pattern refuses is a 422 in the same documented shape
     r = env.client.get("/survivors", params={"bbox": "1,2"})
-    assert r.status_code == 422 and isinstance(r.json()["detail"], str)
+    assert r.status_code == 422 and r.json()["detail"]
 
 
 PREFLIGHT = {"Origin": "https://ops.example", "Access-Control-Request-Method": "GET",

@@ -12,7 +12,6 @@ cannot both win, and the loser sees the state the winner left (idempotent ack, o
 
 from __future__ import annotations
 
-import math
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Literal
 
@@ -157,17 +156,15 @@ def _json(model: BaseModel | list, total: int | None = None, adapter: TypeAdapte
     return Response(body, media_type="application/json", headers=headers)
 
 
+_NUMBER = r"\s*[-+]?(\d{1,12}(\.\d{0,12})?|\.\d{1,12})\s*"
+#: four plain decimal numbers (no exponent, no inf or nan), so every bbox the schema allows is one
+BBOX_PATTERN = f"^{_NUMBER},{_NUMBER},{_NUMBER},{_NUMBER}$"
+
+
 def _bbox(raw: str) -> tuple[float, float, float, float]:
-    parts = raw.split(",")
-    try:
-        x0, y0, x1, y1 = (float(p) for p in parts)
-    except ValueError:
-        raise HTTPException(422, detail=f"bbox {raw!r} must be x0,y0,x1,y1 (four numbers, cells)") from None
-    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
-        raise HTTPException(422, detail=f"bbox {raw!r} must be finite numbers")
-    if x0 > x1 or y0 > y1:
-        raise HTTPException(422, detail=f"bbox {raw!r}: needs x0 <= x1 and y0 <= y1")
-    return x0, y0, x1, y1
+    """Two opposite corners in any order (the schema's pattern has made sure of four numbers)."""
+    xa, ya, xb, yb = (float(p) for p in raw.split(","))
+    return min(xa, xb), min(ya, yb), max(xa, xb), max(ya, yb)
 
 
 @router.get("/survivors", response_model=Page[SurvivorOut], tags=["survivors"],
@@ -176,7 +173,8 @@ def list_survivors(principal: Reader, session: Db, mission: MissionId,
                    min_priority: Annotated[float | None, Query(ge=0, le=1)] = None,
                    emotion: Annotated[list[Emotion] | None, Query(description="repeatable")] = None,
                    status: Annotated[list[SurvivorStatus] | None, Query(description="repeatable")] = None,
-                   bbox: Annotated[str | None, Query(description="x0,y0,x1,y1 in cells, inclusive")] = None,
+                   bbox: Annotated[str | None, Query(pattern=BBOX_PATTERN, description=(
+                       "x0,y0,x1,y1: two opposite corners in cells (any order), inclusive"))] = None,
                    since: Annotated[float | None, Query(allow_inf_nan=False,
                                                         description="last_seen_s >= since (world s)")] = None,
                    limit: Limit = 50, offset: Offset = 0, sort: SurvivorSort = "-priority") -> Response:
@@ -233,7 +231,7 @@ def list_sightings(survivor_id: RowId, principal: Reader, session: Db, mission: 
 
 @router.get("/coverage", response_model=CoverageOut, tags=["coverage"],
             summary="The shared ground reward map of an episode (JSON, or ?format=png)",
-            responses={200: {"content": {"image/png": {}}}})
+            responses={**errors(404), 200: {"content": {"image/png": {}}}})
 def get_coverage(principal: Reader, session: Db, mission: MissionId,
                  episode: Annotated[int | None, Query(ge=0, description="default: the latest")] = None,
                  fmt: Annotated[Literal["json", "png"], Query(alias="format")] = "json"):

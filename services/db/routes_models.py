@@ -64,7 +64,8 @@ async def _model_body(request: Request) -> _Upload:
 
 _BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes",
                              "content": {"application/octet-stream": {"schema": {"type": "string",
-                                                                                   "format": "binary"}}}}}
+                                                                                   "format": "binary",
+                                                                                   "minLength": 1}}}}}
 
 
 @router.put("/models/{name}", status_code=201, response_model=ModelOut, openapi_extra=_BODY_DOC,
