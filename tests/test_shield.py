@@ -85,7 +85,7 @@ def test_unstick_moves_only_uavs_whose_last_move_was_refused():
 
 
 def test_an_altitude_band_keeps_learners_inside_it_and_masks_their_targets():
-    """Learners that take off outside the band never move away from it, and once in it never leave
+    """Learners that take off outside the band head straight for it, and once in it never leave
     it, exploring (epsilon 1) or greedy (epsilon 0); the target masks the same moves."""
     from services.env.observe import band_moves
 
@@ -101,13 +101,15 @@ def test_an_altitude_band_keeps_learners_inside_it_and_masks_their_targets():
         band = band_moves(obs, world.layout, cfg.size_z, (3, 4))
         assert not band[np.arange(world.n_agents), action.numpy()].any()
         assert np.array_equal(band, band_moves(torch.from_numpy(obs), world.layout, cfg.size_z, (3, 4)).numpy())
-        before = world.pos[:, 2].copy()
+        before, xy = world.pos[:, 2].copy(), world.pos[:, :2].copy()
         obs, *_ = world.step(action.numpy())
         z = world.pos[:, 2]
         assert not ((before < 3) & (z < before)).any() and not ((before > 4) & (z > before)).any()
+        outside = (before < 3) | (before > 4)  # outside the band a UAV only heads for it (or waits)
+        assert (world.pos[outside, :2] == xy[outside]).all()
         inside_since[(inside_since < 0) & (z >= 3) & (z <= 4)] = t
         assert ((z >= 3) & (z <= 4))[inside_since >= 0].all()  # once in the band, never out of it
-    assert (inside_since >= 0).mean() > 0.8  # random climbing gets most of them there
+    assert (inside_since >= 0).all()  # every one got there
     top = torch.from_numpy(obs)[(world.pos[:, 2] == 4)]
     if len(top):
         blocked = learner.blocked(top)

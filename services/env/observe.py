@@ -124,16 +124,28 @@ def blocked_moves(obs, layout: ObsLayout):
     return blocked
 
 
-def band_moves(obs, layout: ObsLayout, size_z: int, band: tuple[int, int]):
-    """(..., 11) True for the vertical moves that would leave the altitude band ``(lo, hi)``: up at
-    or above ``hi``, down at or below ``lo``. Below the band a UAV may still climb into it, above it
-    descend, and horizontal moves are never blocked (they dodge obstacles within the band).
+#: outside the altitude band, the moves left: toward the band, or hover (never blocked)
+_ONLY_UP = np.ones(N_ACTIONS, dtype=bool)
+_ONLY_UP[[UP, HOVER]] = False
+_ONLY_DOWN = np.ones(N_ACTIONS, dtype=bool)
+_ONLY_DOWN[[DOWN, HOVER]] = False
 
-    Like ``blocked_moves`` it reads only the UAV's own position (the observation's last segment).
+
+def band_moves(obs, layout: ObsLayout, size_z: int, band: tuple[int, int]):
+    """(..., 11) True for the moves the altitude band ``(lo, hi)`` forbids. Inside the band: up at
+    ``hi`` and down at ``lo``. Below it every move but up (and hover), above it every move but down
+    (and hover): a UAV that starts outside the band goes straight to it, as greedy and lawnmower
+    climb to their survey altitude first, and waits (hovers) while that way is blocked.
+
+    Works on numpy arrays and torch tensors alike, and reads only the UAV's own position (the
+    observation's last segment), like ``blocked_moves``.
     """
     z = obs[..., layout.slices["position"].start + 2] * (size_z - 1)
     lo, hi = band
-    out = obs[..., :N_ACTIONS] != obs[..., :N_ACTIONS]  # all False, numpy or torch alike
+    out = obs[..., :N_ACTIONS] != obs[..., :N_ACTIONS]  # all False, in obs's library
     out[..., UP] = z >= hi - 0.5
     out[..., DOWN] = z <= lo + 0.5
-    return out
+    only_up, only_down = ((r if isinstance(obs, np.ndarray) else obs.new_tensor(r).bool())
+                          for r in (_ONLY_UP, _ONLY_DOWN))
+    below, above = (z < lo - 0.5)[..., None], (z > hi + 0.5)[..., None]
+    return (out & ~below & ~above) | (only_up & below) | (only_down & above)

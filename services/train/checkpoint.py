@@ -124,7 +124,8 @@ def load_policy(path: str | Path, cfg: WorldConfig) -> tuple[dict[str, torch.Ten
         differs.append(f"observation size: {obj['sizes'][0]} then, {layout.size} now")
     if differs:
         raise ConfigError(f"checkpoint: {path} does not fit scenario {cfg.name} ({'; '.join(differs)})")
-    band = tuple(obj.get("altitude_band", ()))
+    # the header's band; a resume file written before headers carried it still has its run's config
+    band = tuple(obj.get("altitude_band") or obj.get("train", {}).get("dqn", {}).get("altitude_band") or ())
     if "global" in obj:
         return {k: v.unsqueeze(0).expand(cfg.uavs, *v.shape).clone() for k, v in obj["global"].items()}, band
     stacked = obj["stacked"]

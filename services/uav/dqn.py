@@ -54,7 +54,7 @@ class DQNConfig:
     shield: bool = True  # never pick a move the observation shows blocked (acting and targets)
     srmb: bool = True  # False: plain DQN (the paper's DRL): no sorter, one regular buffer of both sizes
     common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)
-    altitude_band: tuple = ()  # (lo, hi): never climb above hi nor descend below lo (the camera's survey band)
+    altitude_band: tuple = ()  # (lo, hi): head for the band, then stay in it (the camera's survey band)
 
     def __post_init__(self) -> None:
         check(self)
