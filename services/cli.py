@@ -29,11 +29,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from services.train.evaluate import compare_table, evaluate, metrics_table, write_results
 
+    if args.checkpoint and args.policy:
+        raise ConfigError(f"policy: --policy {args.policy} and --checkpoint exclude each other (a checkpoint is "
+                          "evaluated as the 'dqn' policy, beside every baseline unless --no-baselines)")
     cfg = _scenario(args)
     console = Console(width=None if sys.stdout.isatty() else 120)
-    policy = "dqn" if args.checkpoint else args.policy
+    policy = "dqn" if args.checkpoint else args.policy or "greedy"
     results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint)
-    out = Path(args.out or f"runs/evaluate-{policy}-{cfg.name}-s{args.seed}")
+    name = policy
+    if args.checkpoint:  # one folder per checkpoint: a second evaluation never overwrites the first
+        ckpt = Path(args.checkpoint)
+        name = f"{ckpt.parent.name}-{ckpt.stem}" if ckpt.parent.name else ckpt.stem
+    out = Path(args.out or f"runs/evaluate-{name}-{cfg.name}-s{args.seed}")
     summary = write_results(out, cfg, policy, args.seed, results)
     title = f"{policy} on {cfg.name}: {args.episodes} episodes, seed {args.seed}, {cfg.uavs} UAVs"
     if args.checkpoint and not args.no_baselines:  # the trained swarm beside the baselines, same seeds
@@ -61,6 +68,9 @@ def cmd_render(args: argparse.Namespace) -> int:
     from services.env.world import World
     from services.uav.policies import make_policy
 
+    if Path(args.out).suffix.lower() != ".gif":
+        raise ConfigError(f"out: {args.out!r}: render writes a GIF animation (and a PNG of the last frame); "
+                          "name it .gif")
     cfg = _scenario(args)
     metrics = record_episode(World(cfg), make_policy(args.policy, cfg, args.seed), args.seed,
                              Path(args.out), every=args.every)
@@ -182,9 +192,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="evaluate a baseline policy: metrics table + JSON/CSV")
     scenario_args(ev)
-    ev.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
+    ev.add_argument("--policy", choices=sorted(POLICIES), help="a baseline (default greedy); not with --checkpoint")
     ev.add_argument("--episodes", type=positive_int, default=3)
-    ev.add_argument("--out", help="output folder (default runs/evaluate-POLICY-SCENARIO-sSEED)")
+    ev.add_argument("--out", help="output folder (default runs/evaluate-POLICY-SCENARIO-sSEED, or "
+                                  "runs/evaluate-RUN-CHECKPOINT-SCENARIO-sSEED)")
     ev.add_argument("--picture", action="store_true", help="also render the first episode (PNG + GIF)")
     ev.add_argument("--checkpoint", help="a trained swarm (model.pt): epsilon 0, beside the baselines")
     ev.add_argument("--no-baselines", action="store_true", help="with --checkpoint: skip the baselines")

@@ -23,6 +23,9 @@ def dreus(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     (["evaluate", "--scenario", "tiny", "--set", "layers"], "layers: an override must look like field=value"),
     (["evaluate", "--scenario", "nowhere"], "scenario: unknown preset 'nowhere'"),
     (["frobnicate"], "invalid choice: 'frobnicate'"),
+    (["evaluate", "--policy", "greedy", "--checkpoint", "deploy/models/small-fedavg.pt"],
+     "--policy greedy and --checkpoint exclude each other"),
+    (["render", "--scenario", "tiny", "--out", "x.mp4"], "render writes a GIF"),
 ])
 def test_bad_arguments_print_one_line_and_exit_2(args, needle):
     result = dreus(*args)
@@ -80,3 +83,15 @@ def test_mobility_fit_rejects_a_malformed_csv_naming_row_and_column(tmp_path):
     assert result.returncode == 2
     assert "row" in result.stderr and "latitude" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_two_checkpoints_evaluate_into_two_folders(tmp_path):
+    shipped = Path(__file__).resolve().parents[1] / "deploy" / "models" / "small-fedavg.pt"
+    for run in ("run-a", "run-b"):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "model.pt").write_bytes(shipped.read_bytes())
+        result = dreus("evaluate", "--checkpoint", f"{run}/model.pt", "--scenario", "small", "--episodes", "1",
+                       "--no-baselines", cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+    folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
+    assert folders == ["evaluate-run-a-model-small-s0", "evaluate-run-b-model-small-s0"]
