@@ -1,6 +1,6 @@
 """``dreus up``: the whole swarm as separate OS processes on this machine.
 
-Starts a router (unless one is given), the swarm database (REST API, tokens in ``OUT/tokens.txt``
+Starts a router (unless one is given), the swarm database (REST API, tokens in ``OUT/tokens.yaml``
 unless ``DREUS_DB_TOKENS`` is set; the env reports covered cells and damage to it through an
 outbox), the perception chain (``--perception real``: the env renders every UAV's camera, a queue
 manager and one worker per stage, ``--detectors`` of them for detection, turn the frames into
@@ -109,16 +109,21 @@ def start_router(logs: Path) -> tuple[Service, str]:
 
 def db_tokens(out: Path) -> dict[str, str]:
     """API tokens for this run's database: ``DREUS_DB_TOKENS`` if set, else fresh ones written to
-    ``out/tokens.txt`` (mode 0600). Returns what to add to the db process's environment."""
+    ``out/tokens.yaml`` (mode 0600) in the format ``dreus db serve --tokens`` reads, so the same
+    file serves a later ``db serve --no-bus`` over this run's database. Returns what to add to the
+    db process's environment."""
     import os
     import secrets
+
+    import yaml
 
     if os.environ.get("DREUS_DB_TOKENS"):
         return {}
     tokens = {role: secrets.token_urlsafe(24) for role in ("admin", "responder", "reader")}
-    path = out / "tokens.txt"
+    path = out / "tokens.yaml"
     path.touch(mode=0o600)
-    path.write_text("".join(f"{role}: {tok}\n" for role, tok in tokens.items()))
+    path.write_text(yaml.safe_dump({"tokens": [{"name": role, "role": role, "token": tok}
+                                               for role, tok in tokens.items()]}, sort_keys=False))
     return {"DREUS_DB_TOKENS": ",".join(f"{role}:{role}:{tok}" for role, tok in tokens.items())}
 
 
@@ -265,7 +270,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
         db_svc, db_url = start_db(m, ground, scen)
         services.append(db_svc)
         outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
-        console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.txt'} unless DREUS_DB_TOKENS)")
+        console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.yaml'} unless DREUS_DB_TOKENS)")
     if m.perception == "sim":
         outbox.append("--sightings")
     elif m.perception == "real":

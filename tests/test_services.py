@@ -150,7 +150,15 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
         assert conn.execute("SELECT COUNT(*) FROM survivors").fetchone()[0] > 0  # from simulated sightings
     with sqlite3.connect(out / "env-outbox.sqlite") as conn:
         assert conn.execute("SELECT COUNT(*) FROM outbox").fetchone()[0] == 0  # and the database acked them
-    assert "reader:" in (out / "tokens.txt").read_text() and (out / "tokens.txt").stat().st_mode & 0o077 == 0
+    assert (out / "tokens.yaml").stat().st_mode & 0o077 == 0
+    from services.db.auth import AuthConfig
+
+    auth = AuthConfig.from_file(out / "tokens.yaml")  # the format db serve --tokens reads
+    import yaml
+
+    entries = yaml.safe_load((out / "tokens.yaml").read_text())["tokens"]
+    reader = next(t["token"] for t in entries if t["role"] == "reader")
+    assert auth.authenticate(reader).role == "reader"
 
 
 def test_dreus_up_with_real_perception_fills_the_database_from_camera_frames(tmp_path):
