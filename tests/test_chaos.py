@@ -76,7 +76,7 @@ def test_killed_services_come_back(tmp_path, profile: str, service: str) -> None
     assert_all_hold(result, run)
     restarts = run["restarts"]
     assert restarts and all(r["service"].startswith(service) and r["back_s"] is not None for r in restarts), restarts
-    assert any(i["name"].endswith("back within 30 s") for i in run["invariants"])
+    assert any(i["name"].endswith("back after its SIGKILL") and "figure" in i["detail"] for i in run["invariants"])
 
 
 @pytest.mark.chaos

@@ -166,3 +166,25 @@ def test_check_record_names_the_key() -> None:
         rp.check_record(bad)
     with pytest.raises(ValueError, match="'writes'"):
         rp.write_report(Path("/nonexistent-never-written"), run, None)
+
+
+def test_a_slow_restart_is_a_figure_unless_strict():
+    """The README's collapsed-infrastructure run exited 1 for a restart of 5.22 s against a 5 s
+    bound: on 2 busy cores that is a figure, not a broken invariant; coming back at all is one."""
+    from services.chaos.run import ChaosConfig, invariants
+
+    class Hook:
+        def ticks_in(self, start: float, end: float) -> int:
+            return 1
+
+    rec = {"episodes": [{"t": 10.0, "uavs_alive": 3}], "writes": {w: {"produced": 0} for w in ("sightings", "cells",
+                                                                                                 "damage")},
+           "faults": [], "uavs": 3, "outbox_pending": 0, "rounds": {}, "returncode": 0,
+           "restarts": [{"service": "uav 2-2", "at_s": 1.0, "back_s": 5.22},
+                        {"service": "router", "at_s": 2.0, "back_s": None}]}
+    loose = {i["name"]: i for i in invariants(ChaosConfig(episodes=1), rec, Hook())}
+    assert loose["uav 2-2 back after its SIGKILL"]["ok"] and "over the 5 s figure" in loose[
+        "uav 2-2 back after its SIGKILL"]["detail"]
+    assert not loose["router back after its SIGKILL"]["ok"]  # never back: the invariant fails
+    strict = {i["name"]: i for i in invariants(ChaosConfig(episodes=1, strict_recovery=True), rec, Hook())}
+    assert not strict["uav 2-2 back within 5 s"]["ok"]

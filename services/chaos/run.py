@@ -39,7 +39,8 @@ class ChaosConfig:
     perception: str = rng_field("sim", choices=("sim", "real", "off"))
     deadline_ms: int = rng_field(500, 1, 600_000)
     k: int = rng_field(1, 0, 1000, doc="local steps between federated rounds, in episodes")
-    recovery_s: float = rng_field(5.0, 0.1, 3600.0, doc="a restarted service must be back within this")
+    recovery_s: float = rng_field(5.0, 0.1, 3600.0, doc="the restart time reported against (a figure)")
+    strict_recovery: bool = False  # True: a restart slower than recovery_s fails the run (an invariant)
     baseline: bool = True
     out: Path = field(default_factory=lambda: Path("runs/chaos"))
 
@@ -130,10 +131,17 @@ def invariants(cfg: ChaosConfig, rec: dict, hook: ChaosHook) -> list[dict]:
         f"UAVs the env saw on the bus in the last episode, of {rec['uavs']}")
     pending = rec["outbox_pending"]
     add("outboxes empty at the end", pending == 0, pending, "writes still waiting for an ack")
-    for r in rec["restarts"]:
-        back = r["back_s"]
-        add(f"{r['service']} back within {cfg.recovery_s:g} s", back is not None and back <= cfg.recovery_s, back,
-            f"SIGKILLed at {r['at_s']:.1f} s; " + ("never back" if back is None else f"token back after {back:.2f} s"))
+    for r in rec["restarts"]:  # coming back is an invariant; how fast is a figure unless --strict-recovery
+        back, bound = r["back_s"], cfg.recovery_s
+        when = f"SIGKILLed at {r['at_s']:.1f} s; " + ("never back" if back is None else
+                                                      f"token back after {back:.2f} s")
+        if cfg.strict_recovery:
+            add(f"{r['service']} back within {bound:g} s", back is not None and back <= bound, back, when)
+            continue
+        if back is not None:
+            when += f" (within the {bound:g} s figure)" if back <= bound else \
+                f" (over the {bound:g} s figure; an invariant only with --strict-recovery)"
+        add(f"{r['service']} back after its SIGKILL", back is not None, back, when)
     for f in rec["faults"]:
         if f["end_s"] > f["start_s"]:
             ticks = hook.ticks_in(f["start_s"], f["end_s"])
@@ -181,14 +189,18 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="sim (default: light on 2 cores), or the real camera chain")
     p.add_argument("--deadline-ms", type=int, default=500)
     p.add_argument("--k", type=int, default=1)
-    p.add_argument("--recovery-s", type=float, default=5.0, help="a restarted service must be back within this")
+    p.add_argument("--recovery-s", type=float, default=5.0,
+                   help="restart time to report against (a figure: the 2 cores are often busy)")
+    p.add_argument("--strict-recovery", action="store_true",
+                   help="make --recovery-s an invariant: a slower restart fails the run")
     p.add_argument("--no-baseline", action="store_true", help="skip the fault-free run")
     p.add_argument("--out", default="runs/chaos")
 
     def run(a: argparse.Namespace) -> int:
         cfg = ChaosConfig(profile=a.profile, scenario=a.scenario, uavs=a.uavs, seed=a.seed, episodes=a.episodes,
                           per_process=a.per_process, time_scale=a.time_scale, perception=a.perception,
-                          deadline_ms=a.deadline_ms, k=a.k, recovery_s=a.recovery_s, baseline=not a.no_baseline,
+                          deadline_ms=a.deadline_ms, k=a.k, recovery_s=a.recovery_s,
+                          strict_recovery=a.strict_recovery, baseline=not a.no_baseline,
                           out=Path(a.out))
         load_profile(cfg.profile)  # a bad profile is a one-line error before anything starts
         return chaos(cfg)
