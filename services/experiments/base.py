@@ -17,7 +17,7 @@ from services.common.config import ConfigError
 from services.env.config import load_scenario
 from services.env.world import World
 from services.experiments.measure import trace_episode
-from services.experiments.runs import ensure_run, read_rows, train_config
+from services.experiments.runs import ensure_run, finished, read_rows, run_key, train_config
 from services.train.trainer import TrainConfig
 from services.uav.policies import make_policy
 
@@ -124,9 +124,11 @@ class Context:
 
     def train(self, cfg: TrainConfig) -> tuple[Path, list[dict]]:
         """The run of ``cfg`` (trained now unless the store has it) and its episode rows."""
+        reused = finished(cfg, self.runs)
         self.console.log(
-            f"[bold]{self.name}[/]: run {cfg.world_config().uavs} UAVs, "
-            f"{cfg.aggregator.name} k {cfg.aggregator.k}, seed {cfg.seed}, {cfg.episodes} episodes"
+            f"[bold]{self.name}[/]: {'reusing the finished' if reused else 'training the'} run of "
+            f"{cfg.world_config().uavs} UAVs, {cfg.aggregator.name} k {cfg.aggregator.k}, seed {cfg.seed}, "
+            f"{cfg.episodes} episodes ({run_key(cfg)})"
         )
         folder = ensure_run(cfg, self.runs, self.console)
         rows = read_rows(folder)[: cfg.episodes]

@@ -122,6 +122,11 @@ def _finished(folder: Path, cfg: TrainConfig) -> bool:
     return len(read_rows(folder)) >= cfg.episodes and (folder / "model.pt").exists()
 
 
+def finished(cfg: TrainConfig, root: Path) -> bool:
+    """Whether the store under ``root`` already holds a finished run of ``cfg`` (nothing to train)."""
+    return _finished(Path(root) / run_key(cfg), cfg)
+
+
 def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None) -> Path:
     """The folder of a finished run of ``cfg`` under ``root``: reused, resumed or trained from scratch.
 
