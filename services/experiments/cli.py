@@ -130,8 +130,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
             console,
         )
         sections = paths["md"].read_text().split("## ", 2)
-        if len(sections) > 1:
-            console.print(sections[1])  # the claims table
+        if len(sections) > 1:  # the claims table, as text: no image links, no rich markup in it
+            claims = "\n".join(line for line in sections[1].splitlines() if not line.startswith("!["))
+            console.print(claims.rstrip() + "\n", markup=False, highlight=False)
         console.print("report: " + "  ".join(str(v) for v in paths.values()))
         return 0
 
