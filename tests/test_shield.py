@@ -134,3 +134,42 @@ def test_a_checkpoint_trained_in_a_band_is_evaluated_in_it(tmp_path):
         z = world.pos[:, 2]
         entered |= (z >= 2) & (z <= 3)
         assert ((z >= 2) & (z <= 3))[entered].all()
+
+
+def _rigged(world: World, cfg: DQNConfig, favourite: int) -> BatchedDQN:
+    """A learner whose networks rate ``favourite`` far above every other move, whatever it sees."""
+    learner = BatchedDQN(world.n_agents, world.layout, world.cfg.size_z, cfg, seed=0)
+    last = max(int(k[1:]) for k in learner.params if k.startswith("b"))
+    with torch.no_grad():
+        for params in (learner.params, learner.target):
+            params[f"b{last}"].zero_()
+            params[f"b{last}"][:, favourite] = 1000.0
+    return learner
+
+
+def test_the_shield_holds_at_epsilon_0_even_for_the_favourite_move():
+    """Every UAV at the ceiling, every network preferring 'up' (into the boundary): at epsilon 0 the
+    shielded learner never picks it; unshielded it always does."""
+    cfg = load_scenario("small", uavs=8, buildings=0, debris=0)
+    world = World(cfg, seed=1)
+    world.reset(seed=1)
+    top = np.stack([np.arange(8) * 2 + 1, np.full(8, 3), np.full(8, cfg.size_z - 1)], axis=1)
+    world.place_uavs(top)
+    obs = torch.from_numpy(world.observe())
+    shielded = _rigged(world, DQNConfig(), favourite=0).act(obs, epsilon=0.0)
+    assert (shielded != 0).all()
+    assert (_rigged(world, DQNConfig(shield=False), favourite=0).act(obs, epsilon=0.0) == 0).all()
+
+
+def test_the_bootstrap_target_takes_its_max_over_allowed_moves_only():
+    cfg = load_scenario("small", uavs=8, buildings=0, debris=0)
+    world = World(cfg, seed=1)
+    world.reset(seed=1)
+    top = np.stack([np.arange(8) * 2 + 1, np.full(8, 3), np.full(8, cfg.size_z - 1)], axis=1)
+    world.place_uavs(top)
+    obs = torch.from_numpy(world.observe()).unsqueeze(1)  # [A, 1, D]: one next state per agent
+    for double in (False, True):
+        masked = _rigged(world, DQNConfig(double=double), favourite=0).next_values(obs)
+        free = _rigged(world, DQNConfig(double=double, shield=False), favourite=0).next_values(obs)
+        assert (free > 900).all()  # unshielded, the blocked favourite sets the value
+        assert (masked.abs() < 100).all()  # shielded, it is the best of the allowed moves (small)

@@ -167,6 +167,22 @@ class BatchedDQN:
             for k, v in self.params.items():
                 self.target[k].copy_(v)
 
+    @torch.no_grad()
+    def next_values(self, next_obs: Tensor) -> Tensor:
+        """The bootstrap value [A, B] of next states [A, B, D]: the target network's value of the move
+        the policy would take there, so with the shield (or a band) the max is over allowed moves
+        only (Double DQN: the online network picks the move, the target values it)."""
+        next_target = qnet.forward(self.target, next_obs)
+        blocked = self.blocked(next_obs)
+        if blocked is not None:  # the value of the next state is that of a move it would take
+            next_target = next_target.masked_fill(blocked, -torch.inf)
+        if not self.cfg.double:
+            return next_target.max(dim=2).values
+        online = qnet.forward(self.params, next_obs)
+        if blocked is not None:
+            online = online.masked_fill(blocked, -torch.inf)
+        return next_target.gather(2, online.argmax(dim=2, keepdim=True)).squeeze(2)
+
     def _loss(self) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
         """Each agent's Huber loss on a fresh batch of its own replay: (per_agent, live, q, from_srmb)."""
         c = self.cfg
@@ -176,19 +192,7 @@ class BatchedDQN:
         obs, action, reward, next_obs, done, from_srmb = self.replay.sample(c.batch_size, self.sigma, self.generator)
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
-            next_target = qnet.forward(self.target, next_obs)
-            blocked = self.blocked(next_obs)
-            if blocked is not None:  # the value of the next state is that of a move it would take
-                next_target = next_target.masked_fill(blocked, -torch.inf)
-            if c.double:
-                online = qnet.forward(self.params, next_obs)
-                if blocked is not None:
-                    online = online.masked_fill(blocked, -torch.inf)
-                best = online.argmax(dim=2, keepdim=True)
-                next_q = next_target.gather(2, best).squeeze(2)
-            else:
-                next_q = next_target.max(dim=2).values
-            y = reward + c.gamma * (~done) * next_q
+            y = reward + c.gamma * (~done) * self.next_values(next_obs)
         per_agent = torch.nn.functional.huber_loss(q, y, reduction="none", delta=c.huber_delta).mean(dim=1)
         return per_agent, live, q, from_srmb
 
