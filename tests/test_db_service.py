@@ -92,8 +92,8 @@ def test_sightings_from_an_outbox_land_once_and_are_served_over_rest_and_the_bus
         result = json.loads(out.strip().splitlines()[-1])
         assert sender.returncode == 0 and result["pending"] == 0 and result["acked"] == 3000
         ids = committed(tmp_path / "db.sqlite")
-        truth = set(truth_ids(tmp_path))
-        assert len(ids) == len(set(ids)) == 3000 and set(ids) == truth
+        truth = truth_ids(tmp_path)
+        assert sorted(ids) == sorted(truth) and len(truth) == 3000  # each sent sighting committed exactly once
         page = httpx.get(f"{url}/survivors", params={"limit": 500},
                          headers={"Authorization": f"Bearer {READER}"}).json()
         assert 40 <= page.get("total", -1) <= 60, page  # 40 people; faceless first sightings may add a few
@@ -122,14 +122,18 @@ def test_sigkill_during_ingestion_loses_no_acknowledged_sighting(router, tmp_pat
             pending = {r[0] for r in conn.execute("SELECT write_id FROM outbox")}
         acked = set(put) - pending  # acked before the kill: the database is gone
         assert len(acked) > 1000
-        assert acked <= set(committed(path)), "an acknowledged sighting was lost"
+        at_kill = set(committed(path))
+        assert acked <= at_kill, "an acknowledged sighting was lost"
+        unacked_but_committed = pending & at_kill  # the sender will resend these: each must be a duplicate
         time.sleep(1.0)  # the sender keeps putting and resending into the void
         db, url = start_db(router, "m2", path, log)
         out, _ = sender.communicate(timeout=120)
         assert sender.returncode == 0, out
         ids = committed(path)
-        assert len(ids) == len(set(ids)) == 12_000  # everything, once
-        assert metrics(url)["dreus_db_duplicates"] >= 0
+        made = truth_ids(tmp_path)  # every sighting the sender made, the ones after the kill too
+        assert sorted(ids) == sorted(made) and len(made) == 12_000  # everything, once
+        # what was committed but not acked at the kill came back and was recognised, not applied again
+        assert metrics(url)["dreus_db_duplicates"] >= len(unacked_but_committed)
     finally:
         stop(sender)
         stop(db)

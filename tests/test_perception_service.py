@@ -110,8 +110,6 @@ def test_frames_through_the_stage_workers_become_sightings_in_the_database(route
     assert len(tracks[0]) >= 4 and len(tracks[1]) >= 4 and len(tracks[2]) >= 1, tracks
     assert any(u == 2 and faced for u, _, faced in got)
     assert rows(dbfile, "SELECT count(*) FROM survivor_encodings")[0][0] >= 1
-    ids = rows(dbfile, "SELECT write_id FROM sightings")
-    assert len(ids) == len(set(ids))
     assert manager.returncode == 0
 
 
