@@ -188,3 +188,32 @@ def test_a_slow_restart_is_a_figure_unless_strict():
     assert not loose["router back after its SIGKILL"]["ok"]  # never back: the invariant fails
     strict = {i["name"]: i for i in invariants(ChaosConfig(episodes=1, strict_recovery=True), rec, Hook())}
     assert not strict["uav 2-2 back within 5 s"]["ok"]
+
+
+def _db(path: Path, tables: dict[str, tuple[str, list[tuple]]]) -> None:
+    import sqlite3
+
+    with sqlite3.connect(path) as conn:
+        for name, (cols, rows) in tables.items():
+            conn.execute(f"CREATE TABLE {name} ({cols})")
+            if rows:
+                conn.executemany(f"INSERT INTO {name} VALUES ({','.join('?' * len(rows[0]))})", rows)
+
+
+def test_the_write_invariants_catch_a_lost_a_foreign_a_doubled_and_a_refused_write(tmp_path):
+    """The harness must not grade itself: hand-made outbox and database files with one write lost,
+    one applied that no producer made, one sighting stored twice and one dead-lettered."""
+    from services.chaos.invariants import writes
+
+    key = "dreus/m1/sightings/env/0"
+    _db(tmp_path / "env-outbox.sqlite", {"ledger": ("write_id TEXT, key TEXT", [(w, key) for w in "abcd"]),
+                                         "outbox": ("write_id TEXT", [("d",)])})
+    _db(tmp_path / "dreus.sqlite", {
+        "applied_writes": ("write_id TEXT, kind TEXT", [("a", "sighting"), ("b", "sighting"), ("x", "sighting"),
+                                                         ("c", "dead")]),
+        "dead_letters": ("write_id TEXT", [("c",)]),
+        "sightings": ("write_id TEXT", [("a",), ("b",), ("b",), ("x",)])})
+    result, pending = writes(tmp_path)
+    s = result["sightings"]
+    assert (s["produced"], s["committed"], s["dead_letters"], s["lost"]) == (4, 2, 1, 1)  # d lost, c refused
+    assert s["duplicates"] == 2 and pending == 1  # x from nowhere, b stored twice; d still in the outbox

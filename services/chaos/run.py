@@ -121,6 +121,8 @@ def invariants(cfg: ChaosConfig, rec: dict, hook: ChaosHook) -> list[dict]:
             add(f"no {what} write lost", w["lost"] == 0, w["lost"],
                 f"{w['produced']} produced, {w['committed']} committed, {w['dead_letters']} dead-lettered")
             add(f"no {what} write applied twice", w["duplicates"] == 0, w["duplicates"], "by write id")
+            add(f"no {what} write refused", w["dead_letters"] == 0, w["dead_letters"],
+                "faults delay and drop messages; none should make the database refuse a write")
     end = rec["episodes"][-1]["t"] if rec["episodes"] else 0.0
     late = [f["label"] for f in rec["faults"] if f["end_s"] > end]
     add("every fault ended before the mission did", not late, len(late),
