@@ -53,12 +53,12 @@ def rows(ing: Ingestor, table) -> int:
 
 @pytest.mark.parametrize(("write", "tag"), [
     (sighting(x=1e300), "outside_grid"), (sighting(y=-0.5), "outside_grid"), (sighting(x=float("nan")), "outside_grid"),
-    (sighting(t=1e300), "bad_time"), (sighting(t=5000.0), "ahead_of_clock"), (sighting(t=float("inf")), "bad_time"),
+    (sighting(t=1e300), "bad_time"), (sighting(t=1e6), "far_ahead_of_clock"), (sighting(t=float("inf")), "bad_time"),
     (sighting(uav=10), "unknown_uav"),
-    (sighting(tick=2**63 - 1), "bad_tick"), (cells(episode=2**32 - 1), "ahead_of_clock"),
+    (sighting(tick=2**63 - 1), "bad_tick"), (cells(episode=2**32 - 1), "far_ahead_of_clock"),
     (cells(idx=(24 * 24,)), "outside_grid"), (cells(tick=2**63 - 1), "bad_tick"), (damage(severity=4), "bad_severity"),
     (damage(severity=0), "bad_severity"), (damage(x=24), "outside_grid"), (state(z=6), "outside_grid"),
-    (state(uav=99), "unknown_uav"), (state(episode=9), "ahead_of_clock")])
+    (state(uav=99), "unknown_uav"), (state(episode=500), "far_ahead_of_clock")])
 def test_nonsense_is_refused_dead_lettered_acked_and_changes_nothing(ing, write, tag):
     ing.apply([cells(), sighting(t=2.0)])  # the mission's clock: tick 1, episode 0, 2 s
     before = (ing.clock.tick, ing.clock.episode, ing.clock.time_s, len(ing.known), ing.map_last.copy())
@@ -81,9 +81,20 @@ def test_a_database_started_late_takes_the_mission_clock_from_its_first_write(in
     late = sighting(t=10_000.0, tick=5000)
     assert ing.apply([late]) == {("uav", "1"): [late.msg.write_id]} and rows(ing, m.Sighting) == 1
     assert ing.clock.known and ing.clock.tick == 5000 and ing.clock.time_s == 10_000.0
-    leap = sighting(t=10_000.0 + 10 * LIMITS.time_slack_s, tick=5001)
+    leap = sighting(t=10_000.0 + 100 * LIMITS.time_slack_s, tick=5001)
     ing.apply([leap])
-    assert rows(ing, m.Sighting) == 1 and ing.stats()["rejected_sighting_ahead_of_clock"] == 1
+    assert rows(ing, m.Sighting) == 1 and ing.stats()["rejected_sighting_far_ahead_of_clock"] == 1
+
+
+def test_a_write_a_little_ahead_after_an_outage_waits_unacked_for_the_clock(ing):
+    """The database missed the Ticks of an outage; the outboxes resend what waited, a few episodes
+    ahead of its clock. Nothing real is refused: held back (not acked), then taken."""
+    ing.apply([cells(tick=1), sighting(t=2.0)])
+    later = sighting(t=2.0 + 3 * LIMITS.time_slack_s, tick=1 + 3 * LIMITS.tick_slack)
+    assert ing.apply([later]) == {} and ing.stats()["deferred_sighting_ahead_of_clock"] == 1
+    assert rows(ing, m.DeadLetter) == 0 and rows(ing, m.Sighting) == 1
+    ing.clock.advance(later.msg.tick, 0, later.msg.time_s)  # the env's next Tick
+    assert ing.apply([later]) == {("uav", "1"): [later.msg.write_id]} and rows(ing, m.Sighting) == 2
 
 
 def test_ticks_of_another_mission_or_leaping_ahead_are_refused():
@@ -96,7 +107,9 @@ def test_ticks_of_another_mission_or_leaping_ahead_are_refused():
     other = codec.Tick(schema=1, mission="m2", tick=101, episode=1, world_time_s=1e12)
     assert admit.tag(admit.tick_problem(other, "m1", LIMITS, clock)) == "other_mission"
     leap = codec.Tick(schema=1, mission="m1", tick=101, episode=1, world_time_s=1e12)
-    assert admit.tag(admit.tick_problem(leap, "m1", LIMITS, clock)) == "ahead_of_clock"
+    assert admit.tag(admit.tick_problem(leap, "m1", LIMITS, clock)) == "far_ahead_of_clock"
+    outage = codec.Tick(schema=1, mission="m1", tick=100 + 5 * LIMITS.tick_slack, episode=9, world_time_s=4000.0)
+    assert admit.tick_problem(outage, "m1", LIMITS, clock) is None  # ticks after an outage move the clock on
     on_time = codec.Tick(schema=1, mission="m1", tick=100 + LIMITS.tick_slack, episode=3, world_time_s=600.0)
     assert admit.tick_problem(on_time, "m1", LIMITS, clock) is None  # a restarted env, two episodes on
     assert admit.tag(admit.tick_problem(codec.Tick(schema=1, mission="m1", tick=2**60), "m1", LIMITS,

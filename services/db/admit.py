@@ -10,6 +10,12 @@ admitted). Each reason starts with a stable tag (``outside_grid``, ``ahead_of_cl
 which refusals are counted. The ingester dead-letters what is refused, with the reason, and acks
 it, so its sender stops resending. Before the clock is known (a fresh database, perhaps started
 after the mission) only absolute bounds apply, so the first write or ``Tick`` sets it.
+
+Ahead of the clock is two cases. A little ahead (more than ``EPISODE_WINDOW`` episodes, but less
+than ``FAR_EPISODES``) happens after an outage: the database missed the Ticks while the writes
+waited in their outboxes, and the resends may arrive before the next Tick. Such a write is only
+*deferred* (``DEFERRABLE``): not acked, so its sender resends it and it is taken once the clock
+has caught up; nothing real is lost. Far ahead is nonsense and refused.
 """
 
 from __future__ import annotations
@@ -22,6 +28,10 @@ from services.common import codec
 
 #: where a write's clock may lead the mission's (a whole episode, for queues and a restarted env)
 EPISODE_WINDOW = 2
+#: ahead of the clock by more than this many episodes is nonsense, not an outage: refused
+FAR_EPISODES = 100
+#: reasons that mean "not yet": the write is held back unacked (its outbox resends it), never refused
+DEFERRABLE = ("ahead_of_clock",)
 #: no tick or world time is ever this large (570 million years of 2 s steps; 30,000 years): refused
 #: even before the clock is known
 MAX_TICK = 2**53
@@ -74,13 +84,14 @@ def _ahead(lim: Limits, clock: Clock, tick: int, episode: int | None = None, tim
         return f"bad_time: time {time_s:g} s is past {MAX_TIME_S:g} s"
     if not clock.known:
         return None
-    if tick > clock.tick + lim.tick_slack:
-        return f"ahead_of_clock: tick {tick} is more than {lim.tick_slack} past the mission's {clock.tick}"
-    if episode is not None and episode > clock.episode + EPISODE_WINDOW:
-        return f"ahead_of_clock: episode {episode} is more than {EPISODE_WINDOW} past the mission's {clock.episode}"
-    if time_s is not None and time_s > clock.time_s + lim.time_slack_s:
-        return f"ahead_of_clock: time {time_s:g} s is more than {lim.time_slack_s:g} s past the mission's " \
-               f"{clock.time_s:g} s"
+    far = FAR_EPISODES / EPISODE_WINDOW  # the far bounds, as multiples of the window's
+    for what, value, now, slack in (("tick", tick, clock.tick, lim.tick_slack),
+                                    ("episode", episode, clock.episode, EPISODE_WINDOW),
+                                    ("time", time_s, clock.time_s, lim.time_slack_s)):
+        if value is None or value <= now + slack:
+            continue
+        tag = "far_ahead_of_clock" if value > now + far * slack else "ahead_of_clock"
+        return f"{tag}: {what} {value:g} is more than {slack:g} past the mission's {now:g}"
     return None
 
 
@@ -119,7 +130,10 @@ def tick_problem(msg: Any, mission: str, lim: Limits, clock: Clock) -> str | Non
     """Why a ``Tick`` cannot move this mission's clock: another mission's, or a leap past it."""
     if msg.mission != mission:
         return f"other_mission: a tick of {msg.mission!r}, not {mission!r}"
-    return _ahead(lim, clock, msg.tick, msg.episode, msg.world_time_s)
+    reason = _ahead(lim, clock, msg.tick, msg.episode, msg.world_time_s)
+    # the env's Ticks are the clock: after an outage they are ahead of what the database last saw,
+    # and they are how it catches up; only nonsense (far ahead, absurd) is refused
+    return None if reason and tag(reason) in DEFERRABLE else reason
 
 
 def tag(reason: str) -> str:

@@ -158,16 +158,20 @@ class Ingestor:
         return acks
 
     def _admit(self, writes: list[Write]) -> tuple[list[Write], list[tuple[Write, str]]]:
-        """Split off the writes the mission cannot take (``admit.problem``), each with its reason."""
+        """Split off the writes the mission cannot take (``admit.problem``), each with its reason;
+        drop (unacked, to come back) those only a little ahead of the clock."""
         if self.limits is None:
             return writes, []
         ok, refused = [], []
         for w in writes:
             reason = admit.problem(w.kind, w.msg, self.limits, self.clock)
+            tag = reason and admit.tag(reason)
             if reason is None:
                 ok.append(w)
+            elif tag in admit.DEFERRABLE:  # not acked: its outbox resends it once the clock caught up
+                self.counts[f"deferred_{w.kind}_{tag}"] += 1
             else:
-                self.counts[f"rejected_{w.kind}_{admit.tag(reason)}"] += 1
+                self.counts[f"rejected_{w.kind}_{tag}"] += 1
                 refused.append((w, f"refused: {reason}"))
         return ok, refused
 
