@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.common.config import ConfigError, parse_override, positive_int
+from services.common.config import ConfigError, add_field_option, parse_override, positive_int
 
 
 class _Parser(argparse.ArgumentParser):
@@ -170,6 +170,43 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
                          "run the perception chain on an image or video: annotated copy + JSON")}
 
 
+def _train_parser(tr: argparse.ArgumentParser) -> None:
+    """``dreus train``'s options; the learner's come from ``DQNConfig`` (defaults, ranges, docs)."""
+    from services.uav.dqn import DQNConfig
+
+    tr.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a scenario field, e.g. --set debris=100 (repeatable)")
+    tr.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
+    tr.add_argument("--rpr", type=float, help="reward-to-penalty ratio (default: the scenario's)")
+    tr.add_argument("--episodes", type=positive_int, help="episodes to train (default 100; with --resume: to this)")
+    tr.add_argument("--seed", type=int, default=0, help="seeds the worlds, the learners and the aggregator")
+    tr.add_argument("--out", help="run folder (default runs/train-SCENARIO-AGGREGATOR-sSEED)")
+    tr.add_argument("--resume", metavar="RESUME_PT", help="continue a run exactly (optionally to --episodes)")
+    tr.add_argument("--checkpoint-every", type=positive_int, default=10, help="episodes between checkpoints")
+    tr.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg",
+                    help="federated aggregation (none: independent learners)")
+    tr.add_argument("--k", type=int, default=6, help="aggregate every K episodes")
+    tr.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
+    tr.add_argument("--weighted", action="store_true", help="FedAvg/FedMA weighted by experience")
+    for name, text in (("phi", ""), ("phi_every", ""), ("sigma", ""), ("lr", "Adam's learning rate"),
+                       ("gamma", "discount"), ("batch_size", "samples per gradient step"),
+                       ("train_freq", "environment steps between gradient steps"), ("target_update", ""),
+                       ("eps_decay_steps", ""), ("buffer_size", ""), ("srmb_size", "")):
+        add_field_option(tr, DQNConfig, name, help=text)
+    tr.add_argument("--hidden", type=int, nargs="+", default=list(DQNConfig.hidden),
+                    help=f"hidden layer widths (default {' '.join(map(str, DQNConfig.hidden))})")
+    tr.add_argument("--double", action="store_true", help="Double DQN targets")
+    tr.add_argument("--no-shield", action="store_true",
+                    help="let the learner pick moves its observation shows blocked (the paper's setting)")
+    tr.add_argument("--no-srmb", action="store_true", help="plain DQN: no sorter, no SRMB (the paper's DRL, FDRL)")
+    tr.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
+                    help="outside the band a UAV heads straight for it; inside it stays between LO and HI "
+                         "(the camera's survey band)")
+    tr.add_argument("--tensorboard", metavar="DIR", help="also write the per-episode scalars as TensorBoard events")
+    tr.set_defaults(func=cmd_train)
+
+
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     import importlib
 
@@ -188,12 +225,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         sp.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
         sp.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a scenario field, e.g. --set uavs=50 (repeatable)")
-        sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--seed", type=int, default=0, help="first episode's seed (episodes use seed, seed+1, ...)")
 
     ev = sub.add_parser("evaluate", help="evaluate a baseline policy: metrics table + JSON/CSV")
     scenario_args(ev)
     ev.add_argument("--policy", choices=sorted(POLICIES), help="a baseline (default greedy); not with --checkpoint")
-    ev.add_argument("--episodes", type=positive_int, default=3)
+    ev.add_argument("--episodes", type=positive_int, default=3, help="episodes per policy")
     ev.add_argument("--out", help="output folder (default runs/evaluate-POLICY-SCENARIO-sSEED, or "
                                   "runs/evaluate-RUN-CHECKPOINT-SCENARIO-sSEED)")
     ev.add_argument("--picture", action="store_true", help="also render the first episode (PNG + GIF)")
@@ -203,56 +240,27 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     rd = sub.add_parser("render", help="write an animation (GIF) of one episode")
     scenario_args(rd)
-    rd.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
-    rd.add_argument("--out", default="episode.gif")
+    rd.add_argument("--policy", choices=sorted(POLICIES), default="greedy", help="the baseline to fly")
+    rd.add_argument("--out", default="episode.gif", help="the GIF to write (and a PNG of its last frame)")
     rd.add_argument("--every", type=positive_int, default=1, help="keep one frame in EVERY steps")
     rd.set_defaults(func=cmd_render)
 
-    tr = sub.add_parser("train", help="train the swarm (per-UAV DQN + SRMB, federated) in one process")
-    tr.add_argument("--scenario", default="small")
-    tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-    tr.add_argument("--uavs", type=int)
-    tr.add_argument("--rpr", type=float)
-    tr.add_argument("--episodes", type=positive_int)
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--out")
-    tr.add_argument("--resume", metavar="RESUME_PT", help="continue a run exactly (optionally to --episodes)")
-    tr.add_argument("--checkpoint-every", type=positive_int, default=10)
-    tr.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg")
-    tr.add_argument("--k", type=int, default=6, help="aggregate every K episodes")
-    tr.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
-    tr.add_argument("--weighted", action="store_true", help="FedAvg/FedMA weighted by experience")
-    tr.add_argument("--phi", type=float, default=0.75)
-    tr.add_argument("--phi-every", type=int, default=0, help="raise phi by delta every N episodes")
-    tr.add_argument("--sigma", type=float, default=0.66)
-    tr.add_argument("--lr", type=float, default=5e-4)
-    tr.add_argument("--gamma", type=float, default=0.95)
-    tr.add_argument("--batch-size", type=int, default=64)
-    tr.add_argument("--train-freq", type=int, default=4)
-    tr.add_argument("--target-update", type=int, default=500)
-    tr.add_argument("--eps-decay-steps", type=int, default=20_000)
-    tr.add_argument("--buffer-size", type=int, default=5000)
-    tr.add_argument("--srmb-size", type=int, default=2000)
-    tr.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
-    tr.add_argument("--double", action="store_true", help="Double DQN targets")
-    tr.add_argument("--no-shield", action="store_true",
-                    help="let the learner pick moves its observation shows blocked (the paper's setting)")
-    tr.add_argument("--no-srmb", action="store_true", help="plain DQN: no sorter, no SRMB (the paper's DRL, FDRL)")
-    tr.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
-                    help="the learners never climb above HI nor descend below LO (a survey band for the camera)")
-    tr.add_argument("--tensorboard", metavar="DIR", help="also write the per-episode scalars as TensorBoard events")
-    tr.set_defaults(func=cmd_train)
+    train_help = "train the swarm (per-UAV DQN + SRMB, federated) in one process"
+    if chosen in (["train"], [], ["-h"], ["--help"]):  # its options come from DQNConfig (imports torch)
+        _train_parser(sub.add_parser("train", help=train_help))
+    else:
+        sub.add_parser("train", help=train_help)
 
     mob = sub.add_parser("mobility", help="survivor mobility tools")
     mob_sub = mob.add_subparsers(dest="mobility_command", required=True, parser_class=_Parser)
     fit = mob_sub.add_parser("fit", help="fit per-disaster parameters from a Wang & Taylor (Dryad) CSV")
-    fit.add_argument("csv")
-    fit.add_argument("--out", required=True)
+    fit.add_argument("csv", help="the CSV (columns disaster.event, user.anon, latitude, longitude.anon, time)")
+    fit.add_argument("--out", required=True, help="the YAML of fitted parameters to write")
     fit.set_defaults(func=cmd_mobility_fit)
 
     ro = sub.add_parser("router", help="run the bus's Zenoh router (prints its endpoints as JSON)")
     ro.add_argument("--config", default=str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" /
-                                            "router.json5"))
+                                            "router.json5"), help="the router's Zenoh JSON5 configuration")
     ro.add_argument("--listen", nargs="+", metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (port 0: any)")
     ro.add_argument("--connect", nargs="+", metavar="ENDPOINT", help="other routers to chain to")
     ro.add_argument("--credentials", metavar="FILE", help="user:password lines; clients must log in "

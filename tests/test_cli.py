@@ -95,3 +95,27 @@ def test_two_checkpoints_evaluate_into_two_folders(tmp_path):
         assert result.returncode == 0, result.stderr
     folders = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert folders == ["evaluate-run-a-model-small-s0", "evaluate-run-b-model-small-s0"]
+
+
+def _options_without_help(parser, path):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _options_without_help(sub, [*path, name])
+        elif not isinstance(action, argparse._HelpAction) and not action.help:
+            yield " ".join(path) + " " + ("/".join(action.option_strings) or action.dest)
+
+
+def test_every_option_of_every_command_has_help_text():
+    import argparse
+
+    from services.cli import SERVICES, build_parser
+
+    missing = []
+    for command in [*SERVICES, "evaluate", "render", "train", "mobility", "router", "scenario"]:
+        parser = build_parser([command])  # each service's options are only built when it is chosen
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        missing += _options_without_help(sub.choices[command], [command])
+    assert missing == []

@@ -33,7 +33,7 @@ from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event, get_logger
-from services.common.process import shutdown_event
+from services.common.process import add_bus_args, shutdown_event
 
 STATE_FORMAT, STATE_VERSION = "dreus-aggregator", 1
 POLL_S = 0.05  # deadlines and republishing are seconds apart: 50 ms is ample and costs nothing
@@ -254,9 +254,8 @@ def _cmd(args: argparse.Namespace) -> int:
 def add_cli(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``dreus aggregator`` on ``subparsers``; values are checked by the configs (exit 2)."""
     ap = subparsers.add_parser("aggregator", help="run the federated aggregator service on the bus")
-    ap.add_argument("--mission", help="default $DREUS_MISSION or m1")
-    ap.add_argument("--router", nargs="+", metavar="EP", help="router endpoints (default $DREUS_ROUTER)")
-    ap.add_argument("--aggregator", choices=NAMES, default="fedavg")
+    add_bus_args(ap)
+    ap.add_argument("--aggregator", choices=NAMES, default="fedavg", help="the aggregation rule")
     ap.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
     ap.add_argument("--weighted", action="store_true", help="weight UAVs by their experience counts")
     ap.add_argument("--quorum", type=int, default=0, help="models per round (0: the UAVs alive)")

@@ -181,22 +181,22 @@ def chaos(cfg: ChaosConfig, console: Console | None = None) -> int:
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("chaos", help="a mission under a fault profile beside a fault-free run: invariants + report")
     p.add_argument("--profile", required=True, help="a profile name (deploy/faults/NAME.yaml) or a YAML path")
-    p.add_argument("--scenario", default="small")
-    p.add_argument("--uavs", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episodes", type=int, default=3)
-    p.add_argument("--per-process", type=int, default=2)
+    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=0, help="seeds the mission and the faults")
+    p.add_argument("--episodes", type=int, default=3, help="episodes of each mission")
+    p.add_argument("--per-process", type=int, default=2, help="UAVs per UAV process (attrition kills processes)")
     p.add_argument("--time-scale", type=float, default=1.0, help="multiply every fault's start and duration")
     p.add_argument("--perception", choices=("sim", "real", "off"), default="sim",
                    help="sim (default: light on 2 cores), or the real camera chain")
-    p.add_argument("--deadline-ms", type=int, default=500)
-    p.add_argument("--k", type=int, default=1)
+    p.add_argument("--deadline-ms", type=int, default=500, help="the env waits this long for actions each tick")
+    p.add_argument("--k", type=int, default=1, help="a federated round every K episodes")
     p.add_argument("--recovery-s", type=float, default=5.0,
                    help="restart time to report against (a figure: the 2 cores are often busy)")
     p.add_argument("--strict-recovery", action="store_true",
                    help="make --recovery-s an invariant: a slower restart fails the run")
     p.add_argument("--no-baseline", action="store_true", help="skip the fault-free run")
-    p.add_argument("--out", default="runs/chaos")
+    p.add_argument("--out", default="runs/chaos", help="the report, both runs' files and the figure go here")
 
     def run(a: argparse.Namespace) -> int:
         cfg = ChaosConfig(profile=a.profile, scenario=a.scenario, uavs=a.uavs, seed=a.seed, episodes=a.episodes,

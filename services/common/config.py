@@ -125,3 +125,27 @@ def preset_path(name_or_path: str, folder: Path, what: str) -> Path:
         known = sorted(p.stem for p in folder.glob("*.yaml"))
         raise ConfigError(f"{what}: unknown preset {name_or_path!r} (known: {', '.join(known)})")
     return candidate
+
+
+def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None, help: str = "",
+                     **kwargs: Any) -> None:
+    """``parser.add_argument`` for field ``name`` of dataclass ``cls``: the flag (``--name`` with
+    dashes), type, default, range and help all come from the field, so the command line never
+    re-declares a default the config already holds; ``help`` goes before the field's doc."""
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    meta = f.metadata or {}
+    doc = meta.get("doc") or ""
+    text = f"{help} ({doc})" if help and doc else help or doc
+    if meta.get("lo") is not None:
+        text += f" [{meta['lo']:g}, {meta['hi']:g}]"
+    text = f"{text} (default {default})".strip()
+    opts: dict[str, Any] = {"default": default, "help": text, "dest": name}
+    if isinstance(default, bool):
+        opts.update(action="store_true", default=default)
+    elif meta.get("choices"):
+        opts.update(choices=meta["choices"])
+    else:
+        opts.update(type=type(default))
+    opts.update(kwargs)
+    parser.add_argument(flag or "--" + name.replace("_", "-"), **opts)

@@ -26,7 +26,7 @@ from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event, get_logger
-from services.common.process import shutdown_event
+from services.common.process import add_bus_args, shutdown_event
 from services.db import admit
 from services.db.engine import check_url, open_db
 from services.db.http_guard import ConnectionLimits
@@ -277,16 +277,15 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     dsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
     s = dsub.add_parser("serve", help="ingest the swarm's writes from the bus and serve the REST API")
     s.add_argument("--db", default=DbServiceConfig.db, help="SQLAlchemy URL (sqlite:///FILE or postgresql+psycopg://...)")
-    s.add_argument("--mission", default=None)
-    s.add_argument("--router", nargs="+", metavar="ENDPOINT")
+    add_bus_args(s)
     s.add_argument("--scenario", default="small", help="the mission's preset (its grid size)")
-    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--host", default="127.0.0.1", help="REST address to listen on")
     s.add_argument("--port", type=int, default=8080, help="REST port (0: any free port)")
     s.add_argument("--tokens", default="", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
     s.add_argument("--cors", nargs="+", default=(), metavar="ORIGIN", help="browser origins allowed (none by default)")
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
-    s.add_argument("--batch-max", type=int, default=2000)
-    s.add_argument("--batch-wait-ms", type=int, default=50)
+    s.add_argument("--batch-max", type=int, default=2000, help="writes per transaction at most")
+    s.add_argument("--batch-wait-ms", type=int, default=50, help="wait this long for a batch to fill")
     s.add_argument("--cache-ms", type=int, default=500, help="serve list responses up to this old (0: never)")
     c = ConnectionLimits()
     s.add_argument("--header-timeout", type=float, default=c.header_timeout_s, metavar="S",
@@ -302,7 +301,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                         connections=ConnectionLimits(a.header_timeout, a.keepalive, a.max_connections,
                                                      a.max_per_client))))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
-    mg.add_argument("--db", default=DbServiceConfig.db)
+    mg.add_argument("--db", default=DbServiceConfig.db, help="SQLAlchemy URL of the database to migrate")
     mg.set_defaults(func=cmd_migrate)
     tk = dsub.add_parser("token", help="print a new random API token (for the tokens file)")
     tk.set_defaults(func=cmd_token)

@@ -25,7 +25,7 @@ from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
-from services.common.process import shutdown_event
+from services.common.process import add_bus_args, shutdown_event
 from services.env.actions import HOVER
 from services.env.config import load_scenario
 from services.env.sim_sightings import Identities
@@ -246,14 +246,13 @@ def main(bus_cfg: BusConfig, cfg: EnvServiceConfig, stop: threading.Event | None
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("env", help="run the world as a service on the bus (lockstep ticks)")
-    p.add_argument("--mission", default=None)
-    p.add_argument("--router", nargs="+", metavar="ENDPOINT")
-    p.add_argument("--scenario", default="small")
-    p.add_argument("--uavs", type=int)
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--deadline-ms", type=int, default=200)
-    p.add_argument("--wait-uavs", type=float, default=30.0)
+    add_bus_args(p)
+    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to run, then the mission is over")
+    p.add_argument("--seed", type=int, default=0, help="the first episode's world seed")
+    p.add_argument("--deadline-ms", type=int, default=200, help="wait this long for actions each tick; late = hover")
+    p.add_argument("--wait-uavs", type=float, default=30.0, help="seconds to wait for every UAV to be up at start")
     p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
     p.add_argument("--sightings", action="store_true",
                    help="with --outbox: also send simulated perception's sightings of detected survivors")

@@ -99,7 +99,7 @@ def run_experiment(
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="reproduce one of the paper's figures or tables: CSV, PNG, report.md")
-    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("name", choices=sorted(EXPERIMENTS), help="which figure or table")
     p.add_argument("--quick", action="store_true", help="a seconds-long smoke test on the tiny preset")
     p.add_argument("--uavs", type=positive_int, nargs="+", help="swarm sizes (default: the experiment's)")
     p.add_argument("--episodes", type=positive_int, nargs="+", help="training episodes: one count, or one per size")

@@ -28,7 +28,7 @@ from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, positive_int, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
-from services.common.process import shutdown_event
+from services.common.process import add_bus_args, shutdown_event
 from services.perception.pipeline import STAGES, Pipeline, PipelineConfig
 
 MANAGER_ROLE = "perception"
@@ -219,8 +219,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     ps = p.add_subparsers(dest="role", required=True, parser_class=type(p))
 
     def bus_args(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--mission", default=None)
-        sp.add_argument("--router", nargs="+", metavar="ENDPOINT")
+        add_bus_args(sp)
 
     def bus_cfg(a: argparse.Namespace) -> BusConfig:
         return BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None)
@@ -231,18 +230,18 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--per-uav", type=positive_int, default=2, help="frames of one UAV waiting at a stage")
     m.add_argument("--total", type=positive_int, default=64, help="frames waiting at a stage in all")
     m.add_argument("--resend-s", type=float, default=30.0, help="world seconds before a track is reported again")
-    m.add_argument("--stats-s", type=float, default=1.0)
+    m.add_argument("--stats-s", type=float, default=1.0, help="publish queue and latency statistics this often")
     m.set_defaults(func=lambda a: main_manager(bus_cfg(a), ManagerConfig(
         pipeline=PipelineConfig(per_uav=a.per_uav, total=a.total, resend_s=a.resend_s), outbox=a.outbox,
         stats_s=a.stats_s)))
 
     w = ps.add_parser("worker", help="one replica of one stage's models")
     bus_args(w)
-    w.add_argument("--stage", choices=STAGES, required=True)
+    w.add_argument("--stage", choices=STAGES, required=True, help="which stage of the chain this worker runs")
     w.add_argument("--replica", type=replica_arg, default=0,
                    help="this worker's number within its stage, or 'auto' (from the host name and pid: for scaled "
                         "containers)")
-    w.add_argument("--credits", type=positive_int, default=2)
-    w.add_argument("--threads", type=positive_int, default=2)
+    w.add_argument("--credits", type=positive_int, default=2, help="jobs the manager may have in flight here")
+    w.add_argument("--threads", type=positive_int, default=2, help="torch / OpenCV threads of this worker")
     w.set_defaults(func=lambda a: main_worker(bus_cfg(a), WorkerConfig(
         stage=a.stage, replica=a.replica, credits=a.credits, threads=a.threads)))

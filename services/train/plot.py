@@ -112,7 +112,7 @@ def plot_runs(runs: list[Path], out: Path, metrics: tuple[str, ...] = DEFAULT_ME
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plot", help="learning curves of training runs side by side (PNG + CSV)")
     p.add_argument("runs", nargs="+", help="run directories (each with metrics.jsonl)")
-    p.add_argument("--out", default="runs/plot.png")
+    p.add_argument("--out", default="runs/plot.png", help="the PNG to write (a CSV of each run's tail beside it)")
     p.add_argument("--metric", action="append", help=f"a metrics.jsonl column (repeatable; default {DEFAULT_METRICS})")
     p.add_argument("--smooth", type=positive_int, default=10, help="episodes in the trailing mean")
 

@@ -25,7 +25,7 @@ from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
 from services.common.logs import event
-from services.common.process import shutdown_event
+from services.common.process import add_bus_args, shutdown_event
 from services.env.config import load_scenario
 from services.env.observe import ObsLayout
 from services.train.checkpoint import load_policy
@@ -220,16 +220,15 @@ def main(bus_cfg: BusConfig, cfg: UavServiceConfig, stop: threading.Event | None
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("uav", help="fly UAV agents (own DQN + SRMB each) as a service on the bus")
     p.add_argument("--ids", required=True, help="UAV ids, e.g. 0-9 or 0,2,5-7")
-    p.add_argument("--mission", default=None)
-    p.add_argument("--router", nargs="+", metavar="ENDPOINT")
-    p.add_argument("--scenario", default="small")
-    p.add_argument("--uavs", type=int)
-    p.add_argument("--k", type=int, default=6)
+    add_bus_args(p)
+    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
+    p.add_argument("--k", type=int, default=6, help="send the local networks every K episodes")
     p.add_argument("--checkpoint", default="", help="start from a model checkpoint (model.pt)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds exploration (and, shared, the initial network)")
     p.add_argument("--no-learn", action="store_true", help="fly the policy without training it")
-    p.add_argument("--buffer-size", type=int, default=5000)
-    p.add_argument("--srmb-size", type=int, default=2000)
+    p.add_argument("--buffer-size", type=int, default=5000, help="regular replay per UAV")
+    p.add_argument("--srmb-size", type=int, default=2000, help="SRMB replay per UAV")
     p.add_argument("--submit", choices=("models", "gradients"), default="models",
                    help="send local networks (FedAvg, FedMA) or gradients at the global model (FedSGD)")
     p.add_argument("--eps-start", type=float, help="initial exploration (default 1, or 0.05 from a checkpoint)")
