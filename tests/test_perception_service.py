@@ -88,6 +88,8 @@ def test_frames_through_the_stage_workers_become_sightings_in_the_database(route
             bad = jpeg_frame(frames[0], 0, 5)
             bad.jpeg = b"\xff\xd8\xff\xe0" + bytes(400)
             bus.publish(bus.keys.uav(0, "camera"), bad)
+            # both counted before a replica is killed (the refusal of the one it holds would die with it)
+            assert wait_for(lambda: stats.last().get("perception", {}).get("bad_frames", 0) >= 2, 60), stats.last()
             workers["detect0"].send_signal(signal.SIGKILL)  # a replica dies mid-stream
             for tick in range(6, 10):
                 send(tick)
