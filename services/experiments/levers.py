@@ -97,6 +97,9 @@ def experiment(ctx: Context) -> Report:
     report.data["evaluations"] = {k: [{f: e[f] for f in ("seed", "coverage_pct", "survivors_found_pct", "collisions",
                                                           "steps_to_90", "altitude_share")} for e in eps]
                                   for k, eps in {**evals, **baselines}.items()}
+    report.notes.append("Scale: each lever is one run of a fifth of the paper's 1000 episodes on one seed, so that "
+                        "it fits in about 40 minutes here; a verdict is against the spread over the 5 held-out "
+                        "episodes. The paper method at 1000 episodes is in the `baselines` report.")
     report.notes.append("A lever measured and not kept: the survivor reward r_s x 4 (40, with RPR 8 so that a "
                         "collision still costs 5), 50 UAVs, seed 0, evaluated at episode 100 on the same held-out "
                         "seeds: coverage 58.1 ± 1.2 % and found 53.8 ± 0.8 % against the paper method's 58.5 ± 1.2 "
