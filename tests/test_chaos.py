@@ -71,7 +71,8 @@ def test_a_ground_station_outage_keeps_every_write_and_rounds_resume(tmp_path) -
 @pytest.mark.chaos
 @pytest.mark.parametrize("profile, service", [("router-crash", "router"), ("uav-attrition", "uav ")])
 def test_killed_services_come_back(tmp_path, profile: str, service: str) -> None:
-    result, report = chaos(tmp_path, profile, "--no-baseline")
+    # a mission long enough to outlast a restart (a UAV process imports torch again: ~11 s here)
+    result, report = chaos(tmp_path, profile, "--no-baseline", "--episodes", "16")
     run = report["run"]
     assert_all_hold(result, run)
     restarts = run["restarts"]
