@@ -77,7 +77,7 @@ def _headline_claim(ctx: Context, learned: list[dict], random: list[dict], n: in
     near = cov["mean"] >= 90 or found["mean"] >= 85
     return Claim(
         f"{n} UAVs after training: >= 97 % coverage and >= 90 % of survivors, fewer collisions "
-        "than random (the issue's target)",
+        "than random (ours: the headline target)",
         f"epsilon 0, {len(learned)} held-out episodes: coverage {pm(cov)} %, found {pm(found)} %, "
         f"collisions {pm(coll, 0)} vs random {pm(coll_r, 0)}",
         "agrees" if ok else "partly" if near else "differs",
@@ -359,13 +359,13 @@ def ahead_claims(learned: list[dict], policies: dict[str, list[dict]], n: int, n
             verdicts.append((label, margin_verdict(ours, theirs) if higher else margin_verdict(theirs, ours)))
         ahead = [label for label, v in verdicts if v == "agrees"]
         claims.append(Claim(
-            f"(the issue) with {n} UAVs {who} is ahead of {name} on coverage, survivors found and "
-            "steps to 90 % of both",
+            f"(ours, the bar for a learned swarm) with {n} UAVs {who} is ahead of {name} on coverage, "
+            "survivors found and steps to 90 % of both",
             "ahead by more than the spread on " + (", ".join(ahead) if ahead else "none") + "; "
             + ", ".join(f"{label}: {v}" for label, v in verdicts if v != "agrees"),
             "agrees" if len(ahead) == len(verdicts) else "differs" if not ahead else "partly"))
     coll = [e["collisions"] for e in learned], [e["collisions"] for e in policies["lawnmower"]]
-    claims.append(Claim(f"(the issue) with {n} UAVs {who} collides less than lawnmower",
+    claims.append(Claim(f"(ours) with {n} UAVs {who} collides less than lawnmower",
                         f"{pm(spread(coll[0]), 0)} vs {pm(spread(coll[1]), 0)}", margin_verdict(coll[1], coll[0])))
     return claims
 

@@ -224,7 +224,8 @@ def improved(ctx: Context) -> Report:
     both = (margin_verdict(reward["srmb-fdrl"], reward["drl"]), margin_verdict(cover["srmb-fdrl"], cover["drl"]))
     report.claims.append(
         Claim(
-            "(the issue) SRMB-FDRL beats plain independent DQN in reward and coverage on the same seeds",
+            "(ours, a faithful comparator) SRMB-FDRL beats plain independent DQN in reward and coverage on the "
+            "same seeds",
             f"reward higher on {wins_r}/{s} seeds, coverage higher on {wins_c}/{s} seeds "
             f"(by more than the seed spread: reward {both[0]}, coverage {both[1]})",
             "agrees" if both == ("agrees", "agrees") else "differs" if both == ("differs", "differs") else "partly",
