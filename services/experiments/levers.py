@@ -10,7 +10,9 @@ that does not help is reported as such. Levers so far:
   learned swarm spreads over every altitude: it covers the area, but below the survey altitude its
   camera sees one cell instead of nine, so it finds fewer survivors than greedy;
 - **no shield** beside the shielded run (the issue asks for it): the same band, learners free to
-  pick a move their observation shows blocked.
+  pick a move their observation shows blocked;
+- **the survey altitude only** (a band of one level): with two levels the swarm settled on the
+  upper one, where the camera's chance of a detection is lower.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ def levers(scenario: str) -> list[Lever]:
         Lever("paper method (SRMB-FDRL)", None),
         Lever(f"+ altitude band {z}-{z + 1}", "paper method (SRMB-FDRL)", band),
         Lever(f"+ altitude band {z}-{z + 1}, no shield", f"+ altitude band {z}-{z + 1}", {**band, "shield": False}),
+        Lever(f"+ altitude band {z}-{z} (the survey altitude only)", f"+ altitude band {z}-{z + 1}",
+              {"altitude_band": (z, z)}),
     ]
 
 
