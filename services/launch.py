@@ -192,7 +192,8 @@ class PerceptionProgress:
         elif self._rate is None:
             self._rate = (now, done)
         dropped = sum(st["dropped"] for st in stages.values())
-        return f"  perception {self.fps:.1f} fps, dropped {dropped}, sightings {self.last.get('sightings', 0)}"
+        return (f"  perception {self.fps:.1f} fps, frames {done} detected, dropped {dropped},"
+                f" sightings {self.last.get('sightings', 0)}")
 
 
 def perception_services(m: Mission, bus: list[str], sink: Callable[[str], None]) -> list[Service]:
@@ -310,22 +311,31 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     reader.start()
     failed = None
     try:
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console) as progress:
-            task = progress.add_task(f"mission {m.mission}: {world.uavs} UAVs on {world.name}", total=m.episodes,
-                                     last="starting")
+        # a bar needs a terminal wide enough for its text; otherwise one plain line per episode
+        plain = not console.is_terminal or console.width < 120
+        bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                       TextColumn("{task.fields[last]}"), TimeElapsedColumn(), console=console)
+        with contextlib.nullcontext(None) if plain else bar as progress:
+            title = f"mission {m.mission}: {world.uavs} UAVs on {world.name}"
+            task = progress.add_task(title, total=m.episodes, last="starting") if progress else None
+            shown = 0  # episodes already printed as plain lines
             next_text = 0.0  # the text reads the aggregator's log and asks the database: once a second is plenty
             while env.proc.poll() is None and failed is None:
                 time.sleep(0.2)
                 if hook:
                     hook.step()
-                if rows and time.monotonic() >= next_text:
+                if rows and time.monotonic() >= next_text and (progress or len(rows) > shown):
                     next_text = time.monotonic() + 1.0
                     r = rows[-1]
-                    progress.update(task, completed=len(rows), last=(
-                        f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%  found {r['survivors_found_pct']:.1f}%"
-                        f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"
-                        f"{db_counts(db_url) if db_url else ''}{seen.text()}"))
+                    text = (f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%"
+                            f"  found {r['survivors_found_pct']:.1f}%"
+                            f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"
+                            f"{db_counts(db_url) if db_url else ''}{seen.text()}")
+                    if progress:
+                        progress.update(task, completed=len(rows), last=text)
+                    else:
+                        shown = len(rows)
+                        print(f"{title}: episode {shown}/{m.episodes}  {text}", flush=True)
                 for s in services[:-1]:
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
@@ -334,12 +344,14 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
                         else:
                             failed = f"{s.name} died (exit code {s.proc.returncode})"
             reader.join(timeout=2)
-            progress.update(task, completed=len(rows))
+            if progress:
+                progress.update(task, completed=len(rows))
     except KeyboardInterrupt:
         failed = "interrupted"
     finally:
         if hook:
             hook.finished()
+        final_counts = (db_counts(db_url) if db_url else "") + seen.text()  # before the services stop
         for s in reversed(services):
             s.stop()
         if hook:
@@ -347,11 +359,13 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     (m.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if failed == "interrupted":
         return 130
+    summary = final_counts  # what the database and perception held at the end, printed whatever happened
     if failed or env.proc.returncode != 0 or len(rows) < m.episodes:
-        console.print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out})")
+        print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out}){summary}",
+              flush=True)
         return 1
-    console.print(f"mission {m.mission} complete: {len(rows)} episodes; last coverage {rows[-1]['coverage_pct']:.1f}%,"
-                  f" found {rows[-1]['survivors_found_pct']:.1f}% (logs and episodes.jsonl in {m.out})")
+    print(f"mission {m.mission} complete: {len(rows)} episodes; last coverage {rows[-1]['coverage_pct']:.1f}%,"
+          f" found {rows[-1]['survivors_found_pct']:.1f}%{summary} (logs and episodes.jsonl in {m.out})", flush=True)
     return 0
 
 

@@ -139,6 +139,9 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
                             text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "mission m1 complete: 2 episodes" in result.stdout
+    lines = result.stdout.splitlines()  # no tty: one plain line per episode, never cut, then the summary
+    assert any(line.startswith("mission m1: 3 UAVs on tiny: episode 1/2  tick ") for line in lines), result.stdout
+    assert "survivors " in next(line for line in lines if "complete" in line)
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows] == [0, 1] and rows[-1]["uavs_alive"] == 3
     assert '"round aggregated"' in (out / "aggregator.log").read_text()
