@@ -351,7 +351,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     finally:
         if hook:
             hook.finished()
-        final_counts = (db_counts(db_url) if db_url else "") + seen.text()  # before the services stop
+        # what the database and perception hold at the end (printed whatever happened), before they stop
+        final_counts = (db_counts(db_url) if db_url else "") + seen.text()
         for s in reversed(services):
             s.stop()
         if hook:
@@ -359,13 +360,13 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     (m.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if failed == "interrupted":
         return 130
-    summary = final_counts  # what the database and perception held at the end, printed whatever happened
     if failed or env.proc.returncode != 0 or len(rows) < m.episodes:
-        print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out}){summary}",
+        print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out}){final_counts}",
               flush=True)
         return 1
     print(f"mission {m.mission} complete: {len(rows)} episodes; last coverage {rows[-1]['coverage_pct']:.1f}%,"
-          f" found {rows[-1]['survivors_found_pct']:.1f}%{summary} (logs and episodes.jsonl in {m.out})", flush=True)
+          f" found {rows[-1]['survivors_found_pct']:.1f}%{final_counts} (logs and episodes.jsonl in {m.out})",
+          flush=True)
     return 0
 
 

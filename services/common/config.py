@@ -142,7 +142,7 @@ def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None,
     text = f"{text} (default {default})".strip()
     opts: dict[str, Any] = {"default": default, "help": text, "dest": name}
     if isinstance(default, bool):
-        opts.update(action="store_true", default=default)
+        opts["action"] = "store_true"
     elif meta.get("choices"):
         opts.update(choices=meta["choices"])
     else:

@@ -203,7 +203,7 @@ class Ingestor:
                                    payload=codec.encode(w.msg, check=False)))
                 s.add(m.AppliedWrite(write_id=w.write_id, kind="dead"))
         self.counts["dead_letters"] += 1
-        tag = reason.split(":", 2)[1].strip() if reason.startswith("refused:") else reason.split(":", 1)[0]
+        tag = admit.tag(reason.removeprefix("refused: "))  # an admission tag, or the exception's type
         if self._logged.due(tag):
             event(log, "write refused by the database (kept in dead_letters)", level=logging.ERROR,
                   write_id=w.write_id, kind=w.kind, reason=reason, refused_so_far=self.counts["dead_letters"])

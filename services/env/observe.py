@@ -149,3 +149,13 @@ def band_moves(obs, layout: ObsLayout, size_z: int, band: tuple[int, int]):
                           for r in (_ONLY_UP, _ONLY_DOWN))
     below, above = (z < lo - 0.5)[..., None], (z > hi + 0.5)[..., None]
     return (out & ~below & ~above) | (only_up & below) | (only_down & above)
+
+
+def forbidden_moves(obs, layout: ObsLayout, size_z: int, shield: bool = True, band: tuple = ()):
+    """(..., 11) the moves a learned policy never takes nor bootstraps from: those the observation
+    shows blocked (with ``shield``) and those the altitude ``band`` forbids; None when neither is on."""
+    blocked = blocked_moves(obs, layout) if shield else None
+    if band:
+        moves = band_moves(obs, layout, size_z, band)
+        blocked = moves if blocked is None else blocked | moves
+    return blocked

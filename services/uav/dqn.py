@@ -22,7 +22,7 @@ from torch import Tensor
 
 from services.common.config import check, rng_field
 from services.env.actions import N_ACTIONS
-from services.env.observe import ObsLayout, band_moves, blocked_moves
+from services.env.observe import ObsLayout, forbidden_moves
 from services.uav import qnet
 from services.uav.replay import Replay, SignificanceSorter
 from services.uav.unstick import Unstick
@@ -102,11 +102,7 @@ class BatchedDQN:
     def blocked(self, obs: Tensor) -> Tensor | None:
         """(..., 11) moves never taken nor bootstrapped from: those the observation shows blocked
         (the shield) and those leaving the altitude band; None when neither is on."""
-        blocked = blocked_moves(obs, self.layout) if self.cfg.shield else None
-        if self.cfg.altitude_band:
-            band = band_moves(obs, self.layout, self.size_z, self.cfg.altitude_band)
-            blocked = band if blocked is None else blocked | band
-        return blocked
+        return forbidden_moves(obs, self.layout, self.size_z, self.cfg.shield, self.cfg.altitude_band)
 
     @property
     def epsilon(self) -> float:

@@ -21,7 +21,7 @@ import numpy as np
 
 from services.env.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
-from services.env.observe import ObsLayout, band_moves, blocked_moves
+from services.env.observe import ObsLayout, blocked_moves, forbidden_moves
 
 
 class Policy(Protocol):
@@ -220,11 +220,10 @@ class DQNPolicy:
         with self._torch.no_grad():
             obs_t = self._torch.from_numpy(obs)
             q = self._qnet.forward(self.params, obs_t.unsqueeze(1)).squeeze(1)
-            band = band_moves(obs_t, self.layout, self.size_z, self.band) if self.band else None
+            blocked = forbidden_moves(obs_t, self.layout, self.size_z, self.shield, self.band)
             if not self.shield:
-                return (q if band is None else q.masked_fill(band, -self._torch.inf)).argmax(dim=1).numpy()
-            blocked = blocked_moves(obs_t, self.layout)
-            return self.unstick.greedy(q, obs_t, blocked if band is None else blocked | band).numpy()
+                return (q if blocked is None else q.masked_fill(blocked, -self._torch.inf)).argmax(dim=1).numpy()
+            return self.unstick.greedy(q, obs_t, blocked).numpy()
 
 
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}
