@@ -167,7 +167,9 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
 def test_dreus_up_with_real_perception_fills_the_database_from_camera_frames(tmp_path):
     """The whole chain in `dreus up`: rendered cameras -> manager -> stage workers -> sightings in the database."""
     out = tmp_path / "up"
-    result = subprocess.run([*PY, "up", "--scenario", "tiny", "--episodes", "2", "--per-process", "3", "--k", "0",
+    # 6 short episodes: on 2 busy cores the detector keeps up with a few per cent of the frames, and 2 episodes
+    # left it none at all (also at the session's starting commit)
+    result = subprocess.run([*PY, "up", "--scenario", "tiny", "--episodes", "6", "--per-process", "3", "--k", "0",
                              "--aggregator", "none", "--deadline-ms", "300", "--perception", "real", "--out", str(out)],
                             capture_output=True, text=True, timeout=400)
     assert result.returncode == 0, result.stdout + result.stderr
