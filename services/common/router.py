@@ -109,7 +109,8 @@ def main(conf: zenoh.Config, stop: threading.Event | None = None, close_timeout_
 
     ``close_timeout_s`` (the CLI's): closing the session can hang for many seconds while Zenoh waits on a
     link to a client that was SIGKILLed; a router being stopped has nothing left to deliver, so after that
-    long the process exits anyway (``os._exit``; only for a process that is the router alone)."""
+    long the process exits anyway, and once closed it exits at once too (``os._exit``, skipping the
+    interpreter's teardown; only for a process that is the router alone)."""
     stop = stop or shutdown_event()
     session = zenoh.open(conf)
     print(json.dumps({"router": str(session.info.zid()), "endpoints": locators(session)}), flush=True)
@@ -122,9 +123,11 @@ def main(conf: zenoh.Config, stop: threading.Event | None = None, close_timeout_
     closer.join(close_timeout_s)
     if closer.is_alive():
         sys.stderr.write(f"router: session did not close within {close_timeout_s:g} s; exiting\n")
-        sys.stderr.flush()
-        os._exit(0)
-    return 0
+    # the interpreter's own teardown (Zenoh's runtime threads, module finalisers) took over 10 s on a
+    # loaded machine; a router has nothing left to flush once its session is closed or given up on
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 if __name__ == "__main__":
