@@ -6,6 +6,7 @@ Bad arguments or configuration print one line naming the problem and exit with c
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -276,18 +277,33 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if (argv if argv is not None else sys.argv[1:])[:1] in (["env"], ["uav"], ["aggregator"], ["db"], ["perception"]):
+    """``argv`` None: the process's own arguments; a bus service then ends the process itself
+    (``os._exit``) once it has stopped: its sessions are closed and its outbox committed, and
+    the interpreter's teardown (torch, Zenoh's runtime threads) takes seconds on a loaded machine,
+    while a SIGTERM landing in it kills the process by the signal (exit -15: Python restores the
+    default handlers as it finalises), which supervisors report as a crash."""
+    service = (argv if argv is not None else sys.argv[1:])[:1] in (["env"], ["uav"], ["aggregator"], ["db"],
+                                                                    ["perception"])
+    if service:
         from services.common.process import shutdown_event
 
         shutdown_event()  # before a bus service's heavy imports: a SIGTERM while it starts is a clean stop
     args = build_parser(argv).parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
     except ConfigError as exc:
         print(f"dreus: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    if service and argv is None:
+        import logging
+
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code or 0)
+    return code
 
 
 if __name__ == "__main__":

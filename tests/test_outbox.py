@@ -280,3 +280,13 @@ def test_the_ledger_keeps_every_write_id_after_acks_and_reopening(tmp_path: Path
     with Outbox(tmp_path / "o.sqlite", lambda w, k, p: None) as box:
         assert sorted(box.ledger()) == [("w1", "k/a"), ("w2", "k/b"), ("w3", "k/b")]
         assert box.stats()["put"] == 0  # the ledger is history, not this session's counters
+
+
+def test_an_outbox_in_a_folder_not_made_yet_is_created(tmp_path: Path) -> None:
+    """`--outbox runs/perception-outbox.sqlite` on a fresh clone, where runs/ does not exist yet."""
+    path = tmp_path / "runs" / "deeper" / "o.db"
+    sent: list[tuple[str, str, bytes]] = []
+    with Outbox(path, lambda *m: sent.append(m), clock=FakeClock()) as out:
+        out.put("k/0", b"x")
+        assert out.pump() == 1
+    assert path.exists() and len(sent) == 1

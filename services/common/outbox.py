@@ -70,6 +70,8 @@ def _open_db(path: str | Path) -> sqlite3.Connection:
     ``isolation_level=None`` turns off the sqlite3 module's implicit transactions so that every
     transaction here is explicit (``BEGIN IMMEDIATE`` ... ``COMMIT``) and short.
     """
+    if str(path) != ":memory:":
+        Path(path).parent.mkdir(parents=True, exist_ok=True)  # `--outbox runs/x.sqlite` in a fresh folder
     conn = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None, timeout=10.0)
     mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
     if str(mode).lower() != "wal":  # e.g. a filesystem without shared memory: still durable, slower
