@@ -244,3 +244,18 @@ def test_weights_layouts_and_state_in_process(tmp_path):
     resumed = sgd(str(tmp_path / "b.pt"))
     assert resumed.last_round == 2 and resumed.global_round == 2
     assert rounds(resumed, range(3, 5)) == straight[2:], "FedSGD's draws continue after a restart"
+
+
+def test_a_state_left_by_another_mission_is_not_resumed(tmp_path):
+    """A folder reused for a new mission (the README's two chaos runs share runs/chaos/faulted): the
+    old mission's round 2 and its networks, of another scenario's size, must not reach the new swarm."""
+    state = str(tmp_path / "agg.pt")
+    cfg = AggregatorServiceConfig(aggregator=AggregatorConfig(name="fedavg"), quorum=2, state_path=state)
+    first = AggregatorService(cfg, mission="chaos-lossy-radio-0")
+    for i in range(2):
+        first.on_local("k", local_msg(1, i, model(i)))
+    first.step()
+    assert first.stats()["last_round"] == 1
+    assert AggregatorService(cfg, mission="chaos-lossy-radio-0").last_round == 1  # the same mission resumes
+    fresh = AggregatorService(cfg, mission="chaos-collapsed-0")
+    assert fresh.last_round == 0 and fresh.global_model is None

@@ -335,7 +335,9 @@ def test_perceive_block(shell):
 
 @pytest.mark.chaos
 @pytest.mark.timeout(1200)
-def test_chaos_block(shell):
+def test_chaos_block(tmp_path):
+    """As written: the profiles' schedules need the episodes the README gives them to show recovery."""
+    shell = Shell(tmp_path, as_written=True)
     for command in block("dreus chaos --profile").commands:
         shell.run(command)
     assert (shell.cwd / "runs" / "chaos" / "report.md").exists()

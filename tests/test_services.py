@@ -222,6 +222,41 @@ def test_malformed_payloads_on_every_subscribed_key_are_survived(router):
     assert "dropped a malformed message" in agg.stderr.read()
 
 
+def test_a_global_model_that_does_not_fit_the_swarm_is_dropped_and_the_real_rounds_adopted(router):
+    """A well-formed GlobalModel of another scenario's networks (an aggregator state left from another
+    mission once sent one) with a far-ahead round: the UAV process drops and counts it, flies on, and
+    adopts the aggregator's real rounds (before, it died in ``load_params``)."""
+    import torch
+
+    from services.common import codec
+    from services.common.bus import Bus, BusConfig
+
+    mission = "m7"
+    agg = subprocess.Popen([*PY, "aggregator", "--router", router, "--mission", mission, "--deadline", "2"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+    uavs = [uav(router, "0-2", mission, "--k", "1")]
+    world = env(router, mission, 3, "--deadline-ms", "1000")
+    alien = {"w0": torch.zeros(221, 64), "b0": torch.zeros(64), "w1": torch.zeros(64, 11), "b1": torch.zeros(11)}
+    try:
+        with Bus(BusConfig(mission=mission, connect=(router,)), "test", 0) as bus:
+            end = time.monotonic() + 60
+            while world.poll() is None and time.monotonic() < end:
+                bus.publish(bus.keys.fl_global, codec.GlobalModel(round=1000, aggregator="fedavg",
+                                                                  tensors=codec.tensors_to_msgs(alien)))
+                time.sleep(0.2)
+        out, err = world.communicate(timeout=60)
+        assert world.returncode == 0, err
+        uavs[0].wait(timeout=30)
+        log = uavs[0].stderr.read()
+        assert uavs[0].returncode == 0, log[-2000:]
+        assert "dropped a malformed message" in log and "do not fit" in log
+        adopted = [json.loads(line)["round"] for line in log.splitlines() if '"global model adopted"' in line]
+        assert adopted and max(adopted) < 1000, adopted
+    finally:
+        for p in [*uavs, world, agg]:
+            stop(p)
+
+
 def test_covered_cells_reach_an_idempotent_receiver_exactly_once_through_the_outbox(router, tmp_path):
     """The env's outbox resends what a (fake) database did not ack; each write is applied once."""
     from services.common import codec

@@ -98,11 +98,17 @@ def save_state(path: str, obj: dict[str, Any]) -> None:
 class AggregatorService:
     """Collects local models per round, aggregates in ``run``'s thread, publishes and persists globals."""
 
-    def __init__(self, cfg: AggregatorServiceConfig, log: logging.Logger | None = None) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: AggregatorServiceConfig, log: logging.Logger | None = None, mission: str = "") -> None:
+        """``mission``: the state file resumes only that mission's rounds; another mission's state (a
+        folder reused for a new mission, whose swarm may not even have the same networks) is set aside."""
+        self.cfg, self.mission = cfg, mission
         self.log = log or get_logger("aggregator.0")
         self.strategy = make_aggregator(cfg.aggregator)
         state = load_state(cfg.state_path)
+        if mission and state.get("mission", mission) != mission:
+            event(self.log, "state of another mission not resumed", level=logging.WARNING, path=cfg.state_path,
+                  state_mission=state["mission"], mission=mission, state_round=int(state["round"]))
+            state = load_state("")
         self.last_round: int = int(state["round"])  # the newest round closed (models for it are stale)
         self.global_round, self.global_model = self.last_round, state["model"]  # the newest published
         if state.get("generator") is not None and hasattr(self.strategy, "generator"):
@@ -207,6 +213,7 @@ class AggregatorService:
         generator = getattr(self.strategy, "generator", None)
         if self.cfg.state_path:  # persisted before anyone can see it
             save_state(self.cfg.state_path, {"round": r, "aggregator": self.strategy.name, "model": model,
+                                             "mission": self.mission,
                                              "generator": None if generator is None else generator.get_state()})
         with self._lock:
             self.global_round, self.global_model, self._ref = r, model, _layout(model)
@@ -233,7 +240,7 @@ class AggregatorService:
 def main(bus_cfg: BusConfig, cfg: AggregatorServiceConfig, stop: threading.Event | None = None) -> int:
     """Serve until ``stop`` (default: SIGTERM / SIGINT); prints one JSON line once subscribed."""
     stop = stop or shutdown_event()
-    svc = AggregatorService(cfg)  # a bad state file fails before waiting for the router
+    svc = AggregatorService(cfg, mission=bus_cfg.mission)  # a bad state file fails before waiting for the router
     with Bus(bus_cfg, "aggregator", 0) as bus:
         svc.attach(bus)
         print(json.dumps({"aggregator": svc.strategy.name, "round": svc.last_round}), flush=True)

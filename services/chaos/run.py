@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,9 @@ def run_mission(cfg: ChaosConfig, profile: Profile, out: Path, console: Console)
 
     world = load_scenario(cfg.scenario, **({"uavs": cfg.uavs} if cfg.uavs else {}))
     mission = f"chaos-{profile.name}-{cfg.seed}"[:64]
+    # a fresh mission: a previous run's database, outboxes and aggregator state in this folder would be
+    # counted as this run's writes (or resumed as its rounds)
+    shutil.rmtree(out, ignore_errors=True)
     hook = ChaosHook(profile, cfg.seed, mission, db_file=out / "dreus.sqlite")
     m = Mission(scenario=cfg.scenario, uavs=cfg.uavs, episodes=cfg.episodes, per_process=cfg.per_process,
                 aggregator="fedavg", k=cfg.k, mission=mission, seed=cfg.seed, deadline_ms=cfg.deadline_ms,

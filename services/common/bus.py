@@ -241,14 +241,12 @@ class Bus:
             k = str(sample.key_expr)
             try:
                 msg = codec.decode(sample.payload.to_bytes(), msg_type, str(sample.encoding))
-            except codec.DecodeError as exc:
+                self.counts["received"] += 1
+                handler(k, msg)
+            except (codec.DecodeError, codec.ValidationError) as exc:  # the codec, or a handler checking content
                 self.counts[f"dropped:{key}"] += 1
                 self.counts["dropped"] += 1
                 self.warn(key, "dropped a malformed message", key=k, reason=str(exc))
-                return
-            self.counts["received"] += 1
-            try:
-                handler(k, msg)
             except Exception as exc:  # noqa: BLE001 - a handler bug must not kill the service
                 self.counts["handler_errors"] += 1
                 self.warn(f"handler:{key}", "handler failed", key=k, error=f"{type(exc).__name__}: {exc}")

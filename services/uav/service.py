@@ -86,7 +86,7 @@ class UavService:
         self._cond = threading.Condition()
         self._obs: dict[int, dict[int, codec.Observation]] = {}  # tick -> row -> message
         self._state: dict[int, dict[int, codec.UavState]] = {}
-        self._global: codec.GlobalModel | None = None
+        self._global: tuple[codec.GlobalModel, dict] | None = None  # the newest round, decoded
         self.round = 0
         self.episodes = 0
         self.over = False
@@ -110,9 +110,19 @@ class UavService:
                 self._cond.notify_all()
 
     def _on_global(self, key: str, msg: codec.GlobalModel) -> None:
+        """Keep the newest round's model; one whose layers do not fit this swarm's networks (another
+        scenario's, an aggregator state left from another mission) is dropped and counted by the bus."""
+        if msg.round <= self.round:
+            return
+        model = codec.msgs_to_tensors(msg.tensors)
+        ours = {k: tuple(v.shape[1:]) for k, v in self.learner.params.items()}
+        theirs = {k: tuple(v.shape) for k, v in model.items()}
+        if theirs != ours:
+            raise codec.ValidationError(f"global model of round {msg.round}: layers {theirs} do not fit this "
+                                    f"swarm's {ours}")
         with self._cond:
             if msg.round > self.round:
-                self._global = msg
+                self._global = (msg, model)
 
     # ------------------------------------------------------------------ main loop
     def run(self, bus: Bus, stop: threading.Event) -> None:
@@ -199,10 +209,10 @@ class UavService:
 
     def _adopt_global(self) -> None:
         with self._cond:
-            msg, self._global = self._global, None
-        if msg is None or msg.round <= self.round:
+            pending, self._global = self._global, None
+        if pending is None or pending[0].round <= self.round:
             return
-        model = codec.msgs_to_tensors(msg.tensors)
+        msg, model = pending
         self.learner.load_params(broadcast(model, len(self.ids)))
         self.round = msg.round
         event(self.bus.log, "global model adopted", round=msg.round, aggregator=msg.aggregator)
