@@ -38,6 +38,14 @@ class Lever:
     world: dict = field(default_factory=dict)
 
 
+def kept(scenario: str) -> Lever:
+    """The levers that stay in the recipe (``dreus experiment recipe``, the shipped models): the survey
+    altitude only, the variant that found the most survivors."""
+    z = survey_altitude(load_scenario(scenario))
+    return Lever(f"+ altitude band {z}-{z} (the survey altitude only)", f"+ altitude band {z}-{z + 1}",
+                 {"altitude_band": (z, z)})
+
+
 def levers(scenario: str) -> list[Lever]:
     z = survey_altitude(load_scenario(scenario))
     band = {"altitude_band": (z, z + 1)}
@@ -45,8 +53,7 @@ def levers(scenario: str) -> list[Lever]:
         Lever("paper method (SRMB-FDRL)", None),
         Lever(f"+ altitude band {z}-{z + 1}", "paper method (SRMB-FDRL)", band),
         Lever(f"+ altitude band {z}-{z + 1}, no shield", f"+ altitude band {z}-{z + 1}", {**band, "shield": False}),
-        Lever(f"+ altitude band {z}-{z} (the survey altitude only)", f"+ altitude band {z}-{z + 1}",
-              {"altitude_band": (z, z)}),
+        kept(scenario),
     ]
 
 
