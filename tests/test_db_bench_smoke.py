@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,8 +25,11 @@ def test_db_bench_quick(tmp_path: Path) -> None:
     assert peak["applied"] == 1000 and (peak["applied_per_s"] is None or peak["applied_per_s"] > 0)  # None: 1 commit
     ident = report["identification"]
     assert ident["sightings"] == 4000 and ident["people_seen"] == 200 and ident["purity"] > 0.9
-    for run_ in report["rest"].values():
-        assert "skipped" in run_ or (run_["requests"] > 0 and run_["p99_ms"] >= run_["p50_ms"] > 0
-                                     and run_["non2xx"] == 0)
     assert all(ok is None for ok in report["targets"].values())  # --quick: not judged
     assert (tmp_path / "db.png").stat().st_size > 10_000
+    if shutil.which("wrk") is None:  # .ci/run installs it; by hand: apt-get install wrk
+        assert all("skipped" in run_ for run_ in report["rest"].values())
+        pytest.skip("the REST half needs wrk (apt-get install wrk); the ingest half was checked")
+    assert report["rest"]
+    for run_ in report["rest"].values():
+        assert run_["requests"] > 0 and run_["p99_ms"] >= run_["p50_ms"] > 0 and run_["non2xx"] == 0, run_
