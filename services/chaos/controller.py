@@ -36,6 +36,7 @@ import numpy as np
 from services.chaos.profile import Fault, Profile
 from services.common import codec
 from services.common.bus import Bus, BusConfig
+from services.common.logs import get_logger
 from services.launch import LaunchHook, Service
 
 
@@ -66,7 +67,10 @@ class ChaosHook(LaunchHook):
         self.proxy = TcpProxy(endpoint, seed=self.seed).start()
         if any(f.kind == "loss" for f in self.profile.faults):
             self._open_netns(endpoint)
-        self.bus = Bus(BusConfig(mission=self.mission, connect=(endpoint,)), "chaos", 0).open()
+        # the harness's own log lines go beside the mission's logs, not between the console's lines
+        log = None if self.db_file is None else get_logger(f"chaos.{self.mission}",
+                                                           path=self.db_file.parent / "chaos.log")
+        self.bus = Bus(BusConfig(mission=self.mission, connect=(endpoint,)), "chaos", 0, log=log).open()
         self.bus.subscribe(self.bus.keys.tick, codec.Tick, self._on_tick)
         return self.proxy.endpoint
 

@@ -10,6 +10,7 @@ import json
 import logging
 import sys
 import time
+from pathlib import Path
 
 
 class JsonFormatter(logging.Formatter):
@@ -26,11 +27,14 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(doc, default=str)
 
 
-def get_logger(service: str, level: int = logging.INFO) -> logging.Logger:
-    """The logger of one service process (idempotent)."""
+def get_logger(service: str, level: int = logging.INFO, path: Path | None = None) -> logging.Logger:
+    """The logger of one service process (idempotent): JSON lines on stderr, or appended to ``path``
+    (a harness that shares its terminal with a progress display keeps its own lines out of it)."""
     log = logging.getLogger(f"dreus.{service}")
     if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+        if path is not None:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        handler = logging.StreamHandler(sys.stderr) if path is None else logging.FileHandler(path)
         handler.setFormatter(JsonFormatter(service))
         log.addHandler(handler)
         log.setLevel(level)
