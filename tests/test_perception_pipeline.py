@@ -93,6 +93,17 @@ def test_a_frame_becomes_sightings_with_ground_positions_tracks_and_faces(pipe: 
     assert len(run_frame(pipe, frame(4, 1), boxes, [0])) == 2  # another UAV's stream has its own tracks
 
 
+def test_every_sighting_is_at_its_person_s_feet_tracked_or_not(pipe: Pipeline) -> None:
+    """Before ByteTrack confirms a track, a faced person's sighting went out at the map's origin (0, 0): a
+    rescue team would have been sent to the corner of the map."""
+    boxes = [(100, 200, 160, 400), (400, 300, 460, 500)]
+    feet = view_of(frame(3, 1)).feet(np.array(boxes, float))
+    for tick in (1, 2):  # tick 1: untracked, tick 2: tracked
+        sent = run_frame(pipe, frame(3, tick), boxes, [0, 1])
+        assert len(sent) == 2
+        np.testing.assert_allclose(sorted((s.x, s.y) for s in sent), sorted(map(tuple, feet.tolist())))
+
+
 def test_track_is_reported_again_after_resend_s_and_encoded_once(pipe: Pipeline) -> None:
     boxes = [(100, 200, 160, 400)]
     sent = []

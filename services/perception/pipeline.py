@@ -227,11 +227,14 @@ class Pipeline:
                     out.append(_sighting(frame, p.track_id, gx, gy, p.confidence))
             elif p.confidence >= self.cfg.untracked_conf and not _has_face(p, faces):  # else describe reports it
                 out.append(_sighting(frame, 0, gx, gy, p.confidence, suffix=f"u{i}"))
-        by_track = {p.track_id: (g, p) for p, g in zip(persons, ground.tolist(), strict=True)}
-        for f in faces.faces:
-            (gx, gy), p = by_track.get(f.track_id, ((0.0, 0.0), None))
-            if p is not None and f.track_id:
-                f.ground_x, f.ground_y, f.confidence = gx, gy, p.confidence
+        for f in faces.faces:  # every face at its person's ground position, tracked or not
+            i = _person_of(f, persons)
+            if i is None:  # no person box holds it: the ground under the face itself
+                gx, gy = view_of(frame).feet(np.array([[f.x0, f.y0, f.x1, f.y1]], np.float64))[0].tolist()
+                f.ground_x, f.ground_y = gx, gy
+            else:
+                f.ground_x, f.ground_y = ground[i].tolist()
+                f.confidence = persons[i].confidence
             side = max(f.x1 - f.x0, f.y1 - f.y0)
             f.encode = self.encodings.need((frame.uav_id, f.track_id), side)
         if faces.faces:
@@ -269,6 +272,17 @@ class Pipeline:
             return False
         self._seen[(uav, track)] = _Seen(time_s, face or (seen.face if seen else False))
         return True
+
+
+def _person_of(f: Any, persons: list) -> int | None:
+    """Index of the person a face belongs to: the one of its track, or for an untracked face the first
+    untracked person whose box holds it (faces carry no person index)."""
+    for i, p in enumerate(persons):
+        if f.track_id and p.track_id == f.track_id:
+            return i
+        if not f.track_id and not p.track_id and p.x0 <= f.x0 and f.x1 <= p.x1 and p.y0 <= f.y0 and f.y1 <= p.y1:
+            return i
+    return None
 
 
 def _has_face(p: Any, faces: codec.FaceCrops) -> bool:
