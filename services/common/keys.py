@@ -144,8 +144,3 @@ class Keys:
     def last_chunk(self, key: str) -> str:
         """The last chunk of a concrete key (the id in ``.../alive/uav/7``)."""
         return str(key).rsplit("/", 1)[-1]
-
-    def uav_of(self, key: str) -> int:
-        """The UAV id in ``dreus/{m}/uav/{id}/...``."""
-        parts = str(key).split("/")
-        return int(parts[3])

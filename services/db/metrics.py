@@ -74,10 +74,6 @@ class Metrics:
             hist[slot] += 1
             hist[-1] += duration_ms
 
-    def request_count(self, method: str, route: str, status: int) -> int:
-        with self._lock:
-            return self._requests.get((method, route, int(status)), 0)
-
     def render(self, extra: Mapping[str, float | int] | None = None) -> str:
         """The exposition text: request counters, latency histograms, then ``extra`` as gauges."""
         with self._lock:

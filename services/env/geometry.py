@@ -70,10 +70,6 @@ class Geometry:
         """Flat padded volume index of integer positions (..., 3)."""
         return xyz @ self.vol_strides + self.vol_origin
 
-    def ground_index(self, xy: np.ndarray) -> np.ndarray:
-        """Flat padded ground index of integer positions (..., 2) (extra columns are ignored)."""
-        return xy[..., :2] @ self.ground_strides + self.ground_origin
-
     def cube_offsets(self, layers: int) -> np.ndarray:
         """Offsets of the (2L+1)^3 cubes around a cell, ordered by (dx, dy, dz) with dz fastest."""
         r = np.arange(-layers, layers + 1)
