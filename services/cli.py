@@ -254,7 +254,19 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     mob = sub.add_parser("mobility", help="survivor mobility tools")
     mob_sub = mob.add_subparsers(dest="mobility_command", required=True, parser_class=_Parser)
-    fit = mob_sub.add_parser("fit", help="fit per-disaster parameters from a Wang & Taylor (Dryad) CSV")
+    from services.env.mobility import EVENT_TYPES
+
+    by_type: dict[str, list[str]] = {}
+    for name, kind in EVENT_TYPES.items():
+        by_type.setdefault(kind, []).append(name)
+    fit = mob_sub.add_parser(
+        "fit", help="fit per-disaster parameters from a Wang & Taylor (Dryad) CSV",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Fit the flight and pause laws of each disaster type from geotagged posts: one CSV row per\n"
+                    "post, columns disaster.event, user.anon, latitude, longitude.anon, time (ISO date-time or\n"
+                    "unix seconds). An event is matched to a type by name or keyword (case, spaces and\n"
+                    "punctuation ignored, by substring):\n"
+                    + "\n".join(f"  {kind}: {', '.join(names)}" for kind, names in by_type.items()))
     fit.add_argument("csv", help="the CSV (columns disaster.event, user.anon, latitude, longitude.anon, time)")
     fit.add_argument("--out", required=True, help="the YAML of fitted parameters to write")
     fit.set_defaults(func=cmd_mobility_fit)
