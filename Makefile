@@ -25,8 +25,8 @@ run: install
 	$(BIN)/dreus up --scenario small --episodes 2 --checkpoint deploy/models/small-fedavg.pt --out $(OUT)/up
 
 test: install
-	$(BIN)/python -m pytest -q -n 2 --durations=10 -m "not chaos"
-	$(BIN)/python -m pytest -q --durations=5 -m chaos  # alone on the machine: restart times are measured
+	$(BIN)/python -m pytest -q -rs -n 2 --durations=10 -m "not chaos"
+	$(BIN)/python -m pytest -q -rs --durations=5 -m chaos  # alone on the machine: restart times are measured
 
 bench: install
 	$(BIN)/python -m bench.env_bench --out bench/results/env.json
