@@ -12,7 +12,7 @@ import time
 
 import pytest
 import zenoh
-from conftest import wait_for
+from conftest import answered, subscribed, wait_for
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig, zenoh_config
@@ -28,7 +28,7 @@ def test_typed_messages_cross_the_router(router):
     got = []
     with bus(router, "env") as env, bus(router, "uav", 1) as uav:
         env.subscribe(env.keys.uav("*", "action"), codec.Action, lambda k, m: got.append((k, m.action)))
-        time.sleep(0.3)
+        assert subscribed(uav.session, uav.keys.uav(1, "action"))
         for a in (3, 7, 10):
             uav.publish(uav.keys.uav(1, "action"), codec.Action(tick=1, uav_id=1, action=a))
         assert wait_for(lambda: len(got) == 3)
@@ -42,7 +42,7 @@ def test_malformed_payloads_are_dropped_counted_and_the_service_keeps_running(ro
     raw_config = zenoh_config(BusConfig(mission="t1", connect=(router,)))
     with bus(router, "env") as env, zenoh.open(raw_config) as raw:
         env.subscribe(key, codec.Action, lambda k, m: got.append(m.action))
-        time.sleep(0.3)
+        assert subscribed(raw, key)
         invalid = codec.Action(schema=1, tick=1, uav_id=2, action=99).SerializeToString()
         raw.put(key, b"\xff\x00garbage")                                        # does not parse
         raw.put(key, codec.encode(codec.Tick(mission="t1", tick=1)),
@@ -65,7 +65,7 @@ def test_a_failing_handler_is_counted_and_the_subscription_lives_on(router):
 
     with bus(router, "env") as env, bus(router, "uav", 3) as uav:
         env.subscribe(env.keys.uav(3, "action"), codec.Action, handler)
-        time.sleep(0.3)
+        assert subscribed(uav.session, uav.keys.uav(3, "action"))
         for a in (0, 5):
             uav.publish(uav.keys.uav(3, "action"), codec.Action(tick=1, uav_id=3, action=a))
         assert wait_for(lambda: seen == [0, 5])
@@ -103,7 +103,7 @@ def test_the_link_shaper_sits_in_the_publish_path(router):
     shaper = LinkShaper([LinkRule(pattern="dreus/t1/uav/4/*", drop=1.0)], seed=0)
     with bus(router, "env") as env, bus(router, "uav", 4, shaper=shaper) as uav:
         env.subscribe(key, codec.Action, lambda k, m: got.append(m.action))
-        time.sleep(0.3)
+        assert subscribed(uav.session, key)
         assert uav.publish(key, codec.Action(tick=1, uav_id=4, action=2)) == "dropped"
         shaper.set_rules([])
         assert uav.publish(key, codec.Action(tick=2, uav_id=4, action=6)) == "sent"
@@ -165,7 +165,7 @@ def test_typed_queries_get_valid_replies_only(router):
         db.queryable("dreus/t1/db/tick", lambda key: codec.Tick(mission="t1", tick=42))
         db.queryable("dreus/t1/db/broken", lambda key: 1 / 0)
         raw.declare_queryable("dreus/t1/db/garbage", lambda q: q.reply("dreus/t1/db/garbage", b"\xff\xfe"))
-        time.sleep(0.3)
+        assert all(answered(client.session, f"dreus/t1/db/{k}") for k in ("tick", "broken", "garbage"))
         assert [m.tick for m in client.query("dreus/t1/db/tick", codec.Tick)] == [42]
         assert client.query("dreus/t1/db/broken", codec.Tick, timeout=1.0) == []
         assert db.counts["handler_errors"] == 1

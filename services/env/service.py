@@ -22,7 +22,7 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import add_bus_args, shutdown_event
@@ -41,6 +41,8 @@ class EnvServiceConfig:
     deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions")
     wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
     outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
+    drain_s: float = rng_field(15.0, 0.0, 86_400.0, doc="at the mission's end, wait at most this long for "
+                               "the database's last acks (a database restarting under load takes seconds)")
     sightings: bool = False  # with outbox: simulated perception's sightings of detected survivors too
     face_share: float = rng_field(0.8, 0.0, 1.0, doc="simulated sightings that show a face")
     camera: bool = False  # publish each UAV's rendered camera frame (and its ground truth) for perception
@@ -107,8 +109,8 @@ class EnvService:
         try:
             return self._run(stop)
         finally:
-            if self.outbox is not None:  # a short drain; what is still unacked stays in the file for next time
-                end = time.monotonic() + 3.0
+            if self.outbox is not None:  # a drain; what is still unacked stays in the file for next time
+                end = time.monotonic() + self.cfg.drain_s
                 while self.outbox.pending() and time.monotonic() < end:
                     self.outbox.pump()
                     time.sleep(0.05)
@@ -254,6 +256,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadline-ms", type=int, default=200, help="wait this long for actions each tick; late = hover")
     p.add_argument("--wait-uavs", type=float, default=30.0, help="seconds to wait for every UAV to be up at start")
     p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
+    add_field_option(p, EnvServiceConfig, "drain_s", flag="--drain", metavar="S", help="with --outbox")
     p.add_argument("--sightings", action="store_true",
                    help="with --outbox: also send simulated perception's sightings of detected survivors")
     p.add_argument("--camera", action="store_true", help="publish every UAV's rendered camera frame (perception)")
@@ -263,5 +266,5 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
         BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
         EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
                          episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs,
-                         outbox=a.outbox, sightings=a.sightings, camera=a.camera, camera_every=a.camera_every,
-                         camera_px=a.camera_px)))
+                         outbox=a.outbox, drain_s=a.drain_s, sightings=a.sightings, camera=a.camera,
+                         camera_every=a.camera_every, camera_px=a.camera_px)))
