@@ -58,6 +58,7 @@ def recipe(ctx: Context) -> Report:
         report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: recipe swarm minus baseline, same world, episode by "
                                    "episode", ["baseline", "coverage points", "found points", "collisions"], paired))
         report.claims.extend(ahead_claims(swarm, policies, n, n_surv, "the recipe's swarm"))
+        report.claims.extend(ahead_claims(global_model, policies, n, n_surv, "the recipe's global model"))
         for j, (name, eps) in enumerate(policies.items()):
             found = np.mean([np.asarray(e["found_per_step"]) / n_surv * 100 for e in eps], axis=0)
             cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
