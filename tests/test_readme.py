@@ -217,6 +217,7 @@ RUN_BY = {
     "dreus chaos --profile": "test_chaos_block",
     "dreus train --scenario": "test_training_block",
     "dreus evaluate --policy": "test_command_line_block",
+    "dreus evaluate --checkpoint deploy/models/paper-recipe.pt": "test_shipped_paper_model_block",
     "dreus experiment NAME": "test_experiment_synopsis",
     "dreus experiment calibrate": "test_experiment_blocks",
 }
@@ -360,6 +361,24 @@ def test_command_line_block(shell):
         shell.run(command)
     assert (shell.cwd / "ep.gif").read_bytes()[:3] == b"GIF"
     assert (shell.cwd / "deploy" / "mobility" / "fitted.yaml").stat().st_size > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_shipped_paper_model_block(tmp_path):
+    """As written (the paper preset: the checkpoint is made for it), and what the README says of it:
+    ahead of greedy and lawnmower on coverage and of lawnmower on survivors, on the same seeds."""
+    shell = Shell(tmp_path, as_written=True)
+    (command,) = block("dreus evaluate --checkpoint deploy/models/paper-recipe.pt").commands
+    shell.run(command + " --out runs/recipe")
+
+    def mean(policy: str, key: str) -> float:
+        folder = shell.cwd / "runs" / "recipe" / ("" if policy == "dqn" else policy)
+        return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
+
+    for baseline in ("greedy", "lawnmower"):
+        assert mean("dqn", "coverage_pct") > mean(baseline, "coverage_pct"), baseline
+    assert mean("dqn", "survivors_found_pct") > mean("lawnmower", "survivors_found_pct")
 
 
 def test_experiment_synopsis():
