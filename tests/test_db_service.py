@@ -14,13 +14,12 @@ import socket
 import sqlite3
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
 import pytest
-from conftest import wait_for
+from conftest import subscribed, wait_for
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
@@ -125,7 +124,11 @@ def test_sigkill_during_ingestion_loses_no_acknowledged_sighting(router, tmp_pat
         at_kill = set(committed(path))
         assert acked <= at_kill, "an acknowledged sighting was lost"
         unacked_but_committed = pending & at_kill  # the sender will resend these: each must be a duplicate
-        time.sleep(1.0)  # the sender keeps putting and resending into the void
+        def outbox_rows() -> int:
+            with sqlite3.connect(tmp_path / "feed-outbox.sqlite", timeout=5) as conn:
+                return conn.execute("SELECT count(*) FROM outbox").fetchone()[0]
+
+        assert wait_for(lambda: outbox_rows() > len(pending), timeout=60)  # it keeps putting into the void
         db, url = start_db(router, "m2", path, log)
         out, _ = sender.communicate(timeout=120)
         assert sender.returncode == 0, out
@@ -143,16 +146,17 @@ def test_malformed_bus_payloads_are_dropped_counted_and_survived(router, tmp_pat
     db, url = start_db(router, "m3", tmp_path / "db.sqlite", tmp_path / "db.log")
     try:
         with client(router, "m3") as bus:
-            time.sleep(0.5)
             key = bus.keys.sightings("uav", 1)
+            acks = []
+            # before the first put: the router then knows this subscriber before the database's ack
+            bus.subscribe(bus.keys.acks("uav", 1), codec.Ack, lambda k, m: acks.extend(m.write_ids))
+            assert subscribed(bus.session, key) and subscribed(bus.session, bus.keys.cells("env", 0))
             bus.session.put(key, b"\xff\x00 not protobuf", encoding=codec.encoding_of(codec.Sighting))
             bus.publish(key, codec.Sighting(write_id="ok-1", x=1, y=1, confidence=0.5, time_s=1.0))
             bus.session.put(key, codec.encode(codec.Sighting(write_id="", confidence=0.5), check=False),
                             encoding=codec.encoding_of(codec.Sighting))  # parses, but has no write id
             bus.session.put(bus.keys.cells("env", 0), codec.encode(codec.Tick(mission="m3")),
                             encoding=codec.encoding_of(codec.Tick))  # the wrong type on a key
-            acks = []
-            bus.subscribe(bus.keys.acks("uav", 1), codec.Ack, lambda k, m: acks.extend(m.write_ids))
             assert wait_for(lambda: "ok-1" in acks, timeout=10)
         assert wait_for(lambda: metrics(url).get("dreus_db_bus_dropped", 0) >= 3, timeout=5)
         assert httpx.get(f"{url}/healthz").status_code == 200 and db.poll() is None
@@ -173,12 +177,15 @@ def test_only_authenticated_swarm_users_write_into_the_database(tmp_path):
         try:
             with client(router, "m4", user="watcher", password="watcher-secret-1") as watcher, \
                     client(router, "m4", user="swarm", password="swarm-secret-1") as uav:
-                time.sleep(0.5)
                 seen: dict[str, list] = {"sighting": [], "state": []}
                 watcher.subscribe(watcher.keys.sightings("*", "*"), codec.Sighting,
                                   lambda k, m: seen["sighting"].append(m))
                 watcher.subscribe(watcher.keys.uav("*", "state"), codec.UavState, lambda k, m: seen["state"].append(m))
+                assert subscribed(uav.session, uav.keys.sightings("uav", 1))  # the database's subscription
                 watcher.publish(watcher.keys.sightings("uav", 1), codec.Sighting(write_id="forged", confidence=1))
+                # a round trip through the router after the forged put: the router has handled it (refused
+                # it, or sent it on to the database ahead of anything the swarm sends from now on)
+                assert watcher.query(watcher.keys.db_map, codec.RewardMap)  # observers may still read
                 uav.publish(uav.keys.sightings("uav", 1), codec.Sighting(write_id="real", confidence=1,
                                                                           encoding=[0.1] * 128))
                 uav.publish(uav.keys.uav(1, "state"), codec.UavState(uav_id=1, tick=1, status=codec.UavState.FLYING))
@@ -186,9 +193,7 @@ def test_only_authenticated_swarm_users_write_into_the_database(tmp_path):
                 assert wait_for(lambda: seen["state"], timeout=10)  # an observer receives the mission's state
                 # and never the swarm's sighting, which carries a face encoding (its own forged one it sees locally)
                 assert [m.write_id for m in seen["sighting"]] in ([], ["forged"])
-                time.sleep(0.5)
-                assert committed(tmp_path / "db.sqlite") == ["real"]
-                assert watcher.query(watcher.keys.db_map, codec.RewardMap)  # observers may still read
+                assert committed(tmp_path / "db.sqlite") == ["real"]  # the forged one would have come first
             with pytest.raises(Exception, match="unreachable"):  # noqa: B017
                 Bus(BusConfig(mission="m4", connect=(router,), wait_s=0.5, user="swarm", password="wrong-1"),
                     "test", 1).open()
