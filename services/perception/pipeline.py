@@ -230,8 +230,7 @@ class Pipeline:
         for f in faces.faces:  # every face at its person's ground position, tracked or not
             i = _person_of(f, persons)
             if i is None:  # no person box holds it: the ground under the face itself
-                gx, gy = view_of(frame).feet(np.array([[f.x0, f.y0, f.x1, f.y1]], np.float64))[0].tolist()
-                f.ground_x, f.ground_y = gx, gy
+                f.ground_x, f.ground_y = view_of(frame).feet(np.array([[f.x0, f.y0, f.x1, f.y1]], np.float64))[0]
             else:
                 f.ground_x, f.ground_y = ground[i].tolist()
                 f.confidence = persons[i].confidence
@@ -280,15 +279,19 @@ def _person_of(f: Any, persons: list) -> int | None:
     for i, p in enumerate(persons):
         if f.track_id and p.track_id == f.track_id:
             return i
-        if not f.track_id and not p.track_id and p.x0 <= f.x0 and f.x1 <= p.x1 and p.y0 <= f.y0 and f.y1 <= p.y1:
+        if not f.track_id and not p.track_id and _holds(p, f):
             return i
     return None
 
 
+def _holds(p: Any, f: Any) -> bool:
+    """Whether person box ``p`` holds face box ``f``."""
+    return p.x0 <= f.x0 and f.x1 <= p.x1 and p.y0 <= f.y0 and f.y1 <= p.y1
+
+
 def _has_face(p: Any, faces: codec.FaceCrops) -> bool:
     """Whether an untracked person's box holds one of the frame's untracked faces (faces carry no person index)."""
-    return any(f.track_id == 0 and p.x0 <= f.x0 and f.x1 <= p.x1 and p.y0 <= f.y0 and f.y1 <= p.y1
-               for f in faces.faces)
+    return any(f.track_id == 0 and _holds(p, f) for f in faces.faces)
 
 
 def view_of(frame: codec.CameraFrame) -> GroundView:
