@@ -167,7 +167,7 @@ def test_record_episode_writes_gif_with_expected_frames(tiny, tmp_path):
     path = tmp_path / "ep" / "tiny.gif"
     metrics = rd.record_episode(tiny, policy, seed=5, path=path, every=3, cell_px=6)
     assert tiny.t == tiny.cfg.max_steps == 40
-    assert metrics.keys() == tiny.metrics().keys() and metrics["reward"] == tiny.metrics()["reward"]
+    assert {k: metrics[k] for k in tiny.metrics()} == tiny.metrics() and metrics["seed"] == 5
     frames = iio.imread(path, index=None)
     assert frames.shape[0] == 15  # t = 0, 3, ..., 39, and the final t = 40
     assert frames.shape[1:3] == (TOP + 12 * 6, 12 * 6)

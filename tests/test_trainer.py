@@ -120,15 +120,15 @@ def test_a_checkpoint_from_another_scenario_says_what_differs(tmp_path):
 
 def test_the_shipped_small_checkpoint_fits_its_preset_and_beats_random():
     from services.env.config import load_scenario
+    from services.env.rollout import rollout
     from services.env.world import World
-    from services.train.evaluate import run_episode
     from services.uav.policies import make_policy
 
     cfg = load_scenario("small")
     path = Path(__file__).resolve().parents[1] / "deploy" / "models" / "small-fedavg.pt"
     world = World(cfg)
-    dqn = [run_episode(world, make_policy("dqn", cfg, s, str(path)), s)["reward"] for s in (40, 41)]
-    rnd = [run_episode(world, make_policy("random", cfg, s), s)["reward"] for s in (40, 41)]
+    dqn = [rollout(world, make_policy("dqn", cfg, s, str(path)), s)["reward"] for s in (40, 41)]
+    rnd = [rollout(world, make_policy("random", cfg, s), s)["reward"] for s in (40, 41)]
     assert min(dqn) > max(rnd)
 
 

@@ -25,6 +25,8 @@ import imageio.v3 as iio
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from services.env.rollout import rollout
+
 SEVERITY_RGB = np.array([(235, 200, 40), (240, 130, 30), (210, 40, 40)], dtype=np.uint8)  # minor..severe
 HATCH_RGB = (SEVERITY_RGB * 0.45).astype(np.uint8)  # stripes over a building not yet assessed
 OUTLINE_RGB = np.array((255, 255, 255), dtype=np.uint8)  # outline of an assessed building
@@ -255,18 +257,16 @@ def record_episode(world: Any, policy: Any, seed: int, path: str | Path, every: 
     """
     if every < 1 or max_frames < 1:
         raise ValueError(f"record_episode: every and max_frames must be >= 1, got {every}, {max_frames}")
-    path, done = Path(path), False
-    obs, _ = world.reset(seed)
-    if hasattr(policy, "reset"):
-        policy.reset(seed)
-    frames = [render_rgb(world, cell_px)]
-    while not done:
-        obs, _, terminated, truncated, _ = world.step(policy.act(obs))
-        done = bool(np.all(np.logical_or(terminated, truncated)))
-        if done or (world.t % every == 0 and len(frames) < max_frames):
+    path, frames = Path(path), []
+
+    def frame(world: Any, info: dict | None) -> None:
+        last = world.t >= world.cfg.max_steps
+        if info is None or last or (world.t % every == 0 and len(frames) < max_frames):
             if len(frames) == max_frames:  # only the final frame gets past the cap: it replaces the last
                 frames.pop()
             frames.append(render_rgb(world, cell_px))
+
+    metrics = rollout(world, policy, seed, frame)
     write_gif(frames, path, fps)
     write_png(frames[-1], path.with_suffix(".png"))
-    return world.metrics()
+    return metrics

@@ -7,12 +7,10 @@ a finished model). Everything here turns those into the numbers a report prints.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from services.env.rollout import StepTrace, rollout
 from services.env.world import World
-from services.train.trainer import StepTrace
 
 
 def column(rows: list[dict], key: str) -> np.ndarray:
@@ -75,29 +73,26 @@ def trace_episode(world: World, policy, seed: int) -> dict:
     ``altitude_share``: the share of UAV-steps flown at each altitude (where the camera sees most
     is a policy's choice, and it explains survivors found).
     """
-    obs, _ = world.reset(seed)
-    policy.reset(seed)
     trace, collisions = StepTrace(), []
     altitude = np.zeros(world.cfg.size_z, dtype=np.int64)
-    t0, done = time.perf_counter(), False
-    while not done:
-        obs, _, terminated, truncated, info = world.step(policy.act(obs))
+
+    def record(world: World, info: dict | None) -> None:
+        if info is None:
+            return
         trace.add(world)
-        altitude += np.bincount(world.pos[: world.uavs_per_env, 2], minlength=world.cfg.size_z)
+        altitude[:] += np.bincount(world.pos[: world.uavs_per_env, 2], minlength=world.cfg.size_z)
         collisions.append(int((info["collisions"] > 0).sum() + info["strikes"].sum()))
-        done = bool(terminated.all() or truncated.all())
-    metrics = world.metrics()
+
+    metrics = rollout(world, policy, seed, record)
     step90 = first_reaching(np.array(trace.found) / max(world.cfg.survivors, 1), 0.9)
     metrics.update(
         {
-            "seed": seed,
             "found_per_step": trace.found,
             "coverage_per_step": trace.coverage,
             "collisions_per_step": collisions,
             "detections_per_step": trace.detections_per_step,
             "steps_to_90": None if step90 is None else step90 + 1,
             "altitude_share": (altitude / max(altitude.sum(), 1)).round(4).tolist(),  # UAV-steps at each z
-            "agent_steps_per_s": world.n_agents * metrics["steps"] / (time.perf_counter() - t0),
         }
     )
     return metrics

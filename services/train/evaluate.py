@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,26 +17,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from services.env.config import WorldConfig
+from services.env.rollout import rollout
 from services.env.world import World
-from services.uav.policies import Policy, make_policy
+from services.uav.policies import make_policy
 
 TABLE_KEYS = ("coverage_pct", "survivors_found_pct", "collisions", "reward", "buildings_assessed",
               "detection_distance_mean", "unique_cells_per_uav_mean")
-
-
-def run_episode(world: World, policy: Policy, seed: int) -> dict:
-    """One full episode; returns the world's full metrics plus the agent-steps/s achieved."""
-    obs, _ = world.reset(seed)
-    policy.reset(seed)
-    t0 = time.perf_counter()
-    done = False
-    while not done:
-        obs, _, terminated, truncated, _ = world.step(policy.act(obs))
-        done = bool(terminated.all() or truncated.all())
-    metrics = world.metrics()
-    metrics["seed"] = seed
-    metrics["agent_steps_per_s"] = world.n_agents * metrics["steps"] / (time.perf_counter() - t0)
-    return metrics
 
 
 def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
@@ -52,7 +37,7 @@ def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
     with Progress(*columns, console=console) as progress:
         task = progress.add_task(f"{policy_name} on {cfg.name}", total=episodes, last="")
         for i in range(episodes):
-            m = run_episode(world, policy, seed + i)
+            m = rollout(world, policy, seed + i)
             results.append(m)
             progress.update(task, advance=1, last=f"coverage {m['coverage_pct']:.1f}%  "
                             f"found {m['survivors_found_pct']:.1f}%  collisions {m['collisions']}")

@@ -27,6 +27,7 @@ from services.aggregator.federated import AggregatorConfig, broadcast, make_aggr
 from services.common.config import ConfigError, check, rng_field
 from services.common.memory import keep_freed_memory
 from services.env.config import WorldConfig, load_scenario
+from services.env.rollout import StepTrace
 from services.env.world import World, episode_seed
 from services.train import checkpoint as ckpt
 from services.uav.dqn import BatchedDQN, DQNConfig
@@ -63,29 +64,6 @@ class TrainConfig:
         aggregator = AggregatorConfig(**d.pop("aggregator"))
         d["trace_episodes"] = tuple(d.get("trace_episodes", ()))
         return cls(**d, dqn=DQNConfig(**dqn), aggregator=aggregator)
-
-
-class StepTrace:
-    """Step-by-step progress of one episode of world 0: survivors found, detections, coverage."""
-
-    def __init__(self) -> None:
-        self.found: list[int] = []
-        self.detections: list[int] = []
-        self.coverage: list[float] = []
-
-    def add(self, world: World) -> None:
-        stats = world.stats
-        self.found.append(int(stats.found[0]))
-        self.detections.append(int(stats.detections[0]))
-        self.coverage.append(100.0 * float(world.covered_map(0).sum()) / max(int(stats.n_free[0]), 1))
-
-    @property
-    def detections_per_step(self) -> list[int]:
-        return [b - a for a, b in zip([0, *self.detections[:-1]], self.detections, strict=True)]
-
-    def to_json(self, episode: int) -> dict:
-        return {"episode": episode, "found": self.found, "detections_per_step": self.detections_per_step,
-                "coverage_pct": [round(c, 3) for c in self.coverage]}
 
 
 class Trainer:
