@@ -20,7 +20,6 @@ A runner that also wants to say how many were planned puts that in ``episodes_pl
 from __future__ import annotations
 
 import json
-import math
 import textwrap
 from collections.abc import Iterable
 from pathlib import Path
@@ -28,6 +27,9 @@ from typing import Any
 
 from rich.markup import escape
 from rich.table import Table
+
+from services.common import tables
+from services.common.tables import md_table
 
 NA = "n/a"
 FIG_SIZE_IN, FIG_DPI = (12.0, 7.0), 100  # 1200 x 700 px: readable embedded in markdown and full screen
@@ -260,13 +262,7 @@ def verdict(cmp: dict, returncode: int = 0) -> str:
 
 def fmt(value: Any, decimals: int = 1, signed: bool = False) -> str:
     """A number for a table: fixed decimals, "+" on differences, "n/a" for nothing."""
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return NA
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return str(value)
-    if isinstance(value, int) or (decimals == 0 and float(value).is_integer()):  # counts stay counts
-        return f"{int(value):+d}" if signed else f"{int(value)}"
-    return f"{value:+.{decimals}f}" if signed else f"{value:.{decimals}f}"
+    return tables.fmt(value, decimals, signed, missing=NA, thousands=False)
 
 
 def _episodes_text(run: dict) -> str:
@@ -314,20 +310,6 @@ def console_table(run: dict, baseline: dict | None) -> Table:
     return table
 
 
-def _md_cell(value: Any) -> str:
-    return str(value).replace("|", "\\|").replace("\n", " ")
-
-
-def _md_table(header: Iterable[str], rows: Iterable[Iterable[Any]], right: Iterable[int] | None = None) -> list[str]:
-    """A GitHub markdown table; columns ``right`` (default all but the first) are right-aligned numbers."""
-    header = list(header)
-    right = set(range(1, len(header)) if right is None else right)
-    align = ["---:" if i in right else "---" for i in range(len(header))]
-    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(align) + " |"]
-    lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in rows]
-    return lines
-
-
 def markdown(run: dict, baseline: dict | None, png_name: str = "report.png") -> str:
     """``report.md``: verdict first (what operators need), then the numbers behind it, then the figure."""
     cmp = comparison(run, baseline)
@@ -340,18 +322,18 @@ def markdown(run: dict, baseline: dict | None, png_name: str = "report.png") -> 
 
     out += ["## Invariants", ""]
     if run["invariants"]:
-        out += _md_table(["invariant", "ok", "value", "detail"],
+        out += md_table(["invariant", "ok", "value", "detail"],
                          ([i["name"], "✅ PASS" if i["ok"] else "❌ FAIL", fmt(i["value"], 2), i["detail"]]
                           for i in run["invariants"]), right=[2])
     else:
         out.append("None were checked.")
     out += ["", "## Faulted vs fault-free", ""]
-    out += _md_table(["metric", "faulted", "fault-free", "difference"], _rows(cmp))
+    out += md_table(["metric", "faulted", "fault-free", "difference"], _rows(cmp))
 
     out += ["", "## Write loss", ""]
     if run["writes"]:
         base_loss = cmp["baseline_loss_pct"] or {}
-        out += _md_table(["kind", *WRITE_KEYS, "lost %", "fault-free lost %"],
+        out += md_table(["kind", *WRITE_KEYS, "lost %", "fault-free lost %"],
                          ([k, *(w[c] for c in WRITE_KEYS), fmt(cmp["loss_pct"][k], 2), fmt(base_loss.get(k), 2)]
                           for k, w in run["writes"].items()))
     else:
@@ -364,7 +346,7 @@ def markdown(run: dict, baseline: dict | None, png_name: str = "report.png") -> 
                    f"mean {fmt(rec['mean_s'], 2)} s"
                    + (f"; **never came back: {', '.join(rec['never_back'])}**" if rec["never_back"] else "") + ".")
         out.append("")
-        out += _md_table(["service", "kind", "at (s)", "back after (s)"],
+        out += md_table(["service", "kind", "at (s)", "back after (s)"],
                          ([r["service"], r["kind"], fmt(r["at_s"], 1),
                            "never" if r["back_s"] is None else fmt(r["back_s"], 2)] for r in run["restarts"]),
                          right=[2, 3])
@@ -373,12 +355,12 @@ def markdown(run: dict, baseline: dict | None, png_name: str = "report.png") -> 
 
     out += ["", "## Fault schedule", ""]
     if run["faults"]:
-        out += _md_table(["kind", "label", "start (s)", "end (s)", "duration (s)"],
+        out += md_table(["kind", "label", "start (s)", "end (s)", "duration (s)"],
                          ([f["kind"], f["label"], fmt(f["start_s"], 1), fmt(f["end_s"], 1),
                            fmt(f["end_s"] - f["start_s"], 1)] for f in run["faults"]), right=[2, 3, 4])
         out += ["", "Cost by fault kind (mean over the episodes its windows overlapped, faulted - fault-free; "
                 "an episode hit by several kinds counts for each):", ""]
-        out += _md_table(["kind", "windows", "faulted (s)", "episodes", "coverage Δ", "survivors found Δ"],
+        out += md_table(["kind", "windows", "faulted (s)", "episodes", "coverage Δ", "survivors found Δ"],
                          ([k, c["windows"], fmt(c["seconds"], 1), ", ".join(map(str, c["episodes"])) or "none",
                            fmt(c["coverage_pct_diff"], 1, signed=True),
                            fmt(c["survivors_found_pct_diff"], 1, signed=True)]

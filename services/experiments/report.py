@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+
+from services.common.tables import fmt, md_table
 
 VERDICTS = ("agrees", "partly", "differs", "not comparable")
 
@@ -53,17 +54,6 @@ class Report:
     runs: dict = field(default_factory=dict)  # run key -> what it trained (written as episodes/index.csv)
 
 
-def fmt(value, digits: int = 1) -> str:
-    """A number for a table: thousands separated, NaN and None as a dash."""
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "-"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return str(value)
-    if isinstance(value, int) or float(value).is_integer() and abs(value) >= 1000:
-        return f"{int(round(value)):,}"
-    return f"{value:,.{digits}f}"
-
-
 def pm(stats: dict, digits: int = 1) -> str:
     """``mean ± std`` of a ``measure.spread`` dict."""
     if not stats.get("n"):
@@ -71,12 +61,6 @@ def pm(stats: dict, digits: int = 1) -> str:
     if stats["n"] == 1:
         return fmt(stats["mean"], digits)
     return f"{fmt(stats['mean'], digits)} ± {fmt(stats['std'], digits)}"
-
-
-def _markdown_table(header: list[str], rows: list[list]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(fmt(c) if not isinstance(c, str) else c for c in row) + " |" for row in rows]
-    return lines
 
 
 def to_markdown(report: Report) -> str:
@@ -92,14 +76,14 @@ def to_markdown(report: Report) -> str:
     ]
     if report.claims:
         lines += ["## The paper's claims beside ours", ""]
-        lines += _markdown_table(
+        lines += md_table(
             ["paper", "ours", "verdict"], [[c.paper, c.ours, f"**{c.verdict}**"] for c in report.claims]
         )
         lines.append("")
     for fig in report.figures:
         lines += [f"![{fig}]({fig})", ""]
     for t in report.tables:
-        lines += [f"## {t.title}", "", *_markdown_table(t.header, t.rows), "", f"(`{t.name}.csv`)", ""]
+        lines += [f"## {t.title}", "", *md_table(t.header, t.rows), "", f"(`{t.name}.csv`)", ""]
     if report.notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in report.notes] + [""]
     return "\n".join(lines)
