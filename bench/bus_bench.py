@@ -29,7 +29,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from bench.env_bench import machine
+from bench.common import machine
 from services.aggregator.federated import AggregatorConfig
 from services.common import codec
 from services.common.bus import Bus, BusConfig

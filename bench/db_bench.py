@@ -39,7 +39,7 @@ import httpx
 from rich.console import Console
 from rich.table import Table
 
-from bench.env_bench import finish, machine
+from bench.common import finish, machine
 from services.launch import CLI, Service, start_router
 
 ROOT = Path(__file__).resolve().parents[1]

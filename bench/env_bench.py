@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -21,9 +19,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
 from rich.table import Table
 
+from bench.common import finish, log, machine, run_peer, shared_dir, vm_kb
 from services.env.config import load_scenario
 from services.env.vector import ParallelWorlds
 from services.env.world import World
@@ -36,11 +34,6 @@ GRID_SWEEP = (64, 128, 256)
 BATCH_SWEEP = (1, 4, 8, 16)
 PARALLEL_SWEEP = (16, 32)
 RATIO_KEY = f"step_time_ratio_{GRID_SWEEP[-1]}_over_{GRID_SWEEP[0]}"
-log = Console(stderr=True, log_path=False)
-
-
-def shared_dir() -> Path:
-    return Path(os.environ.get("DREUS_SHARED") or Path(__file__).resolve().parents[2] / "shared")
 
 
 def measure(cfg, seconds: float, seed: int = 0, n_envs: int = 1, workers: int = 0) -> dict:
@@ -140,23 +133,16 @@ def scaling(seconds: float) -> dict:
     }
 
 
-def _vm_kb(key: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(key + ":"):
-            return int(line.split()[1])
-    return 0
-
-
 def memory_probe(steps: int = 10) -> dict:
     """Run in a fresh interpreter (see ``memory``): RSS delta first, then tracemalloc on a second world."""
     cfg = load_scenario("paper", uavs=150)
     rng = np.random.default_rng(0)
-    rss0 = _vm_kb("VmRSS")
+    rss0 = vm_kb("VmRSS")
     world = World(cfg, seed=0)
     world.reset(0)
     for _ in range(steps):
         obs, *_ = world.step(rng.integers(0, 11, size=cfg.uavs))
-    rss_delta = (_vm_kb("VmRSS") - rss0) / 1024
+    rss_delta = (vm_kb("VmRSS") - rss0) / 1024
     tracemalloc.start()
     world2 = World(cfg, seed=1)
     world2.reset(1)
@@ -166,7 +152,7 @@ def memory_probe(steps: int = 10) -> dict:
     tracemalloc.stop()
     return {"config": {"preset": "paper", "uavs": cfg.uavs, "steps_after_reset": steps},
             "tracemalloc_current_mb": current / 2**20, "tracemalloc_peak_mb": peak / 2**20,
-            "rss_delta_mb": rss_delta, "rss_mb": _vm_kb("VmRSS") / 1024,
+            "rss_delta_mb": rss_delta, "rss_mb": vm_kb("VmRSS") / 1024,
             "obs_mb": obs.nbytes / 2**20, "obs_shape": list(obs.shape)}
 
 
@@ -179,56 +165,11 @@ def memory() -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def run_peer(venv: Path, pins: list[str], probe: str, script: Path, args: list[str], timeout: float,
-             env: dict | None = None) -> dict:
-    """Run a peer's benchmark script in a throwaway venv, created and installed on first use.
-
-    ``probe`` is the import that proves the venv is ready. Never raises: the peer is optional, so a
-    failed install or run is recorded under ``error`` and the bench carries on.
-    """
-    python = venv / "bin" / "python"
-    env = {**os.environ, **(env or {})}
-    ready = lambda: python.exists() and subprocess.run(  # noqa: E731
-        [str(python), "-c", f"import {probe}"], capture_output=True, timeout=300, env=env).returncode == 0
-    result: dict = {"packages": pins, "venv": str(venv)}
-    try:
-        if ready():
-            result["install"] = "reused"
-        else:
-            log.log(f"installing {' '.join(pins)} into {venv} (first run only; can take minutes)")
-            t0 = time.perf_counter()
-            if not python.exists():
-                subprocess.run(["python3", "-m", "venv", str(venv)], check=True, capture_output=True, text=True,
-                               timeout=300)
-            pip = subprocess.run([str(python), "-m", "pip", "install", "-q", "--disable-pip-version-check", *pins],
-                                 capture_output=True, text=True, timeout=1800)
-            if pip.returncode != 0 or not ready():
-                return {**result, "error": f"pip install failed: {(pip.stderr or pip.stdout)[-3000:]}"}
-            result["install"] = f"installed in {time.perf_counter() - t0:.0f} s"
-        cmd = [str(python), str(script), *args]
-        log.log(f"running the peer: {' '.join(cmd[1:])}")
-        run = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-        lines = [ln for ln in run.stdout.splitlines() if ln.strip().startswith("{")]
-        if run.returncode != 0 or not lines:
-            return {**result, "error": f"peer script failed (rc {run.returncode}): {run.stderr[-3000:]}"}
-        return {**result, "script": str(script), "result": json.loads(lines[-1])}
-    except Exception as exc:  # the peer is optional: record why and carry on
-        return {**result, "error": f"{type(exc).__name__}: {exc}"}
-
-
 def peer(seconds: float) -> dict:
     """DSSE, 150 drones on 128x128, in its own venv."""
     return run_peer(PEER_VENV, [DSSE_PIN], "DSSE", shared_dir() / "bench" / "peer_dsse.py",
                     ["--drones", "150", "--grid", "128", "--seconds", f"{seconds:g}"], seconds + 600,
                     env={"SDL_VIDEODRIVER": "dummy"})
-
-
-def machine() -> dict:
-    cpuinfo = Path("/proc/cpuinfo")
-    model = next((ln.split(":", 1)[1].strip() for ln in cpuinfo.read_text().splitlines()
-                  if ln.startswith("model name")), platform.processor()) if cpuinfo.exists() else ""
-    return {"cpu_count": os.cpu_count(), "cpu_model": model, "platform": platform.platform(),
-            "python": platform.python_version(), "numpy": np.__version__}
 
 
 def plot(report: dict, path: Path) -> None:
@@ -345,18 +286,6 @@ def main(argv: list[str] | None = None) -> int:
     report["targets_note"] = ("memory_mb = the larger of tracemalloc current and RSS delta; the 1e6 and "
                               "200 MB targets come from the issue; the other thresholds are this bench's own")
     return finish(report, a.out, "env_scaling.png", plot, summary, t_start)
-
-
-def finish(report: dict, out: Path, png_name: str, plot_fn, table_fn, t_start: float) -> int:
-    """Write a bench's JSON and PNG side by side and print its summary table (shared by the benches)."""
-    report["bench_seconds"] = time.perf_counter() - t_start
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
-    png = out.with_name(png_name)
-    plot_fn(report, png)
-    Console(width=None if sys.stdout.isatty() else 120).print(table_fn(report))
-    log.log(f"wrote {out} and {png} in {report['bench_seconds']:.0f} s")
-    return 0
 
 
 if __name__ == "__main__":

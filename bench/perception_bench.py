@@ -50,7 +50,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from bench.env_bench import finish, machine
+from bench.common import finish, machine
 from services.perception.detector import BACKENDS, DetectorConfig
 
 ROOT = Path(__file__).resolve().parents[1]

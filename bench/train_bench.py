@@ -26,7 +26,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from bench.env_bench import _vm_kb, finish, machine, run_peer, shared_dir
+from bench.common import finish, machine, run_peer, shared_dir, vm_kb
 from services.aggregator.federated import AggregatorConfig
 from services.train.trainer import TrainConfig, Trainer
 from services.uav import qnet
@@ -92,7 +92,7 @@ def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict
                     f"{runs[-1]['train_gflops']:.1f} GFLOP/s")
         tensors = [v for v in vars(learner.replay).values() if isinstance(v, torch.Tensor)]
         replay_bytes = sum(t.numel() * t.element_size() for t in tensors)
-        rss = {"rss_mb": _vm_kb("VmRSS") / 1024, "peak_rss_mb": _vm_kb("VmHWM") / 1024}
+        rss = {"rss_mb": vm_kb("VmRSS") / 1024, "peak_rss_mb": vm_kb("VmHWM") / 1024}
     measured = [r for r in runs if not r["warmup"] and not r["full_replay"]]
     med = lambda key: float(statistics.median(r[key] for r in measured))  # noqa: E731
     full_runs = [r for r in runs if r["full_replay"]]

@@ -23,7 +23,6 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -32,6 +31,7 @@ from services.aggregator.federated import NAMES, AggregatorConfig, Model, fedavg
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, check, rng_field
+from services.common.files import atomic_path
 from services.common.logs import event, get_logger
 from services.common.process import add_bus_args, shutdown_event
 
@@ -89,10 +89,8 @@ def load_state(path: str) -> dict[str, Any]:
 
 def save_state(path: str, obj: dict[str, Any]) -> None:
     """Temp file + ``os.replace``: a crash mid-write leaves the previous state intact."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = f"{path}.tmp"
-    torch.save({"format": STATE_FORMAT, "version": STATE_VERSION, **obj}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"format": STATE_FORMAT, "version": STATE_VERSION, **obj}, tmp)
 
 
 class AggregatorService:

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +25,7 @@ import numpy as np
 import yaml
 
 from services.common.config import ConfigError, check, read_yaml, rng_field
+from services.common.files import atomic_path
 
 DISASTER_TYPES = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
 DEFAULT_PARAMS_PATH = Path(__file__).with_name("mobility_params.yaml")
@@ -159,14 +158,8 @@ def write_mobility_params(path: str | Path, params: dict[str, MobilityParams], p
             raise ValueError(f"{kind}: missing from the parameters to write")
         data[kind] = {name: float(getattr(params[kind], name)) for name in FIELDS}
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            yaml.dump(data, fh, Dumper=_BlockDumper, sort_keys=False, width=100)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w") as fh:
+        yaml.dump(data, fh, Dumper=_BlockDumper, sort_keys=False, width=100)
 
 
 class TruncatedPowerLaw:

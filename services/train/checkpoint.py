@@ -11,13 +11,13 @@ says what differs when it does not fit the scenario.
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from services.common.config import ConfigError
+from services.common.files import atomic_path
 from services.env.config import WorldConfig
 from services.env.observe import ObsLayout
 from services.uav import qnet
@@ -30,10 +30,8 @@ LAYOUT_FIELDS = ("layers", "reward_window", "summary_cells")
 
 
 def _write(path: Path, obj: dict) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def load(path: str | Path, kind: str | tuple[str, ...]) -> dict:
