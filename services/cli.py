@@ -102,12 +102,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                         phi=args.phi, phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
                         srmb_size=args.srmb_size, srmb=not args.no_srmb,
                         altitude_band=tuple(args.altitude_band or ()))
-        agg = AggregatorConfig(name=args.aggregator, k=args.k, fraction=args.fraction, weighted=args.weighted,
+        agg = AggregatorConfig(name=args.name, k=args.k, fraction=args.fraction, weighted=args.weighted,
                                seed=args.seed)
         cfg = TrainConfig(scenario=args.scenario, overrides=overrides, episodes=args.episodes or 100,
                           seed=args.seed, checkpoint_every=args.checkpoint_every, dqn=dqn, aggregator=agg)
         cfg.world_config()  # validate the scenario before anything is written
-        out = Path(args.out or f"runs/train-{args.scenario}-{args.aggregator}-s{args.seed}")
+        out = Path(args.out or f"runs/train-{args.scenario}-{args.name}-s{args.seed}")
         if (out / "resume.pt").exists():
             raise ConfigError(f"out: {out} already holds a run (use --resume {out / 'resume.pt'})")
         trainer = Trainer(cfg, out)
@@ -172,24 +172,26 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
 
 
 def _train_parser(tr: argparse.ArgumentParser) -> None:
-    """``dreus train``'s options; the learner's come from ``DQNConfig`` (defaults, ranges, docs)."""
+    """``dreus train``'s options, from ``TrainConfig``, ``AggregatorConfig`` and ``DQNConfig`` (defaults,
+    ranges, docs)."""
+    from services.aggregator.federated import AggregatorConfig
+    from services.train.trainer import TrainConfig
     from services.uav.dqn import DQNConfig
 
-    tr.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    add_field_option(tr, TrainConfig, "scenario", help="preset name (tiny, small, paper) or YAML path")
     tr.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a scenario field, e.g. --set debris=100 (repeatable)")
     tr.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
     tr.add_argument("--rpr", type=float, help="reward-to-penalty ratio (default: the scenario's)")
     tr.add_argument("--episodes", type=positive_int, help="episodes to train (default 100; with --resume: to this)")
-    tr.add_argument("--seed", type=int, default=0, help="seeds the worlds, the learners and the aggregator")
+    add_field_option(tr, TrainConfig, "seed", help="seeds the worlds, the learners and the aggregator")
     tr.add_argument("--out", help="run folder (default runs/train-SCENARIO-AGGREGATOR-sSEED)")
     tr.add_argument("--resume", metavar="RESUME_PT", help="continue a run exactly (optionally to --episodes)")
-    tr.add_argument("--checkpoint-every", type=positive_int, default=10, help="episodes between checkpoints")
-    tr.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg",
-                    help="federated aggregation (none: independent learners)")
-    tr.add_argument("--k", type=int, default=6, help="aggregate every K episodes")
-    tr.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
-    tr.add_argument("--weighted", action="store_true", help="FedAvg/FedMA weighted by experience")
+    add_field_option(tr, TrainConfig, "checkpoint_every")
+    add_field_option(tr, AggregatorConfig, "name", "--aggregator", help="federated aggregation (none: independent "
+                     "learners)")
+    for name in ("k", "fraction", "weighted"):
+        add_field_option(tr, AggregatorConfig, name)
     for name, text in (("phi", ""), ("phi_every", ""), ("sigma", ""), ("lr", "Adam's learning rate"),
                        ("gamma", "discount"), ("batch_size", "samples per gradient step"),
                        ("train_freq", "environment steps between gradient steps"), ("target_update", ""),
@@ -197,7 +199,7 @@ def _train_parser(tr: argparse.ArgumentParser) -> None:
         add_field_option(tr, DQNConfig, name, help=text)
     tr.add_argument("--hidden", type=int, nargs="+", default=list(DQNConfig.hidden),
                     help=f"hidden layer widths (default {' '.join(map(str, DQNConfig.hidden))})")
-    tr.add_argument("--double", action="store_true", help="Double DQN targets")
+    add_field_option(tr, DQNConfig, "double", help="Double DQN targets")
     tr.add_argument("--no-shield", action="store_true",
                     help="let the learner pick moves its observation shows blocked (the paper's setting)")
     tr.add_argument("--no-srmb", action="store_true", help="plain DQN: no sorter, no SRMB (the paper's DRL, FDRL)")

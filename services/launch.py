@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import signal
 import subprocess
@@ -29,7 +30,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+
 CLI = [sys.executable, "-m", "services.cli"]
+PERCEPTION = ("real", "sim", "off")
 
 
 @dataclass
@@ -66,24 +70,41 @@ class Service:
 
 @dataclass
 class Mission:
-    scenario: str = "small"
-    uavs: int | None = None
-    episodes: int = 3
-    per_process: int = 5
-    aggregator: str = "fedavg"
-    k: int = 1
-    mission: str = "m1"
-    seed: int = 0
-    deadline_ms: int = 500
-    checkpoint: str = ""
-    router: str = ""
-    restarts: int = 2
-    db: bool = True
-    db_port: int = 0
+    """What ``dreus up`` flies; checked when made (a bad value exits 2 before anything starts)."""
+
+    scenario: str = rng_field("small", doc="preset name (tiny, small, paper) or YAML path")
+    uavs: int | None = None  # swarm size; None: the scenario's
+    episodes: int = rng_field(3, 1, 10_000_000, doc="episodes of the mission")
+    per_process: int = rng_field(5, 1, 100_000, doc="UAVs hosted by one UAV process")
+    aggregator: str = rng_field("fedavg", choices=("none", "fedavg", "fedsgd", "fedma"),
+                                doc="federated aggregation of the UAVs' networks")
+    k: int = rng_field(1, 0, 1_000_000, doc="a federated round every K episodes (0: never)")
+    mission: str = rng_field("m1", doc="the mission id (the bus keys' prefix)")
+    seed: int = rng_field(0, 0, 2**32 - 1, doc="seeds the worlds and the learners")
+    deadline_ms: int = rng_field(500, 1, 600_000, doc="the env waits this long for actions each tick")
+    checkpoint: str = rng_field("", doc="start the UAVs from a trained model.pt")
+    router: str = rng_field("", doc="use this router instead of starting one")
+    restarts: int = rng_field(2, 0, 1000, doc="restarts of each service that dies before the mission fails")
+    db: bool = True  # False: fly without the swarm database
+    db_port: int = rng_field(0, 0, 65535, doc="REST port of the database (0: any free port)")
     perception: str = ""  # real, sim or off; "" = real with the database, off without
-    detectors: int = 1
-    camera_every: int = 1
+    detectors: int = rng_field(1, 1, 64, doc="detector worker replicas (--perception real)")
+    camera_every: int = rng_field(1, 1, 1_000_000, doc="render the cameras every N ticks")
     out: Path = field(default_factory=lambda: Path("runs/up"))
+
+    def __post_init__(self) -> None:
+        from services.common.keys import check_name
+        from services.common.process import check_endpoint
+
+        check(self)
+        check_name("mission", self.mission)
+        if self.router:
+            check_endpoint(self.router)
+        self.perception = self.perception or ("real" if self.db else "off")
+        if self.perception not in PERCEPTION:
+            raise ConfigError(f"perception: {self.perception!r} is not one of {', '.join(PERCEPTION)}")
+        if self.perception != "off" and not self.db:
+            raise ConfigError(f"perception: {self.perception} sends sightings to the database (drop --no-db)")
 
 
 def last_round(log: Path) -> int:
@@ -239,22 +260,8 @@ class LaunchHook:
 
 
 def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = None) -> int:
-    from services.common.config import ConfigError
-    from services.common.keys import check_name
-    from services.common.process import check_endpoint
     from services.env.config import load_scenario
 
-    check_name("mission", m.mission)
-    if m.router:
-        check_endpoint(m.router)
-    for name in ("episodes", "per_process", "detectors", "camera_every"):
-        if getattr(m, name) < 1:
-            raise ConfigError(f"{name}: {getattr(m, name)} must be at least 1")
-    m.perception = m.perception or ("real" if m.db else "off")
-    if m.perception not in ("real", "sim", "off"):
-        raise ConfigError(f"perception: {m.perception!r} is not one of real, sim, off")
-    if m.perception != "off" and not m.db:
-        raise ConfigError(f"perception: {m.perception} sends sightings to the database (drop --no-db)")
     console = console or Console()
     world = load_scenario(m.scenario, **({"uavs": m.uavs} if m.uavs else {}))
     m.out.mkdir(parents=True, exist_ok=True)
@@ -372,28 +379,20 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("up", help="start the whole swarm as separate processes and follow the mission")
-    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    option = functools.partial(add_field_option, p, Mission)
+    option("scenario")
     p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
-    p.add_argument("--episodes", type=int, default=3, help="episodes of the mission")
-    p.add_argument("--per-process", type=int, default=5, help="UAVs hosted by one UAV process")
-    p.add_argument("--aggregator", choices=("none", "fedavg", "fedsgd", "fedma"), default="fedavg",
-                   help="federated aggregation of the UAVs' networks")
-    p.add_argument("--k", type=int, default=1, help="a federated round every K episodes")
-    p.add_argument("--mission", default="m1", help="the mission id (the bus keys' prefix)")
-    p.add_argument("--seed", type=int, default=0, help="seeds the worlds and the learners")
-    p.add_argument("--deadline-ms", type=int, default=500, help="the env waits this long for actions each tick")
-    p.add_argument("--checkpoint", default="", help="start the UAVs from a trained model.pt")
-    p.add_argument("--router", default="", help="use this router instead of starting one")
-    p.add_argument("--out", default="runs/up", help="logs, the database, outboxes and tokens go here")
+    for name in ("episodes", "per_process", "aggregator", "k", "mission", "seed", "deadline_ms"):
+        option(name)
+    option("checkpoint", metavar="FILE")
+    option("router", metavar="ENDPOINT")
+    option("restarts")
+    option("out", metavar="DIR", help="logs, the database, outboxes and tokens go here")
     p.add_argument("--no-db", action="store_true", help="fly without the swarm database")
-    p.add_argument("--db-port", type=int, default=0, help="REST port of the database (0: any free port)")
-    p.add_argument("--perception", choices=("real", "sim", "off"), default="",
-                   help="real: rendered cameras through the perception workers (default with the database); "
-                        "sim: the env's simulated sightings; off")
-    p.add_argument("--detectors", type=int, default=1, help="detector worker replicas (--perception real)")
-    p.add_argument("--camera-every", type=int, default=1, help="render the cameras every N ticks")
-    p.set_defaults(func=lambda a: up(Mission(
-        scenario=a.scenario, uavs=a.uavs, episodes=a.episodes, per_process=a.per_process, aggregator=a.aggregator,
-        k=a.k, mission=a.mission, seed=a.seed, deadline_ms=a.deadline_ms, checkpoint=a.checkpoint, router=a.router,
-        db=not a.no_db, db_port=a.db_port, perception=a.perception, detectors=a.detectors,
-        camera_every=a.camera_every, out=Path(a.out))))
+    option("db_port")
+    option("perception", choices=PERCEPTION,
+           help="real: rendered cameras through the perception workers (default with the database); "
+                "sim: the env's simulated sightings; off (default without it)")
+    option("detectors")
+    option("camera_every")
+    p.set_defaults(func=lambda a: up(config_from_args(Mission, a, db=not a.no_db)))

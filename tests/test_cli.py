@@ -119,3 +119,60 @@ def test_every_option_of_every_command_has_help_text():
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         missing += _options_without_help(sub.choices[command], [command])
     assert missing == []
+
+
+# ---------------------------------------------------------------- options come from the configs' fields
+#: options named after a config field that are not made from it, and why
+NOT_FROM_A_FIELD = {
+    ("train", "episodes"): "no value means 100, or, with --resume, as far as the resumed run was going",
+    ("train", "hidden"): "a list on the command line, a tuple in DQNConfig (its default is read from there)",
+    ("uav", "eps_start"): "no value means 1, or 0.05 when the swarm starts from a trained checkpoint",
+    ("uav", "altitude_band"): "no value means the checkpoint's band (if it was trained with one)",
+    ("up", "uavs"): "no value means the scenario's swarm",
+    ("chaos", "uavs"): "no value means the scenario's swarm",
+    ("train", "altitude_band"): "two numbers or none (no band), DQNConfig's default",
+}
+
+
+def _parsers(parser, path=()):
+    import argparse
+
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _parsers(sub, (*path, name))
+
+
+def test_no_option_re_declares_a_default_or_range_its_config_holds():
+    import dataclasses
+
+    from services import cli
+
+    checked = 0
+    for command in [*cli.SERVICES, "train"]:  # a service's options exist only when it is the command
+        for path, parser in _parsers(cli.build_parser([command])):
+            if path[:1] != (command,):
+                continue
+            fields = {f.name: f for cls in getattr(parser, "config_classes", ()) for f in dataclasses.fields(cls)}
+            for action in parser._actions:
+                if not action.option_strings or action.dest == "help":
+                    continue
+                made_from = getattr(action, "config_field", None)
+                if made_from is None:  # fine where it names no field, or is required (a value, no default)
+                    key = (*path[-1:], action.dest)
+                    mine = action.dest not in fields or action.required or key in NOT_FROM_A_FIELD
+                    assert mine, (
+                        f"dreus {' '.join(path)} {action.option_strings[0]} re-declares {action.dest}, a field of "
+                        "its config: make it with add_field_option")
+                    continue
+                cls, name = made_from
+                f = next(f for f in dataclasses.fields(cls) if f.name == name)
+                default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+                assert action.default == default, f"{' '.join(path)} {action.option_strings[0]}"
+                if f.metadata.get("lo") is not None:
+                    assert "[" in action.help and "]" in action.help, action.help  # the range is shown
+                if f.metadata.get("choices"):
+                    assert tuple(action.choices) == tuple(f.metadata["choices"])
+                checked += 1
+    assert checked >= 80  # env, uav, aggregator, db serve / feed / migrate, perception, train

@@ -27,13 +27,13 @@ from typing import Any
 
 import torch
 
-from services.aggregator.federated import NAMES, AggregatorConfig, Model, fedavg, make_aggregator, n_layers, stack
+from services.aggregator.federated import AggregatorConfig, Model, fedavg, make_aggregator, n_layers, stack
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, rng_field
 from services.common.files import atomic_path
 from services.common.logs import event, get_logger
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 
 STATE_FORMAT, STATE_VERSION = "dreus-aggregator", 1
 POLL_S = 0.05  # deadlines and republishing are seconds apart: 50 ms is ample and costs nothing
@@ -249,45 +249,30 @@ def main(bus_cfg: BusConfig, cfg: AggregatorServiceConfig, stop: threading.Event
 
 # ---------------------------------------------------------------------- CLI
 def _cmd(args: argparse.Namespace) -> int:
-    agg = AggregatorConfig(name=args.aggregator, fraction=args.fraction, weighted=args.weighted, seed=args.seed)
-    cfg = AggregatorServiceConfig(aggregator=agg, quorum=args.quorum, deadline_s=args.deadline,
-                                  republish_s=args.republish, state_path=args.state)
-    bus_cfg = BusConfig.from_env(mission=args.mission, connect=tuple(args.router) if args.router else None)
-    return main(bus_cfg, cfg)
+    agg = AggregatorConfig(name=args.name, fraction=args.fraction, weighted=args.weighted, seed=args.seed)
+    cfg = AggregatorServiceConfig(aggregator=agg, quorum=args.quorum, deadline_s=args.deadline_s,
+                                  republish_s=args.republish_s, state_path=args.state_path)
+    return main(BusConfig.from_args(args), cfg)
 
 
 def add_cli(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``dreus aggregator`` on ``subparsers``; values are checked by the configs (exit 2)."""
+    """Register ``dreus aggregator`` on ``subparsers``: its options are the configs' fields (one
+    default, range and doc each); values are checked by the configs (exit 2)."""
     ap = subparsers.add_parser("aggregator", help="run the federated aggregator service on the bus")
-    add_bus_args(ap)
-    ap.add_argument("--aggregator", choices=NAMES, default="fedavg", help="the aggregation rule")
-    ap.add_argument("--fraction", type=float, default=0.5, help="FedSGD: share of UAVs per round")
-    ap.add_argument("--weighted", action="store_true", help="weight UAVs by their experience counts")
-    ap.add_argument("--quorum", type=int, default=0, help="models per round (0: the UAVs alive)")
-    ap.add_argument("--deadline", type=float, default=30.0, help="seconds after a round's first model")
-    ap.add_argument("--republish", type=float, default=5.0, help="seconds between republishing the global")
-    ap.add_argument("--state", default="", metavar="PATH", help="persist round + global model here")
-    ap.add_argument("--seed", type=int, default=0, help="seeds FedSGD's subset draws")
+    BusConfig.add_arguments(ap)
+    add_field_option(ap, AggregatorConfig, "name", "--aggregator", help="the aggregation rule")
+    for name in ("fraction", "weighted"):
+        add_field_option(ap, AggregatorConfig, name)
+    add_field_option(ap, AggregatorServiceConfig, "quorum")
+    add_field_option(ap, AggregatorServiceConfig, "deadline_s", "--deadline", metavar="SECONDS")
+    add_field_option(ap, AggregatorServiceConfig, "republish_s", "--republish", metavar="SECONDS")
+    add_field_option(ap, AggregatorServiceConfig, "state_path", "--state", metavar="PATH")
+    add_field_option(ap, AggregatorConfig, "seed")
     ap.set_defaults(func=_cmd)
     return ap
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # as services.cli: one line, exit 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
+if __name__ == "__main__":  # python -m services.aggregator.service ARGS = dreus aggregator ARGS
+    from services.cli import main as cli_main
 
-
-def _entry(argv: list[str] | None = None) -> int:
-    """``python -m services.aggregator.service ARGS`` = ``dreus aggregator ARGS``."""
-    parser = _OneLineParser(prog="dreus")
-    add_cli(parser.add_subparsers(dest="command", required=True, parser_class=_OneLineParser))
-    args = parser.parse_args(["aggregator", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"dreus: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(_entry())
+    sys.exit(cli_main(["aggregator", *sys.argv[1:]]))

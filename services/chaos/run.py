@@ -11,6 +11,7 @@ Exit code 0 when every invariant holds, 1 otherwise, 2 on bad arguments.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from rich.console import Console
 from services.chaos.controller import ChaosHook
 from services.chaos.invariants import rounds, writes
 from services.chaos.profile import NO_FAULTS, Profile, load_profile
-from services.common.config import check, rng_field
+from services.common.config import add_field_option, check, config_from_args, rng_field
 from services.launch import Mission, up
 
 
@@ -40,7 +41,8 @@ class ChaosConfig:
     perception: str = rng_field("sim", choices=("sim", "real", "off"))
     deadline_ms: int = rng_field(500, 1, 600_000)
     k: int = rng_field(1, 0, 1000, doc="local steps between federated rounds, in episodes")
-    recovery_s: float = rng_field(5.0, 0.1, 3600.0, doc="the restart time reported against (a figure)")
+    recovery_s: float = rng_field(5.0, 0.1, 3600.0,
+                                  doc="the restart time reported against (a figure: the 2 cores are often busy)")
     strict_recovery: bool = False  # True: a restart slower than recovery_s fails the run (an invariant)
     baseline: bool = True
     out: Path = field(default_factory=lambda: Path("runs/chaos"))
@@ -185,29 +187,23 @@ def chaos(cfg: ChaosConfig, console: Console | None = None) -> int:
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("chaos", help="a mission under a fault profile beside a fault-free run: invariants + report")
     p.add_argument("--profile", required=True, help="a profile name (deploy/faults/NAME.yaml) or a YAML path")
-    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    option = functools.partial(add_field_option, p, ChaosConfig)
+    option("scenario", help="preset name (tiny, small, paper) or YAML path")
     p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
-    p.add_argument("--seed", type=int, default=0, help="seeds the mission and the faults")
-    p.add_argument("--episodes", type=int, default=3, help="episodes of each mission")
-    p.add_argument("--per-process", type=int, default=2, help="UAVs per UAV process (attrition kills processes)")
-    p.add_argument("--time-scale", type=float, default=1.0, help="multiply every fault's start and duration")
-    p.add_argument("--perception", choices=("sim", "real", "off"), default="sim",
-                   help="sim (default: light on 2 cores), or the real camera chain")
-    p.add_argument("--deadline-ms", type=int, default=500, help="the env waits this long for actions each tick")
-    p.add_argument("--k", type=int, default=1, help="a federated round every K episodes")
-    p.add_argument("--recovery-s", type=float, default=5.0,
-                   help="restart time to report against (a figure: the 2 cores are often busy)")
-    p.add_argument("--strict-recovery", action="store_true",
-                   help="make --recovery-s an invariant: a slower restart fails the run")
+    option("seed", help="seeds the mission and the faults")
+    option("episodes", help="episodes of each mission")
+    for name in ("per_process", "time_scale"):
+        option(name)
+    option("perception", help="sim (light on 2 cores), or the real camera chain")
+    option("deadline_ms", help="the env waits this long for actions each tick")
+    option("k")
+    option("recovery_s")
+    option("strict_recovery", help="make --recovery-s an invariant: a slower restart fails the run")
     p.add_argument("--no-baseline", action="store_true", help="skip the fault-free run")
-    p.add_argument("--out", default="runs/chaos", help="the report, both runs' files and the figure go here")
+    option("out", metavar="DIR", help="the report, both runs' files and the figure go here")
 
     def run(a: argparse.Namespace) -> int:
-        cfg = ChaosConfig(profile=a.profile, scenario=a.scenario, uavs=a.uavs, seed=a.seed, episodes=a.episodes,
-                          per_process=a.per_process, time_scale=a.time_scale, perception=a.perception,
-                          deadline_ms=a.deadline_ms, k=a.k, recovery_s=a.recovery_s,
-                          strict_recovery=a.strict_recovery, baseline=not a.no_baseline,
-                          out=Path(a.out))
+        cfg = config_from_args(ChaosConfig, a, baseline=not a.no_baseline)
         load_profile(cfg.profile)  # a bad profile is a one-line error before anything starts
         return chaos(cfg)
 

@@ -83,6 +83,20 @@ class BusConfig:
         env.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**env)
 
+    @staticmethod
+    def add_arguments(parser: Any) -> None:
+        """``--mission`` and ``--router``, the two options every bus service shares (``from_args``
+        fills in what they leave out from the environment, then the defaults)."""
+        parser.add_argument("--mission", default=None,
+                            help="the mission id, a key prefix (default $DREUS_MISSION or m1)")
+        parser.add_argument("--router", nargs="+", metavar="ENDPOINT",
+                            help=f"router endpoints to connect to (default $DREUS_ROUTER or {DEFAULT_ENDPOINT})")
+
+    @classmethod
+    def from_args(cls, args: Any) -> BusConfig:
+        """The configuration of a command whose parser had ``add_arguments``."""
+        return cls.from_env(mission=args.mission, connect=tuple(args.router) if args.router else None)
+
 
 def zenoh_config(cfg: BusConfig, connect_timeout_ms: int = 1000) -> zenoh.Config:
     conf = zenoh.Config()

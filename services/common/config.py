@@ -127,6 +127,11 @@ def preset_path(name_or_path: str, folder: Path, what: str) -> Path:
     return candidate
 
 
+def _bound(value: float) -> str:
+    """A range bound as people write it: 4294967295 rather than 4.29497e+09."""
+    return f"{int(value):,}" if float(value).is_integer() else f"{value:g}"
+
+
 def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None, help: str = "",
                      **kwargs: Any) -> None:
     """``parser.add_argument`` for field ``name`` of dataclass ``cls``: the flag (``--name`` with
@@ -138,8 +143,9 @@ def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None,
     doc = meta.get("doc") or ""
     text = f"{help} ({doc})" if help and doc else help or doc
     if meta.get("lo") is not None:
-        text += f" [{meta['lo']:g}, {meta['hi']:g}]"
-    text = f"{text} (default {default})".strip()
+        text += f" [{_bound(meta['lo'])}, {_bound(meta['hi'])}]"
+    if not (default is None or default is False or default == ""):  # no value, an off switch or no path: say nothing
+        text = f"{text} (default {default})".strip()
     opts: dict[str, Any] = {"default": default, "help": text, "dest": name}
     if isinstance(default, bool):
         opts["action"] = "store_true"
@@ -147,5 +153,16 @@ def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None,
         opts.update(choices=meta["choices"])
     else:
         opts.update(type=type(default))
+    if isinstance(default, bool) and default:
+        raise ValueError(f"{cls.__name__}.{name}: a flag cannot switch a default of True off; add a --no- flag")
     opts.update(kwargs)
-    parser.add_argument(flag or "--" + name.replace("_", "-"), **opts)
+    action = parser.add_argument(flag or "--" + name.replace("_", "-"), **opts)
+    action.config_field = (cls, name)  # what tests/test_cli.py checks every option against
+    parser.config_classes = {*getattr(parser, "config_classes", ()), cls}
+
+
+def config_from_args(cls: type, args: Any, **values: Any) -> Any:
+    """An instance of ``cls`` from parsed options named as its fields (those ``add_field_option``
+    made; fields without an option keep their defaults), plus ``values``; the config checks them."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
+    return cls(**{**given, **values})

@@ -36,11 +36,3 @@ def shutdown_event() -> threading.Event:
             signal.signal(sig, lambda *_: _STOP.set())
         _installed = True
     return _STOP
-
-
-def add_bus_args(parser) -> None:
-    """``--mission`` and ``--router``, the two options every bus service shares (``BusConfig.from_env``
-    fills in what they leave out)."""
-    parser.add_argument("--mission", default=None, help="the mission id, a key prefix (default $DREUS_MISSION or m1)")
-    parser.add_argument("--router", nargs="+", metavar="ENDPOINT",
-                        help=f"router endpoints to connect to (default $DREUS_ROUTER or {DEFAULT_ENDPOINT})")

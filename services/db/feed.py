@@ -14,6 +14,7 @@ until acked, so ``sent == acked`` at the end whatever happened in between. ``--t
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import threading
 import time
@@ -24,10 +25,10 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
 from services.common.keys import check_name
 from services.common.outbox import Outbox
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 from services.env.sim_sightings import Identities
 
 
@@ -120,25 +121,20 @@ def main(bus_cfg: BusConfig, cfg: FeedConfig) -> int:
 
 def add_cli(dsub: argparse._SubParsersAction) -> None:
     f = dsub.add_parser("feed", help="send seeded synthetic sightings through an outbox (load and fault tests)")
-    add_bus_args(f)
-    f.add_argument("--count", type=int, default=1000, help="sightings to send")
-    f.add_argument("--rate", type=float, default=1000.0, help="sightings/s (0: as fast as possible)")
-    f.add_argument("--survivors", type=int, default=100, help="distinct people the sightings show")
-    f.add_argument("--scenario", default="small", help="the mission's preset (as for db serve): grid and swarm")
-    f.add_argument("--uavs", type=int, default=0, help="sending UAV ids 0..N-1 (default: the scenario's swarm)")
-    f.add_argument("--size", type=int, default=0, help="people in the SIZE x SIZE corner (default: the whole grid)")
-    f.add_argument("--face-share", type=float, default=0.8, help="share of sightings with a face")
-    f.add_argument("--seed", type=int, default=0, help="the people; senders with one seed see the same people")
-    f.add_argument("--t0", type=float, default=0.0, help="world time of the first sighting (s)")
-    f.add_argument("--id", default="0", dest="ident", help="this sender's id (its key and acks)")
-    f.add_argument("--outbox", required=True, metavar="FILE", help="the durable outbox (SQLite) of unacked sightings")
-    f.add_argument("--truth", default="", metavar="CSV", help="append write_id,survivor lines (ground truth)")
-    f.add_argument("--chunk", type=int, default=200, help="sightings per outbox transaction")
-    f.add_argument("--wait-acks", type=float, default=30.0, help="seconds to wait for the last acks")
-    f.add_argument("--retry", type=float, default=2.0, dest="retry_s", help="first resend after this (s)")
-    f.set_defaults(func=lambda a: main(
-        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
-        FeedConfig(count=a.count, rate=a.rate, survivors=a.survivors, scenario=a.scenario, uavs=a.uavs, size=a.size,
-                   face_share=a.face_share, seed=a.seed, t0=a.t0, ident=a.ident, outbox=str(Path(a.outbox)),
-                   truth=a.truth, chunk=a.chunk, wait_acks_s=a.wait_acks,
-                   retry_s=a.retry_s)))
+    BusConfig.add_arguments(f)
+    option = functools.partial(add_field_option, f, FeedConfig)
+    for name in ("count", "rate"):
+        option(name)
+    option("survivors", help="distinct people the sightings show")
+    option("scenario", help="the mission's preset (as for db serve): grid and swarm")
+    for name in ("uavs", "size", "face_share", "seed"):
+        option(name)
+    option("t0", metavar="S")
+    option("ident", "--id", help="this sender's id (its key and acks)")
+    option("outbox", metavar="FILE", required=True, help="the durable outbox (SQLite) of unacked sightings")
+    option("truth", metavar="CSV", help="append write_id,survivor lines (ground truth)")
+    option("chunk")
+    option("wait_acks_s", "--wait-acks", metavar="S")
+    option("retry_s", "--retry", metavar="S")
+    f.set_defaults(func=lambda a: main(BusConfig.from_args(a),
+                                       config_from_args(FeedConfig, a, outbox=str(Path(a.outbox)))))

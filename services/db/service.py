@@ -15,6 +15,7 @@ an ack*, so its outbox sends it again later: nothing is lost, and the bus never 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import queue
 import socket
@@ -24,9 +25,9 @@ from dataclasses import dataclass, field
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
 from services.common.logs import event, get_logger
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 from services.db import admit
 from services.db.engine import check_url, open_db
 from services.db.http_guard import ConnectionLimits
@@ -276,32 +277,27 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("db", help="the shared swarm database: serve (bus ingestion + REST), migrate, token")
     dsub = p.add_subparsers(dest="db_command", required=True, parser_class=type(p))
     s = dsub.add_parser("serve", help="ingest the swarm's writes from the bus and serve the REST API")
-    s.add_argument("--db", default=DbServiceConfig.db, help="SQLAlchemy URL (sqlite:///FILE or postgresql+psycopg://...)")
-    add_bus_args(s)
-    s.add_argument("--scenario", default="small", help="the mission's preset (its grid size)")
-    s.add_argument("--host", default="127.0.0.1", help="REST address to listen on")
-    s.add_argument("--port", type=int, default=8080, help="REST port (0: any free port)")
-    s.add_argument("--tokens", default="", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
-    s.add_argument("--cors", nargs="+", default=(), metavar="ORIGIN", help="browser origins allowed (none by default)")
+    option = functools.partial(add_field_option, s, DbServiceConfig)
+    option("db", metavar="URL", help="SQLAlchemy URL (sqlite:///FILE or postgresql+psycopg://...)")
+    BusConfig.add_arguments(s)
+    option("scenario", help="the mission's preset (its grid size)")
+    option("host", help="REST address to listen on")
+    option("port")
+    option("tokens", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
+    option("cors", nargs="+", type=str, metavar="ORIGIN", help="browser origins allowed (none by default)")
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
-    s.add_argument("--batch-max", type=int, default=2000, help="writes per transaction at most")
-    s.add_argument("--batch-wait-ms", type=int, default=50, help="wait this long for a batch to fill")
-    s.add_argument("--cache-ms", type=int, default=500, help="serve list responses up to this old (0: never)")
-    c = ConnectionLimits()
-    s.add_argument("--header-timeout", type=float, default=c.header_timeout_s, metavar="S",
-                   help="close a connection whose request headers are not complete after S seconds")
-    s.add_argument("--keepalive", type=float, default=c.keepalive_s, metavar="S", help="idle keep-alive limit")
-    s.add_argument("--max-connections", type=int, default=c.max_connections, help="open connections in all")
-    s.add_argument("--max-per-client", type=int, default=c.max_per_client, help="open connections per address")
-    s.set_defaults(func=lambda a: main(
-        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
-        DbServiceConfig(db=a.db, scenario=a.scenario, host=a.host, port=a.port, tokens=a.tokens, cors=tuple(a.cors),
-                        bus=not a.no_bus, batch_max=a.batch_max, batch_wait_ms=a.batch_wait_ms,
-                        cache_ms=a.cache_ms,
-                        connections=ConnectionLimits(a.header_timeout, a.keepalive, a.max_connections,
-                                                     a.max_per_client))))
+    for name in ("batch_max", "batch_wait_ms", "queue_max", "refresh_s", "cache_ms"):
+        option(name)
+    limit = functools.partial(add_field_option, s, ConnectionLimits)
+    limit("header_timeout_s", "--header-timeout", metavar="S",
+          help="close a connection whose request headers are not complete after S seconds")
+    limit("keepalive_s", "--keepalive", metavar="S", help="idle keep-alive limit")
+    limit("max_connections")
+    limit("max_per_client")
+    s.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
+        DbServiceConfig, a, cors=tuple(a.cors), bus=not a.no_bus, connections=config_from_args(ConnectionLimits, a))))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
-    mg.add_argument("--db", default=DbServiceConfig.db, help="SQLAlchemy URL of the database to migrate")
+    add_field_option(mg, DbServiceConfig, "db", metavar="URL", help="SQLAlchemy URL of the database to migrate")
     mg.set_defaults(func=cmd_migrate)
     tk = dsub.add_parser("token", help="print a new random API token (for the tokens file)")
     tk.set_defaults(func=cmd_token)

@@ -12,6 +12,7 @@ launcher's progress).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import threading
 import time
@@ -22,10 +23,10 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 from services.env.actions import HOVER
 from services.env.config import load_scenario
 from services.env.sim_sightings import Identities
@@ -38,7 +39,7 @@ class EnvServiceConfig:
     overrides: dict = field(default_factory=dict)
     episodes: int = rng_field(1, 1, 10_000_000)
     seed: int = rng_field(0, 0, 2**32 - 1)
-    deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions")
+    deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions (late ones count as hover)")
     wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
     outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
     drain_s: float = rng_field(15.0, 0.0, 86_400.0, doc="at the mission's end, wait at most this long for "
@@ -248,23 +249,20 @@ def main(bus_cfg: BusConfig, cfg: EnvServiceConfig, stop: threading.Event | None
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("env", help="run the world as a service on the bus (lockstep ticks)")
-    add_bus_args(p)
-    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    BusConfig.add_arguments(p)
+    option = functools.partial(add_field_option, p, EnvServiceConfig)
+    option("scenario", help="preset name (tiny, small, paper) or YAML path")
     p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
-    p.add_argument("--episodes", type=int, default=1, help="episodes to run, then the mission is over")
-    p.add_argument("--seed", type=int, default=0, help="the first episode's world seed")
-    p.add_argument("--deadline-ms", type=int, default=200, help="wait this long for actions each tick; late = hover")
-    p.add_argument("--wait-uavs", type=float, default=30.0, help="seconds to wait for every UAV to be up at start")
-    p.add_argument("--outbox", default="", help="SQLite file: send covered cells through an outbox (db acks)")
-    add_field_option(p, EnvServiceConfig, "drain_s", flag="--drain", metavar="S", help="with --outbox")
-    p.add_argument("--sightings", action="store_true",
-                   help="with --outbox: also send simulated perception's sightings of detected survivors")
-    p.add_argument("--camera", action="store_true", help="publish every UAV's rendered camera frame (perception)")
-    p.add_argument("--camera-every", type=int, default=1, help="render the cameras every N ticks")
-    p.add_argument("--camera-px", type=int, default=640, help="side of a camera frame in px")
-    p.set_defaults(func=lambda a: main(
-        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
-        EnvServiceConfig(scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
-                         episodes=a.episodes, seed=a.seed, deadline_ms=a.deadline_ms, wait_uavs_s=a.wait_uavs,
-                         outbox=a.outbox, drain_s=a.drain_s, sightings=a.sightings, camera=a.camera,
-                         camera_every=a.camera_every, camera_px=a.camera_px)))
+    option("episodes", help="episodes to run, then the mission is over")
+    option("seed", help="the first episode's world seed")
+    option("deadline_ms")
+    option("wait_uavs_s", "--wait-uavs", metavar="S")
+    option("outbox", metavar="FILE", help="SQLite file: send covered cells through an outbox (db acks)")
+    option("drain_s", "--drain", metavar="S", help="with --outbox")
+    option("sightings", help="with --outbox: also send simulated perception's sightings of detected survivors")
+    option("face_share")
+    option("camera", help="publish every UAV's rendered camera frame (perception)")
+    option("camera_every")
+    option("camera_px")
+    p.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
+        EnvServiceConfig, a, overrides={"uavs": a.uavs} if a.uavs else {})))

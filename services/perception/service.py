@@ -25,10 +25,10 @@ from dataclasses import dataclass, field
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, positive_int, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
 from services.common.logs import event
 from services.common.outbox import Outbox
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 from services.perception.pipeline import STAGES, Pipeline, PipelineConfig
 
 MANAGER_ROLE = "perception"
@@ -218,30 +218,21 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("perception", help="the perception chain on the bus: the queue manager and stage workers")
     ps = p.add_subparsers(dest="role", required=True, parser_class=type(p))
 
-    def bus_args(sp: argparse.ArgumentParser) -> None:
-        add_bus_args(sp)
-
-    def bus_cfg(a: argparse.Namespace) -> BusConfig:
-        return BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None)
-
     m = ps.add_parser("manager", help="queues, dispatch, tracking and sightings (through an outbox)")
-    bus_args(m)
-    m.add_argument("--outbox", required=True, help="SQLite file for the sightings until the database acks them")
-    m.add_argument("--per-uav", type=positive_int, default=2, help="frames of one UAV waiting at a stage")
-    m.add_argument("--total", type=positive_int, default=64, help="frames waiting at a stage in all")
-    m.add_argument("--resend-s", type=float, default=30.0, help="world seconds before a track is reported again")
-    m.add_argument("--stats-s", type=float, default=1.0, help="publish queue and latency statistics this often")
-    m.set_defaults(func=lambda a: main_manager(bus_cfg(a), ManagerConfig(
-        pipeline=PipelineConfig(per_uav=a.per_uav, total=a.total, resend_s=a.resend_s), outbox=a.outbox,
-        stats_s=a.stats_s)))
+    BusConfig.add_arguments(m)
+    add_field_option(m, ManagerConfig, "outbox", metavar="FILE", required=True)
+    for name in ("per_uav", "total", "job_timeout_s", "resend_s", "encode_refresh", "untracked_conf"):
+        add_field_option(m, PipelineConfig, name)
+    add_field_option(m, ManagerConfig, "stats_s")
+    m.set_defaults(func=lambda a: main_manager(BusConfig.from_args(a), config_from_args(
+        ManagerConfig, a, pipeline=config_from_args(PipelineConfig, a))))
 
     w = ps.add_parser("worker", help="one replica of one stage's models")
-    bus_args(w)
-    w.add_argument("--stage", choices=STAGES, required=True, help="which stage of the chain this worker runs")
-    w.add_argument("--replica", type=replica_arg, default=0,
-                   help="this worker's number within its stage, or 'auto' (from the host name and pid: for scaled "
-                        "containers)")
-    w.add_argument("--credits", type=positive_int, default=2, help="jobs the manager may have in flight here")
-    w.add_argument("--threads", type=positive_int, default=2, help="torch / OpenCV threads of this worker")
-    w.set_defaults(func=lambda a: main_worker(bus_cfg(a), WorkerConfig(
-        stage=a.stage, replica=a.replica, credits=a.credits, threads=a.threads)))
+    BusConfig.add_arguments(w)
+    add_field_option(w, WorkerConfig, "stage", required=True, help="which stage of the chain this worker runs")
+    add_field_option(w, WorkerConfig, "replica", type=replica_arg,
+                     help="this worker's number within its stage, or 'auto' (from the host name and pid: for "
+                          "scaled containers)")
+    for name in ("credits", "threads", "announce_s"):
+        add_field_option(w, WorkerConfig, name)
+    w.set_defaults(func=lambda a: main_worker(BusConfig.from_args(a), config_from_args(WorkerConfig, a)))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,9 +24,9 @@ import torch
 from services.aggregator.federated import AggregatorConfig, broadcast
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
 from services.common.logs import event
-from services.common.process import add_bus_args, shutdown_event
+from services.common.process import shutdown_event
 from services.env.config import load_scenario
 from services.env.observe import ObsLayout
 from services.train.checkpoint import load_policy
@@ -230,26 +231,24 @@ def main(bus_cfg: BusConfig, cfg: UavServiceConfig, stop: threading.Event | None
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("uav", help="fly UAV agents (own DQN + SRMB each) as a service on the bus")
     p.add_argument("--ids", required=True, help="UAV ids, e.g. 0-9 or 0,2,5-7")
-    add_bus_args(p)
-    p.add_argument("--scenario", default="small", help="preset name (tiny, small, paper) or YAML path")
+    BusConfig.add_arguments(p)
+    option = functools.partial(add_field_option, p, UavServiceConfig)
+    option("scenario", help="preset name (tiny, small, paper) or YAML path")
     p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
-    p.add_argument("--k", type=int, default=6, help="send the local networks every K episodes")
-    p.add_argument("--checkpoint", default="", help="start from a model checkpoint (model.pt)")
-    p.add_argument("--seed", type=int, default=0, help="seeds exploration (and, shared, the initial network)")
+    option("k")
+    option("checkpoint", metavar="FILE", help="start from a model checkpoint (model.pt)")
+    option("seed", help="seeds exploration (and, shared, the initial network)")
     p.add_argument("--no-learn", action="store_true", help="fly the policy without training it")
-    p.add_argument("--buffer-size", type=int, default=5000, help="regular replay per UAV")
-    p.add_argument("--srmb-size", type=int, default=2000, help="SRMB replay per UAV")
-    p.add_argument("--submit", choices=("models", "gradients"), default="models",
-                   help="send local networks (FedAvg, FedMA) or gradients at the global model (FedSGD)")
+    add_field_option(p, DQNConfig, "buffer_size")
+    add_field_option(p, DQNConfig, "srmb_size")
+    option("submit")
     p.add_argument("--eps-start", type=float, help="initial exploration (default 1, or 0.05 from a checkpoint)")
     p.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
                    help="fly between these altitudes (default: the checkpoint's band, if it was trained with one)")
-    p.set_defaults(func=lambda a: main(
-        BusConfig.from_env(mission=a.mission, connect=tuple(a.router) if a.router else None),
-        UavServiceConfig(ids=parse_ids(a.ids), scenario=a.scenario, overrides={"uavs": a.uavs} if a.uavs else {},
-                         k=a.k, checkpoint=a.checkpoint, seed=a.seed, learn=not a.no_learn, submit=a.submit,
-                         dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a),
-                                       altitude_band=tuple(a.altitude_band or ())))))
+    p.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
+        UavServiceConfig, a, ids=parse_ids(a.ids), overrides={"uavs": a.uavs} if a.uavs else {}, learn=not a.no_learn,
+        dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a),
+                      altitude_band=tuple(a.altitude_band or ())))))
 
 
 def _eps(a: argparse.Namespace) -> float:
