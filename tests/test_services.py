@@ -184,7 +184,7 @@ def test_dreus_up_with_real_perception_fills_the_database_from_camera_frames(tmp
 
 def test_dreus_up_refuses_bad_arguments():
     result = subprocess.run([*PY, "up", "--episodes", "0"], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "episodes: 0 must be at least 1" in result.stderr
+    assert result.returncode == 2 and "episodes: 0 is out of range [1, " in result.stderr
 
 
 def test_malformed_payloads_on_every_subscribed_key_are_survived(router):
