@@ -30,7 +30,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 
 CLI = [sys.executable, "-m", "services.cli"]
 PERCEPTION = ("real", "sim", "off")
@@ -72,24 +72,24 @@ class Service:
 class Mission:
     """What ``dreus up`` flies; checked when made (a bad value exits 2 before anything starts)."""
 
-    scenario: str = rng_field("small", doc="preset name (tiny, small, paper) or YAML path")
+    scenario: str = setting("small", doc="preset name (tiny, small, paper) or YAML path")
     uavs: int | None = None  # swarm size; None: the scenario's
-    episodes: int = rng_field(3, 1, 10_000_000, doc="episodes of the mission")
-    per_process: int = rng_field(5, 1, 100_000, doc="UAVs hosted by one UAV process")
-    aggregator: str = rng_field("fedavg", choices=("none", "fedavg", "fedsgd", "fedma"),
-                                doc="federated aggregation of the UAVs' networks")
-    k: int = rng_field(1, 0, 1_000_000, doc="a federated round every K episodes (0: never)")
-    mission: str = rng_field("m1", doc="the mission id (the bus keys' prefix)")
-    seed: int = rng_field(0, 0, 2**32 - 1, doc="seeds the worlds and the learners")
-    deadline_ms: int = rng_field(500, 1, 600_000, doc="the env waits this long for actions each tick")
-    checkpoint: str = rng_field("", doc="start the UAVs from a trained model.pt")
-    router: str = rng_field("", doc="use this router instead of starting one")
-    restarts: int = rng_field(2, 0, 1000, doc="restarts of each service that dies before the mission fails")
+    episodes: int = setting(3, 1, 10_000_000, doc="episodes of the mission")
+    per_process: int = setting(5, 1, 100_000, doc="UAVs hosted by one UAV process")
+    aggregator: str = setting("fedavg", choices=("none", "fedavg", "fedsgd", "fedma"),
+                              doc="federated aggregation of the UAVs' networks")
+    k: int = setting(1, 0, 1_000_000, doc="a federated round every K episodes (0: never)")
+    mission: str = setting("m1", doc="the mission id (the bus keys' prefix)")
+    seed: int = setting(0, 0, 2**32 - 1, doc="seeds the worlds and the learners")
+    deadline_ms: int = setting(500, 1, 600_000, doc="the env waits this long for actions each tick")
+    checkpoint: str = setting("", doc="start the UAVs from a trained model.pt")
+    router: str = setting("", doc="use this router instead of starting one")
+    restarts: int = setting(2, 0, 1000, doc="restarts of each service that dies before the mission fails")
     db: bool = True  # False: fly without the swarm database
-    db_port: int = rng_field(0, 0, 65535, doc="REST port of the database (0: any free port)")
+    db_port: int = setting(0, 0, 65535, doc="REST port of the database (0: any free port)")
     perception: str = ""  # real, sim or off; "" = real with the database, off without
-    detectors: int = rng_field(1, 1, 64, doc="detector worker replicas (--perception real)")
-    camera_every: int = rng_field(1, 1, 1_000_000, doc="render the cameras every N ticks")
+    detectors: int = setting(1, 1, 64, doc="detector worker replicas (--perception real)")
+    camera_every: int = setting(1, 1, 1_000_000, doc="render the cameras every N ticks")
     out: Path = field(default_factory=lambda: Path("runs/up"))
 
     def __post_init__(self) -> None:

@@ -19,7 +19,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, check, setting
 
 Model = dict[str, Tensor]
 NAMES = ("none", "fedavg", "fedsgd", "fedma")
@@ -263,16 +263,16 @@ class FedMA:
 class AggregatorConfig:
     """Which aggregation runs and how often; 'none' means independent DQNs (the paper's "DRL")."""
 
-    name: str = rng_field("fedavg", choices=NAMES)
-    k: int = rng_field(6, 1, 1_000_000, doc="K: aggregate every K episodes (6 best in the paper)")
-    fraction: float = rng_field(0.5, 0.0, 1.0, doc="FedSGD: share of UAVs per round, in (0, 1]")
-    weighted: bool = rng_field(False, doc="weight agents by their experience counts")
-    fedma_iterations: int = rng_field(1, 1, 100)
-    fedma_retrain: int = rng_field(20, 0, 1_000_000, doc="FedMA: local gradient steps after each matched "
-                                   "layer, with the matched layers frozen (Wang et al. 2020)")
-    server_lr: float = rng_field(0.05, 1e-9, 1e3, doc="FedSGD: the server's SGD step on the mean gradient")
-    fedsgd_batches: int = rng_field(16, 1, 100_000, doc="FedSGD: minibatches of B in each UAV's gradient")
-    seed: int = rng_field(0, 0, 2**63 - 1, doc="seeds FedSGD's subset draws")
+    name: str = setting("fedavg", choices=NAMES)
+    k: int = setting(6, 1, 1_000_000, doc="K: aggregate every K episodes (6 best in the paper)")
+    fraction: float = setting(0.5, 0.0, 1.0, doc="FedSGD: share of UAVs per round, in (0, 1]")
+    weighted: bool = setting(False, doc="weight agents by their experience counts")
+    fedma_iterations: int = setting(1, 1, 100)
+    fedma_retrain: int = setting(20, 0, 1_000_000, doc="FedMA: local gradient steps after each matched "
+                                 "layer, with the matched layers frozen (Wang et al. 2020)")
+    server_lr: float = setting(0.05, 1e-9, 1e3, doc="FedSGD: the server's SGD step on the mean gradient")
+    fedsgd_batches: int = setting(16, 1, 100_000, doc="FedSGD: minibatches of B in each UAV's gradient")
+    seed: int = setting(0, 0, 2**63 - 1, doc="seeds FedSGD's subset draws")
 
     def __post_init__(self) -> None:
         check(self)

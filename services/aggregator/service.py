@@ -30,7 +30,7 @@ import torch
 from services.aggregator.federated import AggregatorConfig, Model, fedavg, make_aggregator, n_layers, stack
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, rng_field
+from services.common.config import ConfigError, add_field_option, check, setting
 from services.common.files import atomic_path
 from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
@@ -42,10 +42,10 @@ POLL_S = 0.05  # deadlines and republishing are seconds apart: 50 ms is ample an
 @dataclass(frozen=True)
 class AggregatorServiceConfig:
     aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
-    quorum: int = rng_field(0, 0, 100_000, doc="local models per round; 0 = the UAVs alive at its start")
-    deadline_s: float = rng_field(30.0, 0.0, 86_400.0, doc="aggregate what arrived this long after the first")
-    republish_s: float = rng_field(5.0, 0.0, 86_400.0, doc="republish the latest global this often")
-    state_path: str = rng_field("", doc="round counter + latest global (torch file); '' keeps it in memory")
+    quorum: int = setting(0, 0, 100_000, doc="local models per round; 0 = the UAVs alive at its start")
+    deadline_s: float = setting(30.0, 0.0, 86_400.0, doc="aggregate what arrived this long after the first")
+    republish_s: float = setting(5.0, 0.0, 86_400.0, doc="republish the latest global this often")
+    state_path: str = setting("", doc="round counter + latest global (torch file); '' keeps it in memory")
 
     def __post_init__(self) -> None:
         check(self)

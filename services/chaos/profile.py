@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, rng_field
+from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, setting
 from services.common.shaper import LinkRule
 
 KINDS = ("link", "proxy", "partition", "kill", "router_restart", "loss")
@@ -37,25 +37,25 @@ PROFILE_DIR = REPO_ROOT / "deploy" / "faults"
 
 @dataclass(frozen=True)
 class Fault:
-    kind: str = rng_field("link", choices=KINDS)
-    start_s: float = rng_field(0.0, 0.0, 1e6)
-    duration_s: float = rng_field(0.0, 0.0, 1e6, doc="0: an instant fault (kill, router restart)")
+    kind: str = setting("link", choices=KINDS)
+    start_s: float = setting(0.0, 0.0, 1e6)
+    duration_s: float = setting(0.0, 0.0, 1e6, doc="0: an instant fault (kill, router restart)")
     label: str = ""
     # link
     roles: tuple = ("*",)
     pattern: str = "dreus/**"
-    drop: float = rng_field(0.0, 0.0, 1.0)
-    delay_ms: float = rng_field(0.0, 0.0, 600_000.0)
-    jitter_ms: float = rng_field(0.0, 0.0, 600_000.0)
+    drop: float = setting(0.0, 0.0, 1.0)
+    delay_ms: float = setting(0.0, 0.0, 600_000.0)
+    jitter_ms: float = setting(0.0, 0.0, 600_000.0)
     stall: bool = False
     cut: bool = False
     # proxy
     blackhole: bool = False
     # kill
     targets: tuple = ()
-    share: float = rng_field(1.0, 0.0, 1.0, doc="kill: the share of the matching services (at least one)")
+    share: float = setting(1.0, 0.0, 1.0, doc="kill: the share of the matching services (at least one)")
     # loss
-    loss: float = rng_field(0.0, 0.0, 1.0)
+    loss: float = setting(0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
         check(self)

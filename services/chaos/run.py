@@ -25,7 +25,7 @@ from rich.console import Console
 from services.chaos.controller import ChaosHook
 from services.chaos.invariants import rounds, writes
 from services.chaos.profile import NO_FAULTS, Profile, load_profile
-from services.common.config import add_field_option, check, config_from_args, rng_field
+from services.common.config import add_field_option, check, config_from_args, setting
 from services.launch import Mission, up
 
 
@@ -34,15 +34,15 @@ class ChaosConfig:
     profile: str = "lossy-radio"
     scenario: str = "small"
     uavs: int | None = None
-    seed: int = rng_field(0, 0, 2**32 - 1)
-    episodes: int = rng_field(3, 1, 100_000)
-    per_process: int = rng_field(2, 1, 100_000, doc="UAVs per UAV process (attrition kills processes)")
-    time_scale: float = rng_field(1.0, 0.001, 1000.0, doc="multiplies every fault's start and duration")
-    perception: str = rng_field("sim", choices=("sim", "real", "off"))
-    deadline_ms: int = rng_field(500, 1, 600_000)
-    k: int = rng_field(1, 0, 1000, doc="local steps between federated rounds, in episodes")
-    recovery_s: float = rng_field(5.0, 0.1, 3600.0,
-                                  doc="the restart time reported against (a figure: the 2 cores are often busy)")
+    seed: int = setting(0, 0, 2**32 - 1)
+    episodes: int = setting(3, 1, 100_000)
+    per_process: int = setting(2, 1, 100_000, doc="UAVs per UAV process (attrition kills processes)")
+    time_scale: float = setting(1.0, 0.001, 1000.0, doc="multiplies every fault's start and duration")
+    perception: str = setting("sim", choices=("sim", "real", "off"))
+    deadline_ms: int = setting(500, 1, 600_000)
+    k: int = setting(1, 0, 1000, doc="local steps between federated rounds, in episodes")
+    recovery_s: float = setting(5.0, 0.1, 3600.0,
+                                doc="the restart time reported against (a figure: the 2 cores are often busy)")
     strict_recovery: bool = False  # True: a restart slower than recovery_s fails the run (an invariant)
     baseline: bool = True
     out: Path = field(default_factory=lambda: Path("runs/chaos"))

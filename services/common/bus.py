@@ -35,7 +35,7 @@ from typing import Any
 import zenoh
 
 from services.common import codec
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, check, setting
 from services.common.keys import Keys, check_name
 from services.common.logs import Throttle, event, get_logger
 from services.common.process import DEFAULT_ENDPOINT, check_endpoint
@@ -46,10 +46,10 @@ from services.common.shaper import LinkRule, LinkShaper
 class BusConfig:
     mission: str = "m1"
     connect: tuple = (DEFAULT_ENDPOINT,)
-    mode: str = rng_field("client", choices=("client", "peer", "router"))
+    mode: str = setting("client", choices=("client", "peer", "router"))
     listen: tuple = ()
-    wait_s: float = rng_field(30.0, 0.0, 86_400.0, doc="how long to wait for the router at start")
-    lease_ms: int = rng_field(3000, 100, 600_000, doc="a silent link is declared dead after this")
+    wait_s: float = setting(30.0, 0.0, 86_400.0, doc="how long to wait for the router at start")
+    lease_ms: int = setting(3000, 100, 600_000, doc="a silent link is declared dead after this")
     # credentials for a router started with --credentials (Zenoh user/password authentication)
     user: str = ""
     password: str = field(default="", repr=False)

@@ -23,9 +23,10 @@ class ConfigError(ValueError):
     """A configuration value is missing, unknown or out of range. The message names the field."""
 
 
-def rng_field(default: Any, lo: float | None = None, hi: float | None = None, *,
-              choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
-    """A dataclass field with an allowed closed range ``[lo, hi]`` or a set of ``choices``."""
+def setting(default: Any, lo: float | None = None, hi: float | None = None, *,
+            choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+    """A config field: its default, the closed range ``[lo, hi]`` or the ``choices`` a value must lie in,
+    and the ``doc`` its command-line option shows (``add_field_option``)."""
     return dataclasses.field(default=default, metadata={"lo": lo, "hi": hi, "choices": choices, "doc": doc})
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.keys import check_name
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
@@ -34,21 +34,21 @@ from services.env.sim_sightings import Identities
 
 @dataclass(frozen=True)
 class FeedConfig:
-    count: int = rng_field(1000, 1, 10**9, doc="sightings to send")
-    rate: float = rng_field(1000.0, 0.0, 1e7, doc="sightings per second (0: as fast as possible)")
-    survivors: int = rng_field(100, 1, 10**6)
+    count: int = setting(1000, 1, 10**9, doc="sightings to send")
+    rate: float = setting(1000.0, 0.0, 1e7, doc="sightings per second (0: as fast as possible)")
+    survivors: int = setting(100, 1, 10**6)
     scenario: str = "small"  # the mission's preset, as for ``db serve``: its grid and its swarm
-    uavs: int = rng_field(0, 0, 100_000, doc="UAV ids drawn from 0..uavs-1 (0: the scenario's swarm)")
-    size: int = rng_field(0, 0, 100_000, doc="people stand in the size x size corner (0: the scenario's grid)")
-    face_share: float = rng_field(0.8, 0.0, 1.0, doc="share of sightings with a face")
-    seed: int = rng_field(0, 0, 2**32 - 1, doc="the people (faces, moods, places); the stream also uses ident")
-    t0: float = rng_field(0.0, 0.0, 1e9, doc="world time of the first sighting (s)")
+    uavs: int = setting(0, 0, 100_000, doc="UAV ids drawn from 0..uavs-1 (0: the scenario's swarm)")
+    size: int = setting(0, 0, 100_000, doc="people stand in the size x size corner (0: the scenario's grid)")
+    face_share: float = setting(0.8, 0.0, 1.0, doc="share of sightings with a face")
+    seed: int = setting(0, 0, 2**32 - 1, doc="the people (faces, moods, places); the stream also uses ident")
+    t0: float = setting(0.0, 0.0, 1e9, doc="world time of the first sighting (s)")
     ident: str = "0"  # sends on dreus/{m}/sightings/feed/{ident}
     outbox: str = ""
     truth: str = ""
-    chunk: int = rng_field(200, 1, 100_000, doc="sightings per outbox transaction")
-    wait_acks_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long for the last acks")
-    retry_s: float = rng_field(2.0, 0.01, 3600.0, doc="first resend of an unacked sighting after this")
+    chunk: int = setting(200, 1, 100_000, doc="sightings per outbox transaction")
+    wait_acks_s: float = setting(30.0, 0.0, 86_400.0, doc="wait this long for the last acks")
+    retry_s: float = setting(2.0, 0.01, 3600.0, doc="first resend of an unacked sighting after this")
 
     def __post_init__(self) -> None:
         check(self)

@@ -18,15 +18,15 @@ from dataclasses import dataclass
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from services.common.config import check, rng_field
+from services.common.config import check, setting
 
 
 @dataclass(frozen=True)
 class ConnectionLimits:
-    header_timeout_s: float = rng_field(10.0, 0.1, 3600.0, doc="a request's headers must be complete by then")
-    keepalive_s: float = rng_field(5.0, 0.1, 3600.0, doc="an idle keep-alive connection is closed after this")
-    max_connections: int = rng_field(1000, 1, 1_000_000, doc="open connections in all")
-    max_per_client: int = rng_field(64, 1, 1_000_000, doc="open connections from one address")
+    header_timeout_s: float = setting(10.0, 0.1, 3600.0, doc="a request's headers must be complete by then")
+    keepalive_s: float = setting(5.0, 0.1, 3600.0, doc="an idle keep-alive connection is closed after this")
+    max_connections: int = setting(1000, 1, 1_000_000, doc="open connections in all")
+    max_per_client: int = setting(64, 1, 1_000_000, doc="open connections from one address")
 
     def __post_init__(self) -> None:
         check(self)

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common.codec import FACE_ENCODING_DIM
-from services.common.config import check, rng_field
+from services.common.config import check, setting
 from services.db.identify_kernel import HOW, resolve
 
 _CHUNK = 256  # batch rows per encoding-distance block against the far survivors
@@ -51,13 +51,13 @@ _PRESELECT_MARGIN = 1e-3  # relative slack of the float32 far preselection (its 
 class MatchConfig:
     """Thresholds of :func:`match`; see the module docstring for the rules they feed."""
 
-    max_distance: float = rng_field(0.6, 1e-9, 1e9, doc="encodings nearer than this are one person (dlib's 0.6)")
-    walk_speed_mps: float = rng_field(1.5, 0.0, 1e9, doc="fastest plausible walk of a survivor")
-    cell_m: float = rng_field(10.0, 1e-9, 1e9, doc="metres per grid cell")
-    slack_cells: float = rng_field(1.5, 0.0, 1e9, doc="ground-projection error of one sighting, in cells")
-    position_only_cells: float = rng_field(2.0, 0.0, 1e9, doc="a faceless sighting matches only this close")
-    track_ttl_s: float = rng_field(30.0, 0.0, 1e9, doc="a (uav, track) pair names one survivor this long")
-    reacquaintance_s: float = rng_field(10.0, 0.0, 1e9, doc="seen again this long after: update position/emotion")
+    max_distance: float = setting(0.6, 1e-9, 1e9, doc="encodings nearer than this are one person (dlib's 0.6)")
+    walk_speed_mps: float = setting(1.5, 0.0, 1e9, doc="fastest plausible walk of a survivor")
+    cell_m: float = setting(10.0, 1e-9, 1e9, doc="metres per grid cell")
+    slack_cells: float = setting(1.5, 0.0, 1e9, doc="ground-projection error of one sighting, in cells")
+    position_only_cells: float = setting(2.0, 0.0, 1e9, doc="a faceless sighting matches only this close")
+    track_ttl_s: float = setting(30.0, 0.0, 1e9, doc="a (uav, track) pair names one survivor this long")
+    reacquaintance_s: float = setting(10.0, 0.0, 1e9, doc="seen again this long after: update position/emotion")
 
     def __post_init__(self) -> None:
         check(self)

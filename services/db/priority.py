@@ -32,7 +32,7 @@ from types import MappingProxyType
 import numpy as np
 
 from services.common.codec import EMOTIONS
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, check, setting
 
 DISTRESS = MappingProxyType({"angry": 0.6, "disgust": 0.5, "fear": 1.0, "happy": 0.0, "neutral": 0.1,
                              "sad": 0.8, "surprise": 0.4})
@@ -44,16 +44,16 @@ _CHUNK_PAIRS = 1 << 20  # survivor x building pairs per block in nearest_severe
 class PriorityConfig:
     """Weights and scales of the priority score; see the module docstring for the formula."""
 
-    w_emotion: float = rng_field(0.45, 0.0, 1.0)
-    w_stale: float = rng_field(0.2, 0.0, 1.0)
-    w_immobile: float = rng_field(0.2, 0.0, 1.0)
-    w_damage: float = rng_field(0.15, 0.0, 1.0)
-    stale_scale_s: float = rng_field(300.0, 1e-6, 1e9, doc="time since last seen: 1 - exp(-since / scale)")
-    damage_scale_cells: float = rng_field(5.0, 1e-6, 1e9, doc="nearness to severe damage: exp(-d / scale)")
-    immobile_after_s: float = rng_field(60.0, 0.0, 1e9, doc="seen over at least this long ...")
-    immobile_radius_cells: float = rng_field(1.0, 0.0, 1e9, doc="... within this of the first position")
-    alert_threshold: float = rng_field(0.5, 0.0, 1.0, doc="priority at or above this raises an alert")
-    emotion_smoothing: float = rng_field(0.5, 1e-6, 1.0, doc="EMA factor of reacquainted emotion scores")
+    w_emotion: float = setting(0.45, 0.0, 1.0)
+    w_stale: float = setting(0.2, 0.0, 1.0)
+    w_immobile: float = setting(0.2, 0.0, 1.0)
+    w_damage: float = setting(0.15, 0.0, 1.0)
+    stale_scale_s: float = setting(300.0, 1e-6, 1e9, doc="time since last seen: 1 - exp(-since / scale)")
+    damage_scale_cells: float = setting(5.0, 1e-6, 1e9, doc="nearness to severe damage: exp(-d / scale)")
+    immobile_after_s: float = setting(60.0, 0.0, 1e9, doc="seen over at least this long ...")
+    immobile_radius_cells: float = setting(1.0, 0.0, 1e9, doc="... within this of the first position")
+    alert_threshold: float = setting(0.5, 0.0, 1.0, doc="priority at or above this raises an alert")
+    emotion_smoothing: float = setting(0.5, 1e-6, 1.0, doc="EMA factor of reacquainted emotion scores")
 
     def __post_init__(self) -> None:
         check(self)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 from services.db import admit
@@ -43,15 +43,15 @@ class DbServiceConfig:
     scenario: str = "small"
     overrides: dict = field(default_factory=dict)
     host: str = "127.0.0.1"
-    port: int = rng_field(8080, 0, 65535, doc="REST port (0: any free port, printed at start)")
+    port: int = setting(8080, 0, 65535, doc="REST port (0: any free port, printed at start)")
     tokens: str = ""  # YAML file of API tokens; else DREUS_DB_TOKENS
     cors: tuple = ()  # allowed browser origins; none by default
     bus: bool = True  # False: serve REST from the database only (no ingestion)
-    batch_max: int = rng_field(2000, 1, 1_000_000, doc="writes per transaction at most")
-    batch_wait_ms: int = rng_field(50, 0, 60_000, doc="wait this long for a batch to fill")
-    queue_max: int = rng_field(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
-    refresh_s: float = rng_field(2.0, 0.05, 3600.0, doc="re-score priorities this often")
-    cache_ms: int = rng_field(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
+    batch_max: int = setting(2000, 1, 1_000_000, doc="writes per transaction at most")
+    batch_wait_ms: int = setting(50, 0, 60_000, doc="wait this long for a batch to fill")
+    queue_max: int = setting(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
+    refresh_s: float = setting(2.0, 0.05, 3600.0, doc="re-score priorities this often")
+    cache_ms: int = setting(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
 
     def __post_init__(self) -> None:

@@ -41,7 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.common.config import check, rng_field
+from services.common.config import check, setting
 from services.common.view import GroundView
 from services.env.config import WorldConfig
 from services.env.sprites import load_sprites, scaled_sprite
@@ -63,12 +63,12 @@ _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 class CameraConfig:
     """The camera's frame and how people are drawn in it (see the module docstring for the scale)."""
 
-    width: int = rng_field(640, 32, 8192, doc="frame width px")
-    height: int = rng_field(640, 32, 8192, doc="frame height px")
-    person_m: float = rng_field(1.8, 0.1, 5.0, doc="height of a standing person, metres")
-    person_scale: float = rng_field(3.0, 0.1, 20.0, doc="survivors are drawn this many times life size")
-    jpeg_quality: int = rng_field(85, 1, 100)
-    min_view_cells: float = rng_field(1.0, 0.01, 1e4, doc="the narrowest ground shown, in cells")
+    width: int = setting(640, 32, 8192, doc="frame width px")
+    height: int = setting(640, 32, 8192, doc="frame height px")
+    person_m: float = setting(1.8, 0.1, 5.0, doc="height of a standing person, metres")
+    person_scale: float = setting(3.0, 0.1, 20.0, doc="survivors are drawn this many times life size")
+    jpeg_quality: int = setting(85, 1, 100)
+    min_view_cells: float = setting(1.0, 0.01, 1e4, doc="the narrowest ground shown, in cells")
 
     def __post_init__(self) -> None:
         check(self)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, rng_field
+from services.common.config import ConfigError, check, from_mapping, preset_path, read_yaml, setting
 
 DISASTERS = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
 SPAWNS = ("random", "base")
@@ -34,45 +34,45 @@ class WorldConfig:
 
     name: str = "custom"
     # grid of cubes: x (width) x y (depth) x z (height); z = 0 is the ground, UAVs fly at 1..z-1
-    size_x: int = rng_field(24, 4, 4096)
-    size_y: int = rng_field(24, 4, 4096)
-    size_z: int = rng_field(6, 3, 64)
-    uavs: int = rng_field(10, 1, 100_000)
-    survivors: int = rng_field(50, 0, 1_000_000)
-    debris: int = rng_field(10, 0, 1_000_000)
-    max_steps: int = rng_field(100, 1, 10_000_000, doc="steps per episode (truncation)")
+    size_x: int = setting(24, 4, 4096)
+    size_y: int = setting(24, 4, 4096)
+    size_z: int = setting(6, 3, 64)
+    uavs: int = setting(10, 1, 100_000)
+    survivors: int = setting(50, 0, 1_000_000)
+    debris: int = setting(10, 0, 1_000_000)
+    max_steps: int = setting(100, 1, 10_000_000, doc="steps per episode (truncation)")
     # buildings: towers on rectangles of 1..building_max_side cells; a share ``tall_share`` of them
     # reaches the top flight level (z - 1: high-rises, masts, cranes), the rest are uniform in 1..z-2
-    buildings: int = rng_field(20, 0, 1_000_000)
-    building_max_side: int = rng_field(2, 1, 64)
-    tall_share: float = rng_field(0.0, 0.0, 1.0, doc="share of towers as tall as the top flight level")
+    buildings: int = setting(20, 0, 1_000_000)
+    building_max_side: int = setting(2, 1, 64)
+    tall_share: float = setting(0.0, 0.0, 1.0, doc="share of towers as tall as the top flight level")
     severity_probs: tuple = (0.5, 0.3, 0.2)  # minor, moderate, severe
     assessment_rewards: tuple = (2.0, 5.0, 10.0)  # first assessment of a building, by severity
     # observation
-    layers: int = rng_field(1, 1, 4, doc="L: the (2L+1)^3 cube around the UAV")
-    reward_window: int = rng_field(5, 0, 64, doc="W: egocentric (2W+1)^2 window of the reward map")
-    summary_cells: int = rng_field(4, 1, 64, doc="C: coarse C x C summary of the whole reward map")
+    layers: int = setting(1, 1, 4, doc="L: the (2L+1)^3 cube around the UAV")
+    reward_window: int = setting(5, 0, 64, doc="W: egocentric (2W+1)^2 window of the reward map")
+    summary_cells: int = setting(4, 1, 64, doc="C: coarse C x C summary of the whole reward map")
     # rewards
-    survivor_reward: float = rng_field(10.0, 0.0, 1e6, doc="r_s; a first detection pays 2 r_s")
-    rpr: float = rng_field(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")
-    initial_cell_reward: float = rng_field(10.0, 0.0, 1e6, doc="ground reward map at reset")
-    ground_reward_scale: float = rng_field(0.1, 0.0, 1e6, doc="factor on collected map values")
-    reacquaintance_s: float = rng_field(60.0, 0.0, 1e9, doc="a known survivor seen again this long "
-                                        "after pays r_s (the world) and updates its record (the database)")
+    survivor_reward: float = setting(10.0, 0.0, 1e6, doc="r_s; a first detection pays 2 r_s")
+    rpr: float = setting(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")
+    initial_cell_reward: float = setting(10.0, 0.0, 1e6, doc="ground reward map at reset")
+    ground_reward_scale: float = setting(0.1, 0.0, 1e6, doc="factor on collected map values")
+    reacquaintance_s: float = setting(60.0, 0.0, 1e9, doc="a known survivor seen again this long "
+                                      "after pays r_s (the world) and updates its record (the database)")
     # camera: half-width of the square footprint = floor(altitude * footprint_slope); the default 1/3
     # (a 37 degree field of view) gives 1x1 cells up to altitude 2, 3x3 from 3, 5x5 from 6, 7x7 from 9
-    footprint_slope: float = rng_field(1 / 3, 0.0, 8.0)
-    coverage_rule: str = rng_field("visited", choices=COVERAGE_RULES, doc="what covers a ground cell")
-    detect_p_max: float = rng_field(0.95, 0.0, 1.0, doc="detection probability at distance 1")
-    detect_decay: float = rng_field(0.15, 0.0, 100.0, doc="p(d) = p_max * exp(-decay * (d - 1))")
+    footprint_slope: float = setting(1 / 3, 0.0, 8.0)
+    coverage_rule: str = setting("visited", choices=COVERAGE_RULES, doc="what covers a ground cell")
+    detect_p_max: float = setting(0.95, 0.0, 1.0, doc="detection probability at distance 1")
+    detect_decay: float = setting(0.15, 0.0, 100.0, doc="p(d) = p_max * exp(-decay * (d - 1))")
     # dynamics
-    debris_speed_mps: float = rng_field(0.5, 0.0, 1e4, doc="mean drift of a debris cube (moves one cube at a time)")
-    disaster: str = rng_field("earthquake", choices=DISASTERS)
-    mobility_params: str = rng_field("", doc="YAML of fitted mobility parameters; '' = shipped defaults")
-    cell_m: float = rng_field(10.0, 0.01, 1e5, doc="edge of a cube in metres")
-    step_s: float = rng_field(2.0, 0.001, 1e6, doc="seconds of world time per step; a UAV flies one "
-                              "cube a step, so its speed is cell_m / step_s (5 m/s by default)")
-    spawn: str = rng_field("random", choices=SPAWNS, doc="random free cells, or a base in one corner")
+    debris_speed_mps: float = setting(0.5, 0.0, 1e4, doc="mean drift of a debris cube (moves one cube at a time)")
+    disaster: str = setting("earthquake", choices=DISASTERS)
+    mobility_params: str = setting("", doc="YAML of fitted mobility parameters; '' = shipped defaults")
+    cell_m: float = setting(10.0, 0.01, 1e5, doc="edge of a cube in metres")
+    step_s: float = setting(2.0, 0.001, 1e6, doc="seconds of world time per step; a UAV flies one "
+                            "cube a step, so its speed is cell_m / step_s (5 m/s by default)")
+    spawn: str = setting("random", choices=SPAWNS, doc="random free cells, or a base in one corner")
 
     def __post_init__(self) -> None:
         check(self)

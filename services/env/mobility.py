@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from services.common.config import ConfigError, check, read_yaml, rng_field
+from services.common.config import ConfigError, check, read_yaml, setting
 from services.common.files import atomic_path
 
 DISASTER_TYPES = ("typhoon", "earthquake", "winter_storm", "thunderstorm", "wildfire")
@@ -76,18 +76,18 @@ _POS = 1e-9  # smallest allowed value of the strictly positive fields
 class MobilityParams:
     """One disaster type's mobility: flight law (metres), pause law (seconds), trapped share, speed."""
 
-    beta: float = rng_field(dataclasses.MISSING, _POS, 10.0, doc="flight power-law exponent")
-    dr0_m: float = rng_field(dataclasses.MISSING, 0.0, 1e9, doc="flight offset dr0")
-    kappa_m: float = rng_field(dataclasses.MISSING, _POS, 1e12, doc="flight exponential cutoff")
-    dr_min_m: float = rng_field(dataclasses.MISSING, _POS, 1e8)
-    dr_max_m: float = rng_field(dataclasses.MISSING, _POS, 1e8)
-    pause_alpha: float = rng_field(dataclasses.MISSING, _POS, 10.0, doc="pause power-law exponent")
-    pause_t0_s: float = rng_field(dataclasses.MISSING, 0.0, 1e9, doc="pause offset t0")
-    pause_tau_s: float = rng_field(dataclasses.MISSING, _POS, 1e12, doc="pause exponential cutoff")
-    pause_min_s: float = rng_field(dataclasses.MISSING, _POS, 1e9)
-    pause_max_s: float = rng_field(dataclasses.MISSING, _POS, 1e9)
-    trapped_share: float = rng_field(dataclasses.MISSING, 0.0, 1.0)
-    speed_mps: float = rng_field(dataclasses.MISSING, _POS, 50.0, doc="walking speed (not measured)")
+    beta: float = setting(dataclasses.MISSING, _POS, 10.0, doc="flight power-law exponent")
+    dr0_m: float = setting(dataclasses.MISSING, 0.0, 1e9, doc="flight offset dr0")
+    kappa_m: float = setting(dataclasses.MISSING, _POS, 1e12, doc="flight exponential cutoff")
+    dr_min_m: float = setting(dataclasses.MISSING, _POS, 1e8)
+    dr_max_m: float = setting(dataclasses.MISSING, _POS, 1e8)
+    pause_alpha: float = setting(dataclasses.MISSING, _POS, 10.0, doc="pause power-law exponent")
+    pause_t0_s: float = setting(dataclasses.MISSING, 0.0, 1e9, doc="pause offset t0")
+    pause_tau_s: float = setting(dataclasses.MISSING, _POS, 1e12, doc="pause exponential cutoff")
+    pause_min_s: float = setting(dataclasses.MISSING, _POS, 1e9)
+    pause_max_s: float = setting(dataclasses.MISSING, _POS, 1e9)
+    trapped_share: float = setting(dataclasses.MISSING, 0.0, 1.0)
+    speed_mps: float = setting(dataclasses.MISSING, _POS, 50.0, doc="walking speed (not measured)")
 
     def __post_init__(self) -> None:
         check(self)

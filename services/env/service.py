@@ -23,7 +23,7 @@ import numpy as np
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
@@ -37,18 +37,18 @@ from services.env.world import World, episode_seed
 class EnvServiceConfig:
     scenario: str = "small"
     overrides: dict = field(default_factory=dict)
-    episodes: int = rng_field(1, 1, 10_000_000)
-    seed: int = rng_field(0, 0, 2**32 - 1)
-    deadline_ms: int = rng_field(200, 1, 600_000, doc="wait this long for a tick's actions (late ones count as hover)")
-    wait_uavs_s: float = rng_field(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
+    episodes: int = setting(1, 1, 10_000_000)
+    seed: int = setting(0, 0, 2**32 - 1)
+    deadline_ms: int = setting(200, 1, 600_000, doc="wait this long for a tick's actions (late ones count as hover)")
+    wait_uavs_s: float = setting(30.0, 0.0, 86_400.0, doc="wait this long at start for every UAV")
     outbox: str = ""  # SQLite file: covered cells go through it until the database acks them
-    drain_s: float = rng_field(15.0, 0.0, 86_400.0, doc="at the mission's end, wait at most this long for "
-                               "the database's last acks (a database restarting under load takes seconds)")
+    drain_s: float = setting(15.0, 0.0, 86_400.0, doc="at the mission's end, wait at most this long for "
+                             "the database's last acks (a database restarting under load takes seconds)")
     sightings: bool = False  # with outbox: simulated perception's sightings of detected survivors too
-    face_share: float = rng_field(0.8, 0.0, 1.0, doc="simulated sightings that show a face")
+    face_share: float = setting(0.8, 0.0, 1.0, doc="simulated sightings that show a face")
     camera: bool = False  # publish each UAV's rendered camera frame (and its ground truth) for perception
-    camera_every: int = rng_field(1, 1, 1_000_000, doc="render the cameras every this many ticks")
-    camera_px: int = rng_field(640, 32, 8192, doc="side of a camera frame in px")
+    camera_every: int = setting(1, 1, 1_000_000, doc="render the cameras every this many ticks")
+    camera_px: int = setting(640, 32, 8192, doc="side of a camera frame in px")
 
     def __post_init__(self) -> None:
         check(self)

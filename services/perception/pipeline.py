@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from services.common import codec
-from services.common.config import check, rng_field
+from services.common.config import check, setting
 from services.common.view import GroundView
 from services.perception.queues import Dispatcher, LatencyStats, StageQueue
 from services.perception.stages import person_keypoints
@@ -51,12 +51,12 @@ STAGES = codec.PERCEPTION_STAGES
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    per_uav: int = rng_field(2, 1, 1000, doc="frames of one UAV waiting at a stage; more and its oldest is dropped")
-    total: int = rng_field(64, 1, 100_000, doc="frames waiting at a stage in all")
-    job_timeout_s: float = rng_field(10.0, 0.1, 3600.0, doc="a job unanswered this long is queued again")
-    resend_s: float = rng_field(30.0, 0.0, 1e6, doc="world seconds before a (UAV, track) is reported again")
-    encode_refresh: int = rng_field(30, 1, 1_000_000, doc="frames of a track before its face is encoded again")
-    untracked_conf: float = rng_field(0.5, 0.0, 1.0, doc="report an untracked faceless person from this score up")
+    per_uav: int = setting(2, 1, 1000, doc="frames of one UAV waiting at a stage; more and its oldest is dropped")
+    total: int = setting(64, 1, 100_000, doc="frames waiting at a stage in all")
+    job_timeout_s: float = setting(10.0, 0.1, 3600.0, doc="a job unanswered this long is queued again")
+    resend_s: float = setting(30.0, 0.0, 1e6, doc="world seconds before a (UAV, track) is reported again")
+    encode_refresh: int = setting(30, 1, 1_000_000, doc="frames of a track before its face is encoded again")
+    untracked_conf: float = setting(0.5, 0.0, 1.0, doc="report an untracked faceless person from this score up")
 
     def __post_init__(self) -> None:
         check(self)

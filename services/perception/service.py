@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
@@ -41,8 +41,8 @@ def worker_role(stage: str) -> str:
 @dataclass(frozen=True)
 class ManagerConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
-    outbox: str = rng_field("", doc="SQLite file: sightings wait there until the database acks them")
-    stats_s: float = rng_field(1.0, 0.05, 3600.0, doc="print and publish the stats this often")
+    outbox: str = setting("", doc="SQLite file: sightings wait there until the database acks them")
+    stats_s: float = setting(1.0, 0.05, 3600.0, doc="print and publish the stats this often")
 
     def __post_init__(self) -> None:
         check(self)
@@ -141,11 +141,11 @@ def stats_dict(stats: codec.PerceptionStats) -> dict:
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    stage: str = rng_field("detect", choices=STAGES)
-    replica: int = rng_field(0, 0, 9999)
-    credits: int = rng_field(2, 1, 64, doc="jobs this worker holds at once (one running, the rest waiting)")
-    threads: int = rng_field(2, 1, 256, doc="torch CPU threads")
-    announce_s: float = rng_field(2.0, 0.05, 3600.0, doc="announce the credits again this often")
+    stage: str = setting("detect", choices=STAGES)
+    replica: int = setting(0, 0, 9999)
+    credits: int = setting(2, 1, 64, doc="jobs this worker holds at once (one running, the rest waiting)")
+    threads: int = setting(2, 1, 256, doc="torch CPU threads")
+    announce_s: float = setting(2.0, 0.05, 3600.0, doc="announce the credits again this often")
 
     def __post_init__(self) -> None:
         check(self)

@@ -24,7 +24,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from services.aggregator.federated import AggregatorConfig, broadcast, make_aggregator
-from services.common.config import ConfigError, check, rng_field
+from services.common.config import ConfigError, check, setting
 from services.common.memory import keep_freed_memory
 from services.env.config import WorldConfig, load_scenario
 from services.env.rollout import StepTrace
@@ -39,10 +39,10 @@ class TrainConfig:
 
     scenario: str = "small"
     overrides: dict = field(default_factory=dict)  # WorldConfig fields, e.g. {"uavs": 50, "rpr": 2}
-    episodes: int = rng_field(100, 1, 10_000_000)
-    seed: int = rng_field(0, 0, 2**32 - 1)
-    checkpoint_every: int = rng_field(10, 1, 10_000_000, doc="M: episodes between checkpoints")
-    threads: int = rng_field(2, 1, 256)
+    episodes: int = setting(100, 1, 10_000_000)
+    seed: int = setting(0, 0, 2**32 - 1)
+    checkpoint_every: int = setting(10, 1, 10_000_000, doc="M: episodes between checkpoints")
+    threads: int = setting(2, 1, 256)
     dqn: DQNConfig = field(default_factory=DQNConfig)
     aggregator: AggregatorConfig = field(default_factory=lambda: AggregatorConfig(name="fedavg", k=6))
     trace_episodes: tuple = ()  # episodes (0-based) whose step-by-step progress goes to traces.jsonl

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
-from services.common.config import check, rng_field
+from services.common.config import check, setting
 from services.env.actions import N_ACTIONS
 from services.env.observe import ObsLayout, forbidden_moves
 from services.uav import qnet
@@ -33,24 +33,24 @@ class DQNConfig:
     """The learner's hyperparameters (the paper's B, N, epsilon, gamma, phi, sigma and the rest)."""
 
     hidden: tuple = (64, 64)
-    lr: float = rng_field(5e-4, 1e-8, 1.0)
-    gamma: float = rng_field(0.95, 0.0, 1.0)
-    batch_size: int = rng_field(64, 1, 65536, doc="B")
-    train_freq: int = rng_field(4, 1, 1_000_000)
-    target_update: int = rng_field(500, 1, 1_000_000_000, doc="N: steps between target copies")
-    eps_start: float = rng_field(1.0, 0.0, 1.0)
-    eps_end: float = rng_field(0.05, 0.0, 1.0)
-    eps_decay_steps: int = rng_field(20_000, 1, 1_000_000_000, doc="steps from eps_start to eps_end")
+    lr: float = setting(5e-4, 1e-8, 1.0)
+    gamma: float = setting(0.95, 0.0, 1.0)
+    batch_size: int = setting(64, 1, 65536, doc="B")
+    train_freq: int = setting(4, 1, 1_000_000)
+    target_update: int = setting(500, 1, 1_000_000_000, doc="N: steps between target copies")
+    eps_start: float = setting(1.0, 0.0, 1.0)
+    eps_end: float = setting(0.05, 0.0, 1.0)
+    eps_decay_steps: int = setting(20_000, 1, 1_000_000_000, doc="steps from eps_start to eps_end")
     double: bool = False
-    grad_clip: float = rng_field(10.0, 0.0, 1e9, doc="per-agent gradient norm; 0 = off")
-    huber_delta: float = rng_field(1.0, 1e-6, 1e9)
-    buffer_size: int = rng_field(5000, 1, 100_000_000, doc="regular buffer per agent")
-    srmb_size: int = rng_field(2000, 1, 100_000_000, doc="SRMB per agent")
-    phi: float = rng_field(0.75, 0.0, 1.0, doc="SRMB sorting parameter")
-    phi_every: int = rng_field(0, 0, 1_000_000, doc="raise phi by delta every this many episodes (0: fixed)")
-    sigma: float = rng_field(0.66, 0.0, 1.0, doc="share of each batch drawn from the SRMB")
-    episode_updates: int = rng_field(1, 0, 10_000, doc="gradient steps at the end of each episode")
-    replay_dtype: str = rng_field("float32", choices=("float32", "float16"))
+    grad_clip: float = setting(10.0, 0.0, 1e9, doc="per-agent gradient norm; 0 = off")
+    huber_delta: float = setting(1.0, 1e-6, 1e9)
+    buffer_size: int = setting(5000, 1, 100_000_000, doc="regular buffer per agent")
+    srmb_size: int = setting(2000, 1, 100_000_000, doc="SRMB per agent")
+    phi: float = setting(0.75, 0.0, 1.0, doc="SRMB sorting parameter")
+    phi_every: int = setting(0, 0, 1_000_000, doc="raise phi by delta every this many episodes (0: fixed)")
+    sigma: float = setting(0.66, 0.0, 1.0, doc="share of each batch drawn from the SRMB")
+    episode_updates: int = setting(1, 0, 10_000, doc="gradient steps at the end of each episode")
+    replay_dtype: str = setting("float32", choices=("float32", "float16"))
     shield: bool = True  # never pick a move the observation shows blocked (acting and targets)
     srmb: bool = True  # False: plain DQN (the paper's DRL): no sorter, one regular buffer of both sizes
     common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)

@@ -24,7 +24,7 @@ import torch
 from services.aggregator.federated import AggregatorConfig, broadcast
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, config_from_args, rng_field
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.logs import event
 from services.common.process import shutdown_event
 from services.env.config import load_scenario
@@ -53,12 +53,12 @@ class UavServiceConfig:
     scenario: str = "small"
     overrides: dict = field(default_factory=dict)
     dqn: DQNConfig = field(default_factory=DQNConfig)
-    k: int = rng_field(6, 0, 1_000_000, doc="submit local models every K episodes (0: never)")
+    k: int = setting(6, 0, 1_000_000, doc="submit local models every K episodes (0: never)")
     checkpoint: str = ""
-    seed: int = rng_field(0, 0, 2**32 - 1)
+    seed: int = setting(0, 0, 2**32 - 1)
     learn: bool = True
-    submit: str = rng_field("models", choices=("models", "gradients"),
-                            doc="what goes to the aggregator: the local networks, or (FedSGD) gradients at the global")
+    submit: str = setting("models", choices=("models", "gradients"),
+                          doc="what goes to the aggregator: the local networks, or (FedSGD) gradients at the global")
 
     def __post_init__(self) -> None:
         check(self)
