@@ -114,7 +114,11 @@ def main(conf: zenoh.Config, stop: threading.Event | None = None, close_timeout_
     stop = stop or shutdown_event()
     session = zenoh.open(conf)
     print(json.dumps({"router": str(session.info.zid()), "endpoints": locators(session)}), flush=True)
-    stop.wait()
+    # never an untimed wait: a SIGTERM that the kernel hands to one of Zenoh's runtime threads only
+    # flags Python's handler, which runs when the main thread next executes bytecode; a main thread
+    # asleep in an untimed wait then never wakes (a stopped router hung for over 60 s, now and then)
+    while not stop.wait(0.2):
+        pass
     if close_timeout_s is None:
         session.close()
         return 0
