@@ -204,7 +204,7 @@ def hover_stream(seed: int, n: int, faces: bool) -> tuple[list[Frame], dict]:
     """``n`` consecutive frames of UAV 0 hovering over survivors: at altitude 1 over ones whose face is in view
     (``faces``), else at the top altitude over any (too small for faces there). It stays ``HOLD`` world steps over
     one survivor, or until the condition no longer holds, then moves on to the next survivor."""
-    from services.env.actions import HOVER
+    from services.common.actions import HOVER
 
     world, cam = _world(seed)
     z = 1 if faces else world.cfg.size_z - 1

@@ -122,7 +122,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_mobility_fit(args: argparse.Namespace) -> int:
-    from services.env.mobility import fit_csv_to_file
+    from services.env.mobility_fit import fit_csv_to_file
 
     params = fit_csv_to_file(args.csv, args.out)
     for kind, p in params.items():

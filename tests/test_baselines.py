@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.env.actions import N_ACTIONS
+from services.common.actions import N_ACTIONS
 from services.env.config import load_scenario
 from services.env.world import World
 from services.uav.policies import make_policy, survey_altitude

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.env.actions import N_ACTIONS
+from services.common.actions import N_ACTIONS
 from services.env.config import load_scenario
 from services.env.observe import UAV, ObsLayout
 from services.env.render import render_rgb

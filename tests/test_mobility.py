@@ -383,13 +383,15 @@ def test_teleport_puts_survivors_on_free_cells(shipped: dict[str, MobilityParams
             m.teleport(np.array(bad))
 
 
-def test_fitter_is_reachable_from_the_core_module_without_importing_it_eagerly() -> None:
-    import services.env.mobility as core
-    from services.env import mobility_fit
+def test_the_world_never_imports_the_fitter_or_scipy() -> None:
+    """The fitter (``mobility_fit``, scipy) is for ``dreus mobility fit``; a world, and the services that run
+    one, must not pay its import."""
+    import subprocess
+    import sys
 
-    assert core.fit_csv_to_file is mobility_fit.fit_csv_to_file
-    with pytest.raises(AttributeError):
-        _ = core.no_such_name
+    probe = "import sys, services.env.world; print('services.env.mobility_fit' in sys.modules, 'scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.split() == ["False", "False"]
 
 
 def test_a_fit_at_the_edge_of_its_bounds_stays_inside_the_valid_range():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from services.env.actions import HOVER
+from services.common.actions import HOVER
 from services.env.pz_env import DreusParallelEnv
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.env.actions import DELTAS, HOVER, N_ACTIONS
+from services.common.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import load_scenario
 from services.env.world import World
 from services.uav.dqn import BatchedDQN, DQNConfig

@@ -8,7 +8,7 @@ import signal
 import numpy as np
 import pytest
 
-from services.env.actions import N_ACTIONS
+from services.common.actions import N_ACTIONS
 from services.env.config import load_scenario
 from services.env.vector import ParallelWorlds, split
 from services.env.world import World

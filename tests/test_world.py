@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import empty_world, make_world
 
-from services.env.actions import ACTION_NAMES, DELTAS, HOVER, N_ACTIONS
+from services.common.actions import ACTION_NAMES, DELTAS, HOVER, N_ACTIONS
 from services.env.metrics import COLLISION_KINDS
 from services.env.observe import ObsLayout
 from services.env.world import World

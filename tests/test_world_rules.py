@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import empty_world
 
+from services.common.actions import HOVER
 from services.common.config import ConfigError
 from services.env import layout as lay
-from services.env.actions import HOVER
 from services.env.config import load_scenario
 from services.env.world import World
 

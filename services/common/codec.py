@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 from google.protobuf import message as _pb_message
 
+from services.common.actions import N_ACTIONS
 from services.common.pb.dreus.v1 import chaos_pb2, db_pb2, fl_pb2, perception_pb2, world_pb2
-from services.env.actions import N_ACTIONS
 
 if TYPE_CHECKING:
     import torch

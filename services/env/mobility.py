@@ -51,15 +51,6 @@ class MobilityDataError(ConfigError):
     A :class:`ConfigError`, hence a ValueError: the CLI reports it in one line with exit code 2."""
 
 
-def __getattr__(name: str) -> Any:
-    """The fitter's functions, imported on first use: it needs scipy, which the world does not."""
-    if name in ("fit_csv_to_file", "fit_mobility", "load_dryad_csv"):
-        from services.env import mobility_fit
-
-        return getattr(mobility_fit, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def disaster_type_of(event: str) -> str | None:
     """The disaster type of a Wang & Taylor event name, or None when no known name or keyword matches."""
     key = re.sub(r"[^a-z0-9]", "", str(event).lower())

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.env.actions import DELTAS, HOVER, N_ACTIONS
+from services.common.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
 
 UP, DOWN = 0, 1  # action indices of the vertical moves (DELTAS)

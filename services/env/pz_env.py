@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from services.env.actions import HOVER, N_ACTIONS
+from services.common.actions import HOVER, N_ACTIONS
 from services.env.config import WorldConfig, load_scenario
 from services.env.observe import blocked_moves
 from services.env.world import World

@@ -22,12 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.common import codec
+from services.common.actions import HOVER
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
-from services.env.actions import HOVER
 from services.env.config import load_scenario
 from services.env.sim_sightings import Identities
 from services.env.world import World, episode_seed

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from services.env.actions import check_actions
+from services.common.actions import check_actions
 from services.env.config import WorldConfig
 from services.env.observe import ObsLayout
 from services.env.world import World

@@ -32,9 +32,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from services.common.actions import DELTAS, HOVER, check_actions
 from services.common.config import ConfigError
 from services.env import layout as lay
-from services.env.actions import DELTAS, HOVER, check_actions
 from services.env.config import WorldConfig
 from services.env.geometry import Geometry
 from services.env.metrics import EpisodeStats

@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from services.env.actions import N_ACTIONS
+from services.common.actions import N_ACTIONS
 from services.env.config import WorldConfig
 from services.env.observe import blocked_moves
 from services.env.world import World, episode_seed

@@ -20,8 +20,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor
 
+from services.common.actions import N_ACTIONS
 from services.common.config import check, setting
-from services.env.actions import N_ACTIONS
 from services.env.observe import ObsLayout, forbidden_moves
 from services.uav import qnet
 from services.uav.replay import Replay, SignificanceSorter

@@ -19,7 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
-from services.env.actions import DELTAS, HOVER, N_ACTIONS
+from services.common.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
 from services.env.observe import ObsLayout, blocked_moves, forbidden_moves
 

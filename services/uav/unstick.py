@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from services.env.actions import HOVER
+from services.common.actions import HOVER
 from services.env.observe import ObsLayout
 
 
