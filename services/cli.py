@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from services.common.config import ConfigError, add_field_option, parse_override, positive_int
+from services.common.config import ConfigError, add_field_option, config_from_args, parse_override, positive_int
 
 
 class _Parser(argparse.ArgumentParser):
@@ -96,16 +96,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         for name in ("uavs", "rpr"):
             if getattr(args, name) is not None:
                 overrides[name] = getattr(args, name)
-        dqn = DQNConfig(hidden=tuple(args.hidden), lr=args.lr, gamma=args.gamma, batch_size=args.batch_size,
-                        train_freq=args.train_freq, target_update=args.target_update,
-                        eps_decay_steps=args.eps_decay_steps, double=args.double, shield=not args.no_shield,
-                        phi=args.phi, phi_every=args.phi_every, sigma=args.sigma, buffer_size=args.buffer_size,
-                        srmb_size=args.srmb_size, srmb=not args.no_srmb,
-                        altitude_band=tuple(args.altitude_band or ()))
-        agg = AggregatorConfig(name=args.name, k=args.k, fraction=args.fraction, weighted=args.weighted,
-                               seed=args.seed)
-        cfg = TrainConfig(scenario=args.scenario, overrides=overrides, episodes=args.episodes or 100,
-                          seed=args.seed, checkpoint_every=args.checkpoint_every, dqn=dqn, aggregator=agg)
+        dqn = config_from_args(DQNConfig, args, hidden=tuple(args.hidden), shield=not args.no_shield,
+                               srmb=not args.no_srmb, altitude_band=tuple(args.altitude_band or ()))
+        cfg = config_from_args(TrainConfig, args, overrides=overrides, episodes=args.episodes or 100, dqn=dqn,
+                               aggregator=config_from_args(AggregatorConfig, args))
         cfg.world_config()  # validate the scenario before anything is written
         out = Path(args.out or f"runs/train-{args.scenario}-{args.name}-s{args.seed}")
         if (out / "resume.pt").exists():

@@ -30,7 +30,7 @@ import torch
 from services.aggregator.federated import AggregatorConfig, Model, fedavg, make_aggregator, n_layers, stack
 from services.common import codec
 from services.common.bus import Bus, BusConfig
-from services.common.config import ConfigError, add_field_option, check, setting
+from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
 from services.common.files import atomic_path
 from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
@@ -249,10 +249,8 @@ def main(bus_cfg: BusConfig, cfg: AggregatorServiceConfig, stop: threading.Event
 
 # ---------------------------------------------------------------------- CLI
 def _cmd(args: argparse.Namespace) -> int:
-    agg = AggregatorConfig(name=args.name, fraction=args.fraction, weighted=args.weighted, seed=args.seed)
-    cfg = AggregatorServiceConfig(aggregator=agg, quorum=args.quorum, deadline_s=args.deadline_s,
-                                  republish_s=args.republish_s, state_path=args.state_path)
-    return main(BusConfig.from_args(args), cfg)
+    agg = config_from_args(AggregatorConfig, args)
+    return main(BusConfig.from_args(args), config_from_args(AggregatorServiceConfig, args, aggregator=agg))
 
 
 def add_cli(subparsers: Any) -> argparse.ArgumentParser:

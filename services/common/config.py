@@ -140,6 +140,8 @@ def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None,
     re-declares a default the config already holds; ``help`` goes before the field's doc."""
     f = next(f for f in dataclasses.fields(cls) if f.name == name)
     default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    if isinstance(default, bool) and default:
+        raise ValueError(f"{cls.__name__}.{name}: a flag cannot switch a default of True off; add a --no- flag")
     meta = f.metadata or {}
     doc = meta.get("doc") or ""
     text = f"{help} ({doc})" if help and doc else help or doc
@@ -154,8 +156,6 @@ def add_field_option(parser: Any, cls: type, name: str, flag: str | None = None,
         opts.update(choices=meta["choices"])
     else:
         opts.update(type=type(default))
-    if isinstance(default, bool) and default:
-        raise ValueError(f"{cls.__name__}.{name}: a flag cannot switch a default of True off; add a --no- flag")
     opts.update(kwargs)
     action = parser.add_argument(flag or "--" + name.replace("_", "-"), **opts)
     action.config_field = (cls, name)  # what tests/test_cli.py checks every option against

@@ -10,7 +10,8 @@ it also stores transitions and trains, and its policy is the learner itself.
 from __future__ import annotations
 
 import time
-from typing import Any, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import numpy as np
 
@@ -23,7 +24,7 @@ class Acting(Protocol):
 
 
 #: called after ``reset`` (``info`` None) and after every step (the step's ``info``)
-Hook = Any
+Hook = Callable[[World, dict | None], None]
 
 
 def rollout(world: World, policy: Acting, seed: int, hook: Hook | None = None) -> dict:

@@ -247,8 +247,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
                    help="fly between these altitudes (default: the checkpoint's band, if it was trained with one)")
     p.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
         UavServiceConfig, a, ids=parse_ids(a.ids), overrides={"uavs": a.uavs} if a.uavs else {}, learn=not a.no_learn,
-        dqn=DQNConfig(buffer_size=a.buffer_size, srmb_size=a.srmb_size, eps_start=_eps(a),
-                      altitude_band=tuple(a.altitude_band or ())))))
+        dqn=config_from_args(DQNConfig, a, eps_start=_eps(a), altitude_band=tuple(a.altitude_band or ())))))
 
 
 def _eps(a: argparse.Namespace) -> float:
