@@ -184,7 +184,7 @@ def test_a_resume_file_gives_every_uav_its_own_network_and_a_model_file_the_glob
     import torch
 
     from services.env.config import load_scenario
-    from services.train.checkpoint import load_policy_params
+    from services.uav.model_file import load_policy_params
 
     cfg = train_config("tiny", 3, 0, k=2)  # a round after episode 2, then one local episode
     folder = ensure_run(cfg, tmp_path)

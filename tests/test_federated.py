@@ -267,3 +267,27 @@ def test_make_aggregator_returns_reproducible_strategies():
     rounds_b = [b.aggregate(swarm, previous, None) for _ in range(3)]
     for ra, rb in zip(rounds_a, rounds_b, strict=True):
         assert_same(ra, rb, atol=0)
+
+
+def test_a_strategy_loaded_from_another_s_state_continues_its_rounds_exactly():
+    swarm, previous = make_swarm(10), make_net((5, 8, 6), 99)
+    cfg = AggregatorConfig(name="fedsgd", fraction=0.3, seed=5)
+    straight = make_aggregator(cfg)
+    subsets = []
+    for _ in range(4):
+        straight.aggregate(swarm, previous, None)
+        subsets.append(straight.last_chosen.tolist())
+    first = make_aggregator(cfg)
+    for _ in range(2):
+        first.aggregate(swarm, previous, None)
+    resumed = make_aggregator(AggregatorConfig(name="fedsgd", fraction=0.3, seed=0))  # another seed...
+    resumed.load_state(first.state())  # ... overridden by the state
+    later = []
+    for _ in range(2):
+        resumed.aggregate(swarm, previous, None)
+        later.append(resumed.last_chosen.tolist())
+    assert later == subsets[2:]
+    for name in ("fedavg", "fedma"):  # nothing random in them: nothing to keep
+        agg = make_aggregator(AggregatorConfig(name=name))
+        assert agg.state() == {}
+        agg.load_state({})

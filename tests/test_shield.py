@@ -117,8 +117,8 @@ def test_an_altitude_band_keeps_learners_inside_it_and_masks_their_targets():
 
 
 def test_a_checkpoint_trained_in_a_band_is_evaluated_in_it(tmp_path):
-    from services.train.checkpoint import load_policy
     from services.train.trainer import TrainConfig, Trainer
+    from services.uav.model_file import load_policy
     from services.uav.policies import make_policy
 
     cfg = TrainConfig(scenario="tiny", episodes=1, seed=1, threads=1, dqn=DQNConfig(altitude_band=(2, 3)))

@@ -212,8 +212,24 @@ class Aggregator(Protocol):
 
     def aggregate(self, stacked: Model, previous: Model | None, weights: Tensor | None) -> Model: ...
 
+    def state(self) -> dict[str, Tensor]:
+        """What a resumed strategy needs to continue exactly (its random draws); {} when stateless."""
+        ...
 
-class FedAvg:
+    def load_state(self, state: dict[str, Tensor]) -> None: ...
+
+
+class _Stateless:
+    """For strategies whose rounds depend on their inputs alone."""
+
+    def state(self) -> dict[str, Tensor]:
+        return {}
+
+    def load_state(self, state: dict[str, Tensor]) -> None:
+        pass
+
+
+class FedAvg(_Stateless):
     """:func:`fedavg`; ``weights`` are used only when ``weighted``."""
     name, inputs = "fedavg", "models"
 
@@ -246,8 +262,15 @@ class FedSGD:
                                        weights if self.weighted else None)
         return out
 
+    def state(self) -> dict[str, Tensor]:
+        return {"generator": self.generator.get_state()}
 
-class FedMA:
+    def load_state(self, state: dict[str, Tensor]) -> None:
+        if state.get("generator") is not None:  # the subset draws continue, not restart
+            self.generator.set_state(state["generator"])
+
+
+class FedMA(_Stateless):
     """:func:`fedma` with a fixed number of matching iterations; the learner supplies ``retrain``."""
     name, inputs = "fedma", "models"
 

@@ -77,7 +77,7 @@ def _layout(model: Model) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
 def load_state(path: str) -> dict[str, Any]:
     """The persisted state, or a fresh one when there is no file; a foreign file is a ConfigError."""
     if not path or not os.path.exists(path):
-        return {"round": 0, "model": None, "generator": None}
+        return {"round": 0, "model": None, "strategy": {}}
     try:
         obj = torch.load(path, weights_only=True)
     except Exception as exc:  # torch raises several types for a damaged file
@@ -109,8 +109,8 @@ class AggregatorService:
             state = load_state("")
         self.last_round: int = int(state["round"])  # the newest round closed (models for it are stale)
         self.global_round, self.global_model = self.last_round, state["model"]  # the newest published
-        if state.get("generator") is not None and hasattr(self.strategy, "generator"):
-            self.strategy.generator.set_state(state["generator"])  # FedSGD's draws continue, not restart
+        # a state written before strategies had state() kept FedSGD's generator at the top
+        self.strategy.load_state(state.get("strategy") or {"generator": state.get("generator")})
         self._lock = threading.Lock()
         self._rounds: dict[int, _Round] = {}
         self._counts = {"rounds": 0, "received": 0, "stale": 0, "rejected": 0, "failed": 0}
@@ -208,11 +208,9 @@ class AggregatorService:
         if previous is None and self.strategy.inputs == "gradients" and rnd.at:
             previous = fedavg(stack(list(rnd.at.values())))  # the UAVs' common first network
         model = self.strategy.aggregate(stacked, previous, weights)
-        generator = getattr(self.strategy, "generator", None)
         if self.cfg.state_path:  # persisted before anyone can see it
             save_state(self.cfg.state_path, {"round": r, "aggregator": self.strategy.name, "model": model,
-                                             "mission": self.mission,
-                                             "generator": None if generator is None else generator.get_state()})
+                                             "mission": self.mission, "strategy": self.strategy.state()})
         with self._lock:
             self.global_round, self.global_model, self._ref = r, model, _layout(model)
             self._counts["rounds"] += 1

@@ -191,15 +191,31 @@ class Trainer:
         ckpt.save_model(self.out / "model.pt", self)
         ckpt.save_resume(self.out / "resume.pt", self)
 
+    def state(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue exactly: where it is, the global model, the
+        learner (networks, optimiser, replay, generators) and the aggregation strategy."""
+        return {"episode": self.episode, "rounds": self.rounds, "global": self.global_model,
+                "learner": self.learner.state(with_replay=True),
+                "aggregator_state": {} if self.aggregator is None else self.aggregator.state()}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.learner.load_state(state["learner"])
+        self.episode, self.rounds, self.global_model = state["episode"], state["rounds"], state["global"]
+        if self.aggregator is not None:
+            # a file written before strategies had state() kept FedSGD's generator at the top
+            self.aggregator.load_state(state.get("aggregator_state")
+                                       or {"generator": state.get("aggregator_generator")})
+
     @classmethod
     def resume(cls, path: Path, out: Path | None = None, episodes: int | None = None) -> Trainer:
         """Continue the run whose ``resume.pt`` is at ``path`` (optionally to more episodes)."""
-        state = ckpt.load(path, "resume")
+        state = ckpt.load_resume(path)
         cfg = TrainConfig.from_json(state["train"])
         if episodes is not None:
             if episodes < state["episode"]:
                 raise ConfigError(f"episodes: {episodes} is below the {state['episode']} already trained")
             cfg = dataclasses.replace(cfg, episodes=episodes)
         trainer = cls(cfg, Path(out) if out else Path(path).parent)
-        ckpt.restore(trainer, state)
+        ckpt.check_world(trainer, state)
+        trainer.load_state(state)
         return trainer

@@ -202,8 +202,8 @@ class DQNPolicy:
     def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True) -> None:
         import torch
 
-        from services.train.checkpoint import load_policy
         from services.uav import qnet
+        from services.uav.model_file import load_policy
         from services.uav.unstick import Unstick
 
         self._torch, self._qnet = torch, qnet

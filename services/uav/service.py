@@ -29,8 +29,8 @@ from services.common.logs import event
 from services.common.process import shutdown_event
 from services.env.config import load_scenario
 from services.env.observe import ObsLayout
-from services.train.checkpoint import load_policy
 from services.uav.dqn import BatchedDQN, DQNConfig
+from services.uav.model_file import load_policy
 
 
 def parse_ids(text: str) -> tuple[int, ...]:
