@@ -7,8 +7,9 @@ manager and one worker per stage, ``--detectors`` of them for detection, turn th
 sightings; ``sim``: the env's simulated sightings; ``off``), the aggregator, the UAV processes
 (``--per-process`` UAVs each) and the env, then follows the mission: a progress bar fed by the env's
 one-line-per-episode output and the perception manager's stats, a UAV, aggregator, database or
-perception process that dies is restarted (up to ``--restarts`` times each), and at the mission's
-end every process is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
+perception process that dies is restarted (up to ``--restarts`` times each; a UAV process from a
+warm spare that has its imports done, ``services/spare.py``), and at the mission's end every process
+is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
 and could not be restarted, 130 on Ctrl-C.
 """
 
@@ -31,6 +32,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
+from services.spare import Spare, SparePool
 
 CLI = [sys.executable, "-m", "services.cli"]
 PERCEPTION = ("real", "sim", "off")
@@ -47,8 +49,16 @@ class Service:
     env: dict | None = None
     on_line: Callable[[str], None] | None = None  # each stdout line, read on a thread (survives restarts)
     alive: tuple[str, str] | None = None  # (role, id) of its liveliness token, for whoever watches it come back
+    spare: tuple[str, ...] = ()  # modules a warm spare preloads to restart it fast (services/spare.py)
+    warm: bool = False  # its running process was a warm spare
 
-    def start(self, stdout: int | None = None) -> None:
+    def start(self, stdout: int | None = None, spare: Spare | None = None) -> None:
+        """Start it (again); with a ready ``spare``, the spare becomes it (its imports already paid) when
+        its command line is a plain ``dreus`` one (not wrapped, e.g. into a network namespace)."""
+        if spare is not None and self.argv[:len(CLI)] == CLI and self.env is None and stdout is None:
+            self.proc, self.warm = spare.become(self.argv[len(CLI):], self.log, self.on_line), True
+            return
+        self.warm = False
         err = open(self.log, "ab") if self.log else subprocess.DEVNULL  # noqa: SIM115 - lives with the process
         if self.on_line is not None:
             stdout = subprocess.PIPE
@@ -295,7 +305,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             extra += ["--submit", "gradients"]
         services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
                                                "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log",
-                                alive=("uavproc", ids)))
+                                alive=("uavproc", ids), spare=("services.uav.service",)))
     env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
                           "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log",
                   alive=("env", "0"))
@@ -305,8 +315,16 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     for s in services:
         if s.proc is None:
             s.start()
+    spares = SparePool(m.out / "spares.log")
+    for s in services:
+        spares.prime(s.spare)
     if hook:
         hook.started({s.name: s for s in [*services, env]}, db_url)
+    # the spares import beside the UAV processes, which the env waits for anyway: a restart from the
+    # first second on is then warm
+    with console.status("warm spares: importing"):
+        if not spares.wait_ready(timeout_s=120.0):
+            console.print("warm spares: not ready after 120 s; a restart before they are starts cold")
     if m.perception == "real":  # frames sent before the models are loaded would only be dropped
         with console.status("perception: loading the models"):
             if not seen.wait_ready(timeout_s=120.0):
@@ -347,7 +365,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
                             s.restarts += 1
-                            s.start()
+                            s.start(spare=spares.take(s.spare) if s.spare else None)
                         else:
                             failed = f"{s.name} died (exit code {s.proc.returncode})"
             reader.join(timeout=2)
@@ -360,6 +378,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             hook.finished()
         # what the database and perception hold at the end (printed whatever happened), before they stop
         final_counts = (db_counts(db_url) if db_url else "") + seen.text()
+        spares.close()
         for s in reversed(services):
             s.stop()
         if hook:

@@ -71,12 +71,14 @@ def test_a_ground_station_outage_keeps_every_write_and_rounds_resume(tmp_path) -
 @pytest.mark.chaos
 @pytest.mark.parametrize("profile, service", [("router-crash", "router"), ("uav-attrition", "uav ")])
 def test_killed_services_come_back(tmp_path, profile: str, service: str) -> None:
-    # a mission long enough to outlast a restart (a UAV process imports torch again: ~11 s here)
+    # a mission long enough to outlast a restart (a router, or a UAV process started cold, imports again)
     result, report = chaos(tmp_path, profile, "--no-baseline", "--episodes", "16")
     run = report["run"]
     assert_all_hold(result, run)
     restarts = run["restarts"]
     assert restarts and all(r["service"].startswith(service) and r["back_s"] is not None for r in restarts), restarts
+    if service == "uav ":  # dreus up waits for its spares before the mission: every UAV restart is warm
+        assert all(r["start"] == "warm spare" for r in restarts), restarts
     assert any(i["name"].endswith("back after its SIGKILL") and "figure" in i["detail"] for i in run["invariants"])
 
 

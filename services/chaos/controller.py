@@ -205,6 +205,7 @@ class ChaosHook(LaunchHook):
                     seen = self._alive.get(tuple(r["watch"]), -1.0)
                     if seen > r["at_s"] + 0.05 and self._up(r["service"]):
                         r["back_s"] = round(seen - r["at_s"], 2)
+                        r["start"] = "warm spare" if self.services[r["service"]].warm else "cold"
 
     def _up(self, name: str) -> bool:
         svc = self.services.get(name)

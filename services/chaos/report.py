@@ -346,10 +346,10 @@ def markdown(run: dict, baseline: dict | None, png_name: str = "report.png") -> 
                    f"mean {fmt(rec['mean_s'], 2)} s"
                    + (f"; **never came back: {', '.join(rec['never_back'])}**" if rec["never_back"] else "") + ".")
         out.append("")
-        out += md_table(["service", "kind", "at (s)", "back after (s)"],
+        out += md_table(["service", "kind", "at (s)", "back after (s)", "restarted"],
                          ([r["service"], r["kind"], fmt(r["at_s"], 1),
-                           "never" if r["back_s"] is None else fmt(r["back_s"], 2)] for r in run["restarts"]),
-                         right=[2, 3])
+                           "never" if r["back_s"] is None else fmt(r["back_s"], 2), r.get("start", "")]
+                          for r in run["restarts"]), right=[2, 3])
     else:
         out.append("No service was restarted.")
 

@@ -219,6 +219,15 @@ class UavService:
         event(self.bus.log, "global model adopted", round=msg.round, aggregator=msg.aggregator)
 
 
+def warm_up() -> None:
+    """What a warm spare (``services/spare.py``) runs before it says ready: the first learner a
+    process builds pays torch's lazy set-up (seconds on a loaded machine, against 0.05 s for the
+    next one), so a spare builds and runs a one-UAV learner on ``tiny`` and throws it away."""
+    world = load_scenario("tiny")
+    learner = BatchedDQN(1, ObsLayout.of(world), world.size_z, DQNConfig(buffer_size=64, srmb_size=64))
+    learner.act(torch.zeros(1, learner.layout.size))
+
+
 def main(bus_cfg: BusConfig, cfg: UavServiceConfig, stop: threading.Event | None = None) -> int:
     stop = stop or shutdown_event()
     ident = f"{cfg.ids[0]}-{cfg.ids[-1]}"
