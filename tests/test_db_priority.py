@@ -149,3 +149,34 @@ def test_weights_must_sum_to_one():
 def test_priority_config_rejects_bad_values_naming_the_field(name, value):
     with pytest.raises(ConfigError, match=f"^{name}: "):
         PriorityConfig(**{name: value})
+
+
+# --- what a database hands over: NULLs, small integer cells, rounding (found by mutation testing) ----
+
+def test_a_database_null_is_unknown_in_every_input():
+    """SQL NULL arrives as None: it counts as 'not known' (no stay, just seen, no damage, no alert),
+    never as a TypeError from an object array."""
+    assert immobile([0, None, 0, 0], [100, 100, None, 100], [0.5, 0.5, 0.5, None], CFG).tolist() == \
+        [True, False, False, False]
+    neutral = onehot("neutral", "neutral")
+    p = priority(neutral, [None, 0.0], [None, False], [None, np.inf], CFG)
+    assert p.tolist() == pytest.approx([CFG.w_emotion * DISTRESS["neutral"]] * 2)
+    assert alerts_due([0.7, None, 0.2], CFG).tolist() == [True, False, False]
+
+
+def test_nan_since_last_seen_counts_as_just_seen():
+    just_seen = score(since=0.0)[0]
+    assert score(since=np.nan)[0] == just_seen and score(since=-5.0)[0] == just_seen < score(since=60.0)[0]
+
+
+def test_distances_of_small_unsigned_cells_do_not_wrap_around():
+    """Grid cells often travel as uint8 / uint16: 0 - 3 must be -3, not 253."""
+    pos = np.array([[0, 0], [10, 10]], dtype=np.uint8)
+    severe = np.array([[3, 4]], dtype=np.uint8)
+    assert nearest_severe(pos, severe).tolist() == pytest.approx([5.0, np.hypot(7, 6)])
+
+
+def test_weights_at_the_edge_of_their_tolerance_still_give_at_most_1():
+    edge = PriorityConfig(w_emotion=0.45 + 9e-7)  # accepted: the weights sum to 1 within 1e-6
+    p = score(onehot("fear"), since=1e15, imm=True, dist=0.0, cfg=edge)[0]
+    assert p == 1.0

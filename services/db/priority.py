@@ -117,13 +117,16 @@ def priority(emotion: np.ndarray, since_s: np.ndarray, is_immobile: np.ndarray, 
     """(S,) priority in [0, 1] from emotion scores (S, 7), seconds since last seen, the :func:`immobile`
     mask and the :func:`nearest_severe` distance. Negative or NaN ``since_s`` counts as 0 (just seen), NaN
     distance as no severe damage known."""
-    since = np.clip(np.nan_to_num(np.asarray(since_s, np.float64), nan=0.0), 0.0, None)
-    d = np.nan_to_num(np.asarray(dist_severe, np.float64), nan=np.inf, posinf=np.inf)
+    # float64 turns a database's NULL (None) into NaN; nan_to_num's NaN is 0 (since) and its inf a
+    # finite 1.8e308 (distance), whose exp(-d) is the 0 of no damage known
+    since = np.clip(np.nan_to_num(np.asarray(since_s, np.float64)), 0.0, None)
+    d = np.nan_to_num(np.asarray(dist_severe, np.float64), nan=np.inf)
     score = (cfg.w_emotion * distress(emotion)
              + cfg.w_stale * -np.expm1(-since / cfg.stale_scale_s)
              + cfg.w_immobile * np.asarray(is_immobile, bool)
              + cfg.w_damage * np.exp(-np.maximum(d, 0.0) / cfg.damage_scale_cells))
-    return np.clip(score, 0.0, 1.0)
+    # every term is >= 0; the weights may sum to 1 + 1e-6 (the config's tolerance): cap at 1
+    return np.minimum(score, 1.0)
 
 
 def smooth_emotion(old: np.ndarray | None, scores: np.ndarray, cfg: PriorityConfig) -> np.ndarray:
@@ -145,8 +148,8 @@ def smooth_emotion(old: np.ndarray | None, scores: np.ndarray, cfg: PriorityConf
 def dominant(emotion: np.ndarray) -> np.ndarray:
     """(S, 7) -> (S,) name of the strongest emotion, ``"unknown"`` for unknown rows."""
     e = _emotions(emotion)
-    names = np.array([*EMOTIONS, "unknown"], dtype=object)
-    idx = np.where(_known(e), np.argmax(np.nan_to_num(e, nan=-np.inf), axis=1), len(EMOTIONS))
+    names = np.array([*EMOTIONS, "unknown"])
+    idx = np.where(_known(e), np.argmax(e, axis=1), len(EMOTIONS))  # a row with a NaN is not known
     return names[idx]
 
 
