@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed-stamp
 OUT     ?= runs/quickstart
 
-.PHONY: install run test bench lint compose-check clean
+.PHONY: install run test bench lint compose-check clean mutation
 
 install: $(STAMP)
 
@@ -34,6 +34,14 @@ bench: install
 	$(BIN)/python -m bench.bus_bench --out bench/results/bus.json
 	$(BIN)/python -m bench.db_bench --out bench/results/db.json
 	$(BIN)/python -m bench.perception_bench --out bench/results/perception.json
+
+## mutation: mutmut over the critical modules (pyproject.toml's [tool.mutmut]), scores into docs/TESTING.md;
+## hours on 2 cores, so not in CI. A subset: make mutation MUTANTS='services.db.priority*'
+MUTANTS ?=
+mutation: install
+	$(BIN)/python -m pip install -q --disable-pip-version-check -r requirements-mutation.lock
+	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
+	$(BIN)/python tests/mutation_report.py
 
 lint: install
 	$(BIN)/ruff check services tests bench

@@ -1,0 +1,39 @@
+"""tests/mutation_report.py: scores per module from mutmut's results, and the table it writes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import mutation_report  # noqa: E402
+
+RESULTS = """\
+    services.db.priority.x_alerts_due__mutmut_1: killed
+    services.db.priority.x_alerts_due__mutmut_2: survived
+    services.db.priority.x_immobile__mutmut_1: timeout
+    services.db.priority.x_immobile__mutmut_2: not checked
+    services.common.outbox.xǁOutboxǁsend__mutmut_1: no tests
+    services.common.outbox.xǁOutboxǁsend__mutmut_2: killed
+not a result line
+"""
+
+
+def test_scores_count_timeouts_as_killed_and_leave_unrun_mutants_apart() -> None:
+    got = mutation_report.parse(RESULTS)
+    prio, outbox = got["services.db.priority"], got["services.common.outbox"]
+    assert (prio["detected"], prio["missed"], prio["not_run"]) == (2, 1, 1)
+    assert prio["score"] == pytest.approx(2 / 3)
+    assert prio["survivors"] == ["services.db.priority.x_alerts_due__mutmut_2"]
+    assert outbox["score"] == 0.5 and outbox["survivors"] == ["services.common.outbox.xǁOutboxǁsend__mutmut_1"]
+
+
+def test_the_table_replaces_only_the_marked_section(tmp_path: Path) -> None:
+    doc = tmp_path / "TESTING.md"
+    doc.write_text(f"before\n{mutation_report.BEGIN}\nold\n{mutation_report.END}\nafter\n")
+    mutation_report.write(mutation_report.parse(RESULTS), tmp_path / "m.json", doc)
+    text = doc.read_text()
+    assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
+    assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % |" in text
