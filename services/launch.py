@@ -5,11 +5,12 @@ unless ``DREUS_DB_TOKENS`` is set; the env reports covered cells and damage to i
 outbox), the perception chain (``--perception real``: the env renders every UAV's camera, a queue
 manager and one worker per stage, ``--detectors`` of them for detection, turn the frames into
 sightings; ``sim``: the env's simulated sightings; ``off``), the aggregator, the UAV processes
-(``--per-process`` UAVs each) and the env, then follows the mission: a progress bar fed by the env's
-one-line-per-episode output and the perception manager's stats, a UAV, aggregator, database or
-perception process that dies is restarted (up to ``--restarts`` times each; a UAV process from a
-warm spare that has its imports done, ``services/spare.py``), and at the mission's end every process
-is stopped with SIGTERM. Exits 0 when the mission completed, 1 naming the service that died
+(``--per-process`` UAVs each) and the env, then follows the mission: a progress bar fed by the
+env's one-line-per-episode output, the federated rounds seen on the bus and the perception
+manager's stats; a UAV, aggregator, database or perception process that dies is restarted (up to
+``--restarts`` times each; a UAV process from a warm spare that has its imports done,
+``services/spare.py``), and at the mission's end every process is stopped with SIGTERM. Exits 0
+when the mission completed, 1 naming the service that died
 and could not be restarted, 130 on Ctrl-C.
 """
 
@@ -117,13 +118,14 @@ class Mission:
             raise ConfigError(f"perception: {self.perception} sends sightings to the database (drop --no-db)")
 
 
-def last_round(log: Path) -> int:
-    """The latest federated round the aggregator logged (0 before the first one, or without one)."""
-    try:
-        lines = [ln for ln in log.read_text().splitlines() if '"round aggregated"' in ln]
-    except OSError:
-        return 0
-    return json.loads(lines[-1]).get("round", 0) if lines else 0
+class Rounds:
+    """The newest federated round, from the global models the aggregator publishes on the bus."""
+
+    def __init__(self) -> None:
+        self.round = 0
+
+    def on_global(self, key: str, msg: object) -> None:
+        self.round = max(self.round, int(msg.round))
 
 
 def start_router(logs: Path) -> tuple[Service, str]:
@@ -318,6 +320,12 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     spares = SparePool(m.out / "spares.log")
     for s in services:
         spares.prime(s.spare)
+    from services.common import codec
+    from services.common.bus import Bus, BusConfig
+
+    # the mission as the swarm sees it: rounds from the bus, episodes from the env's stdout
+    rounds, watch = Rounds(), Bus(BusConfig(mission=m.mission, connect=(m.router,)), "launcher", "0").open()
+    watch.subscribe(watch.keys.fl_global, codec.GlobalModel, rounds.on_global)
     if hook:
         hook.started({s.name: s for s in [*services, env]}, db_url)
     # the spares import beside the UAV processes, which the env waits for anyway: a restart from the
@@ -354,7 +362,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
                     r = rows[-1]
                     text = (f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%"
                             f"  found {r['survivors_found_pct']:.1f}%"
-                            f"  UAVs up {r['uavs_alive']}  round {last_round(m.out / 'aggregator.log')}"
+                            f"  UAVs up {r['uavs_alive']}  round {rounds.round}"
                             f"{db_counts(db_url) if db_url else ''}{seen.text()}")
                     if progress:
                         progress.update(task, completed=len(rows), last=text)
@@ -379,6 +387,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
         # what the database and perception hold at the end (printed whatever happened), before they stop
         final_counts = (db_counts(db_url) if db_url else "") + seen.text()
         spares.close()
+        watch.close()
         for s in reversed(services):
             s.stop()
         if hook:

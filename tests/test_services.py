@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -141,6 +142,9 @@ def test_dreus_up_runs_the_whole_swarm_with_a_federated_round(tmp_path):
     lines = result.stdout.splitlines()  # no tty: one plain line per episode, never cut, then the summary
     assert any(line.startswith("mission m1: 3 UAVs on tiny: episode 1/2  tick ") for line in lines), result.stdout
     assert "survivors " in next(line for line in lines if "complete" in line)
+    # the rounds come from the global models on the bus: with K 1, round 1 closes after episode 1
+    shown = [int(re.search(r"  round (\d+)", line)[1]) for line in lines if "episode 2/2" in line]
+    assert shown and shown[-1] >= 1, result.stdout
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [r["episode"] for r in rows] == [0, 1] and rows[-1]["uavs_alive"] == 3
     assert '"round aggregated"' in (out / "aggregator.log").read_text()
