@@ -160,21 +160,19 @@ def db_tokens(out: Path) -> dict[str, str]:
     return {"DREUS_DB_TOKENS": ",".join(f"{role}:{role}:{tok}" for role, tok in tokens.items())}
 
 
-def start_db(m: Mission, bus: list[str], scen: list[str]) -> tuple[Service, str]:
+def start_db(svc: Service, out: Path) -> str:
+    """Start the planned database (tokens in its environment) and return its URL; a restart listens
+    on the port it got."""
     import os
 
-    env = db_tokens(m.out)
-    svc = Service("db", [*CLI, "db", "serve", *bus, "--scenario", scen[1], "--db",
-                         f"sqlite:///{(m.out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
-                  restartable=True, log=m.out / "db.log", alive=("db", "0"))
-    svc.env = {**os.environ, **env}
+    svc.env = {**os.environ, **db_tokens(out)}
     svc.start(stdout=subprocess.PIPE)
     line = svc.proc.stdout.readline()
     if not line:
-        raise RuntimeError(f"db: did not start (see {m.out / 'db.log'})")
+        raise RuntimeError(f"db: did not start (see {svc.log})")
     url = json.loads(line)["http"]
-    svc.argv[svc.argv.index("--port") + 1] = url.rsplit(":", 1)[1]  # a restart listens where it did
-    return svc, url
+    svc.argv[svc.argv.index("--port") + 1] = url.rsplit(":", 1)[1]
+    return url
 
 
 def db_counts(url: str) -> str:
@@ -242,6 +240,46 @@ def perception_services(m: Mission, bus: list[str], sink: Callable[[str], None])
                        for st, r in stages)]
 
 
+def plan(m: Mission, uavs: int, router: str, ground: str, sink: Callable[[str], None] | None = None
+         ) -> list[Service]:
+    """Every process of the mission but the router, in start order, the env last; nothing started.
+
+    ``router`` is the endpoint the swarm connects to and ``ground`` the one the ground station (the
+    database and the aggregator) uses, which the fault harness may put a proxy in front of; ``sink``
+    gets the perception manager's stats lines. The compose file's check runs the same plan
+    (``tests/test_compose.py``), so a service added here and not there, or the other way, fails it.
+    """
+    bus, to_ground = ["--router", router, "--mission", m.mission], ["--router", ground, "--mission", m.mission]
+    scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
+    out, env_extra, services = m.out, [], []
+    if m.db:  # first, so that the env's outbox finds its receiver
+        services.append(Service("db", [*CLI, "db", "serve", *to_ground, "--scenario", scen[1], "--db",
+                                       f"sqlite:///{(out / 'dreus.sqlite').resolve()}", "--port", str(m.db_port)],
+                                True, log=out / "db.log", alive=("db", "0")))
+        env_extra = ["--outbox", str(out / "env-outbox.sqlite")]
+    if m.perception == "sim":
+        env_extra.append("--sightings")
+    elif m.perception == "real":
+        env_extra += ["--camera", "--camera-every", str(m.camera_every)]
+        services += perception_services(m, bus, sink or (lambda line: None))
+    if m.aggregator != "none":
+        services.append(Service("aggregator", [*CLI, "aggregator", *to_ground, "--aggregator", m.aggregator,
+                                               "--state", str(out / "aggregator.pt")], True,
+                                log=out / "aggregator.log", alive=("aggregator", "0")))
+    for lo in range(0, uavs, m.per_process):
+        ids = f"{lo}-{min(lo + m.per_process, uavs) - 1}"
+        extra = ["--checkpoint", m.checkpoint] if m.checkpoint else []
+        if m.aggregator == "fedsgd":  # FedSGD's UAVs send gradients at the global model, not networks
+            extra += ["--submit", "gradients"]
+        services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
+                                               "--seed", str(m.seed), *extra], True, log=out / f"uav-{ids}.log",
+                                alive=("uavproc", ids), spare=("services.uav.service",)))
+    services.append(Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
+                                    "--deadline-ms", str(m.deadline_ms), *env_extra], False, log=out / "env.log",
+                            alive=("env", "0")))
+    return services
+
+
 class LaunchHook:
     """What the fault harness (``dreus chaos``) plugs into a mission; every method is a no-op here.
 
@@ -278,45 +316,22 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
     world = load_scenario(m.scenario, **({"uavs": m.uavs} if m.uavs else {}))
     m.out.mkdir(parents=True, exist_ok=True)
     services: list[Service] = []
-    router_svc = None
     if not m.router:
         router_svc, m.router = start_router(m.out)
         services.append(router_svc)
-    bus = ["--router", m.router, "--mission", m.mission]
-    ground = ["--router", hook.router_started(m.router) if hook else m.router, "--mission", m.mission]
-    scen = ["--scenario", m.scenario, *(["--uavs", str(m.uavs)] if m.uavs else [])]
-    db_url, outbox, seen = "", [], PerceptionProgress()
-    if m.db:  # first, so that the env's outbox finds its receiver
-        db_svc, db_url = start_db(m, ground, scen)
-        services.append(db_svc)
-        outbox = ["--outbox", str(m.out / "env-outbox.sqlite")]
-        console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.yaml'} unless DREUS_DB_TOKENS)")
-    if m.perception == "sim":
-        outbox.append("--sightings")
-    elif m.perception == "real":
-        outbox += ["--camera", "--camera-every", str(m.camera_every)]
-        services += perception_services(m, bus, seen.line)
-    if m.aggregator != "none":
-        services.append(Service("aggregator", [*CLI, "aggregator", *ground, "--aggregator", m.aggregator,
-                                               "--state", str(m.out / "aggregator.pt")], True,
-                                log=m.out / "aggregator.log", alive=("aggregator", "0")))
-    for lo in range(0, world.uavs, m.per_process):
-        ids = f"{lo}-{min(lo + m.per_process, world.uavs) - 1}"
-        extra = ["--checkpoint", m.checkpoint] if m.checkpoint else []
-        if m.aggregator == "fedsgd":  # FedSGD's UAVs send gradients at the global model, not networks
-            extra += ["--submit", "gradients"]
-        services.append(Service(f"uav {ids}", [*CLI, "uav", "--ids", ids, *bus, *scen, "--k", str(m.k),
-                                               "--seed", str(m.seed), *extra], True, log=m.out / f"uav-{ids}.log",
-                                alive=("uavproc", ids), spare=("services.uav.service",)))
-    env = Service("env", [*CLI, "env", *bus, *scen, "--episodes", str(m.episodes), "--seed", str(m.seed),
-                          "--deadline-ms", str(m.deadline_ms), *outbox], False, log=m.out / "env.log",
-                  alive=("env", "0"))
+    seen = PerceptionProgress()
+    *planned, env = plan(m, world.uavs, m.router, hook.router_started(m.router) if hook else m.router, seen.line)
     if hook:
-        for s in [*services, env]:
+        for s in [*planned, env]:
             s.argv = hook.command(s.name, s.argv)
-    for s in services:
-        if s.proc is None:
+    db_url = ""
+    for s in planned:
+        if s.name == "db":
+            db_url = start_db(s, m.out)
+            console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.yaml'} unless DREUS_DB_TOKENS)")
+        else:
             s.start()
+    services += planned
     spares = SparePool(m.out / "spares.log")
     for s in services:
         spares.prime(s.spare)

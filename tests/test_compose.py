@@ -232,3 +232,27 @@ def test_dockerfile_facts():
     assert "requirements.lock" in text and "--no-deps" in text and "-e ." in text
     assert not re.search(r"pip install[^\n]*opencv", text)  # opencv is filtered out, never installed
     assert "COPY deploy ./deploy" in lines and "COPY services ./services" in lines  # the commands' files
+
+
+def _kind(args: list[str]) -> tuple[str, ...]:
+    """What a process is: its dreus subcommand words, and the stage or UAV ids it serves."""
+    words = tuple(a for a in args[:2] if not a.startswith("-"))
+    detail = tuple(flag(args, f) for f in ("--stage", "--ids") if f in args)
+    return words + detail
+
+
+def test_compose_runs_the_same_processes_as_dreus_up_s_plan(services):
+    """One plan: `dreus up` (and `dreus chaos`) start what `launch.plan` lists; the compose file must
+    run the same processes (the router aside: compose runs one, `dreus up` starts its own first)."""
+    from services.launch import CLI, Mission, plan
+
+    n = len(CLI)
+    mission = Mission(scenario="small", per_process=5, aggregator="fedavg", perception="real", out=Path("/data"))
+    planned = plan(mission, load_scenario("small").uavs, "tcp/router:7447", "tcp/router:7447")
+    ours = sorted(_kind(s.argv[n:]) for s in planned)
+    theirs = sorted(_kind(svc["command"]) for svc in services.values() if svc["command"][0] != "router")
+    assert theirs == ours
+    env_ours = next(s.argv[n:] for s in planned if s.name == "env")
+    (env_theirs,) = (svc["command"] for svc in services.values() if svc["command"][0] == "env")
+    for wiring in ("--camera", "--outbox"):  # the env feeds perception and the database in both
+        assert (wiring in env_ours) == (wiring in env_theirs), wiring
