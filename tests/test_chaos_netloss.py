@@ -7,6 +7,7 @@ both ends and by iptables); Zenoh over TCP still delivers every message, in orde
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -95,24 +96,30 @@ UDP_CLIENT = textwrap.dedent("""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     s.settimeout(0.1)
-    echoed, done = set(), threading.Event()
+    echoed, back = set(), threading.Event()
     def receive():
-        while True:
+        while not back.is_set():
             try:
-                echoed.add(int(s.recv(64)))
+                i = int(s.recv(64))
             except socket.timeout:
-                if done.is_set():
-                    return
+                continue
+            if i < 0:
+                back.set()
+            else:
+                echoed.add(i)
     rx = threading.Thread(target=receive, daemon=True)
     rx.start()
     for i in range(n):
         s.sendto(b"%d" % i, (host, port))
         if i % 20 == 0:
             time.sleep(0.001)  # paced: socket buffers must not add losses of their own
-    time.sleep(0.3)
-    done.set()
+    # a barrier, not a wait: the path keeps order, so once an end marker (-1) is echoed every echo
+    # sent before it has arrived or was lost; markers are resent (paced) since they can be lost too
+    deadline = time.monotonic() + 30.0
+    while not back.wait(0.02) and time.monotonic() < deadline:
+        s.sendto(b"-1", (host, port))
     rx.join()
-    print(json.dumps({"sent": n, "echoed": len(echoed)}))
+    print(json.dumps({"sent": n, "echoed": len(echoed), "barrier": back.is_set()}))
 """)
 
 
@@ -131,7 +138,8 @@ def _udp_round(link: LossyLink, n: int) -> tuple[int, int, int]:
                 data, peer = server.recvfrom(64)
             except TimeoutError:
                 continue
-            received.add(int(data))
+            if int(data) >= 0:  # not an end marker
+                received.add(int(data))
             server.sendto(data, peer)
 
     thread = threading.Thread(target=echo, daemon=True)
@@ -144,6 +152,7 @@ def _udp_round(link: LossyLink, n: int) -> tuple[int, int, int]:
         thread.join()
         server.close()
     res = json.loads(out.stdout)
+    assert res["barrier"], "no end marker came back in 30 s"
     return res["sent"], len(received), res["echoed"]
 
 
@@ -165,11 +174,13 @@ def test_udp_datagrams_are_lost_at_about_the_configured_rate_each_way():
 
 
 PUBLISHER = textwrap.dedent("""
-    import sys, time
+    import sys, threading, time
     from services.common import codec
     from services.common.bus import Bus, BusConfig
     endpoint, key, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     with Bus(BusConfig(mission="chaos", connect=(endpoint,), wait_s=10.0), "test", "lossy") as bus:
+        acked = threading.Event()
+        bus.subscribe(key + "/ack", codec.Tick, lambda k, m: acked.set() if m.tick >= n else None)
         probe = bus.session.declare_publisher(key)  # start once the router says someone listens
         deadline = time.monotonic() + 10.0
         while not probe.matching_status.matching and time.monotonic() < deadline:
@@ -177,8 +188,9 @@ PUBLISHER = textwrap.dedent("""
         probe.undeclare()
         for i in range(1, n + 1):
             bus.publish(key, codec.Tick(mission="chaos", tick=i, world_time_s=time.monotonic()))
-            time.sleep(0.02)
-        time.sleep(1.5)  # retransmissions still in flight must land before the session closes
+            time.sleep(0.02)  # paced
+        # close only once the host has every tick: retransmissions still in flight would be cut
+        sys.exit(0 if acked.wait(30.0) else 3)
 """)
 
 
@@ -199,9 +211,20 @@ def _zenoh_round(link: LossyLink, endpoint: str, n: int) -> list[tuple[int, floa
     got: list[tuple[int, float]] = []
     with Bus(BusConfig(mission="chaos", connect=(endpoint,), wait_s=5.0), "test", "host") as sub:
         sub.subscribe(KEY, codec.Tick, lambda k, m: got.append((m.tick, time.monotonic() - m.world_time_s)))
-        subprocess.run(link.wrap([sys.executable, "-c", PUBLISHER, endpoint, KEY, str(n)]), check=True, timeout=60,
-                       capture_output=True)
-        wait_for(lambda: len(got) >= n, 3.0)
+        proc = subprocess.Popen(link.wrap([sys.executable, "-c", PUBLISHER, endpoint, KEY, str(n)]),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: len(got) >= n or proc.poll() is not None, 60.0)
+            ack = codec.Tick(mission="chaos", tick=n, world_time_s=0.0)
+            while proc.poll() is None and len(got) >= n:  # until the publisher has seen it (paced resends)
+                sub.publish(KEY + "/ack", ack)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(0.5)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            err = proc.communicate(timeout=30)[1]
+        assert proc.returncode == 0, f"publisher exited {proc.returncode}: {err[-2000:]}"
     return got
 
 
