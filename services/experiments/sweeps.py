@@ -320,11 +320,15 @@ def srmb(ctx: Context) -> Report:
         )
     )
     lo, hi = sigmas[0], sigmas[-1]
+    # the claim has three parts: the ends apart by more than the spread, and each end the extreme
+    ends = margin_verdict(_per_seed(by_sigma[lo], "collisions", t), _per_seed(by_sigma[hi], "collisions", t))
+    fewest, most = (f(sigmas, key=lambda s: coll[s]["mean"]) for f in (min, max))
+    order = "" if (fewest, most) == (hi, lo) else f"; the fewest at sigma {fewest}, the most at sigma {most}"
     report.claims.append(
         Claim(
             "a higher sigma gives fewer collisions (sigma 1 the fewest, sigma 0 the most)",
-            ", ".join(f"sigma {s}: {coll[s]['mean']:.0f}" for s in sigmas),
-            margin_verdict(_per_seed(by_sigma[lo], "collisions", t), _per_seed(by_sigma[hi], "collisions", t)),
+            ", ".join(f"sigma {s}: {coll[s]['mean']:.0f}" for s in sigmas) + order,
+            "partly" if ends == "agrees" and order else ends,
         )
     )
     report.notes.append(
