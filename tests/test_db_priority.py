@@ -180,3 +180,15 @@ def test_weights_at_the_edge_of_their_tolerance_still_give_at_most_1():
     edge = PriorityConfig(w_emotion=0.45 + 9e-7)  # accepted: the weights sum to 1 within 1e-6
     p = score(onehot("fear"), since=1e15, imm=True, dist=0.0, cfg=edge)[0]
     assert p == 1.0
+
+
+def test_one_malformed_row_leaves_the_others_known():
+    rows = np.vstack([onehot("fear"), -onehot("sad")])  # a negative score: that row, and only it, is unknown
+    assert distress(rows).tolist() == pytest.approx([1.0, DISTRESS["neutral"]])
+    assert dominant(rows).tolist() == ["fear", "unknown"]
+
+
+def test_smoothing_integer_scores_and_no_rows():
+    fear, sad = onehot("fear").astype(int), onehot("sad").astype(int)  # integer one-hots blend, not truncate
+    assert smooth_emotion(fear, sad, CFG)[0, EMOTIONS.index("fear")] == pytest.approx(1 - CFG.emotion_smoothing)
+    assert smooth_emotion(None, np.zeros((0, K)), CFG).shape == (0, K)

@@ -84,8 +84,8 @@ def distress(emotion: np.ndarray) -> np.ndarray:
     out = np.full(len(e), DISTRESS["neutral"])
     if ok.any():
         k = e[ok]
-        out[ok] = (k @ _DISTRESS) / k.sum(axis=1)
-    return np.clip(out, 0.0, 1.0)
+        out[ok] = (k @ _DISTRESS) / k.sum(axis=1)  # a mean of values in [0, 1]: in [0, 1]
+    return out
 
 
 def immobile(first_seen: np.ndarray, last_seen: np.ndarray, max_disp_cells: np.ndarray,
@@ -100,8 +100,8 @@ def immobile(first_seen: np.ndarray, last_seen: np.ndarray, max_disp_cells: np.n
 def nearest_severe(pos: np.ndarray, severe: np.ndarray) -> np.ndarray:
     """(S, 2) survivor positions, (D, 2) severely damaged buildings -> (S,) distance in cells to the nearest
     one, inf when D == 0. Blocks of rows keep the S x D temporary under ~``_CHUNK_PAIRS`` pairs."""
-    p = np.asarray(pos, np.float64).reshape(-1, 2)
-    d = np.asarray(severe, np.float64).reshape(-1, 2)
+    p = np.asarray(pos, np.float64).reshape(-1, 2)  # float: cells as uint8 must not wrap around in p - d
+    d = np.asarray(severe).reshape(-1, 2)
     out = np.full(len(p), np.inf)
     if len(d) == 0:
         return out
