@@ -92,14 +92,15 @@ def rpr(ctx: Context) -> Report:
         Claim(
             "collisions rise with RPR (a smaller penalty)",
             f"median {fmt(med_c[lo], 0)} at RPR {lo}, {fmt(med_c[hi], 0)} at RPR {hi}",
-            "agrees" if med_c[hi] > med_c[lo] else "differs",
+            # per-seed means of the tail episodes: agrees only beyond the seed spread
+            margin_verdict(_per_seed(runs[hi], "collisions", t), _per_seed(runs[lo], "collisions", t)),
         )
     )
     report.claims.append(
         Claim(
             "detection failures fall as RPR rises",
             f"median {fmt(med_f[lo], 0)} at RPR {lo}, {fmt(med_f[hi], 0)} at RPR {hi}",
-            "agrees" if med_f[hi] < med_f[lo] else "differs",
+            margin_verdict(_per_seed(runs[lo], "detection_failures", t), _per_seed(runs[hi], "detection_failures", t)),
         )
     )
     best = _balance(values, med_c, med_f)
