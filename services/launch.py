@@ -367,7 +367,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             title = f"mission {m.mission}: {world.uavs} UAVs on {world.name}"
             task = progress.add_task(title, total=m.episodes, last="starting") if progress else None
             shown = 0  # episodes already printed as plain lines
-            next_text = 0.0  # the text reads the aggregator's log and asks the database: once a second is plenty
+            next_text = 0.0  # the text asks the database over HTTP: once a second is plenty
             while env.proc.poll() is None and failed is None:
                 time.sleep(0.2)
                 if hook:
