@@ -368,22 +368,28 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             task = progress.add_task(title, total=m.episodes, last="starting") if progress else None
             shown = 0  # episodes already printed as plain lines
             next_text = 0.0  # the text asks the database over HTTP: once a second is plenty
+
+            def text(r: dict) -> str:
+                return (f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%"
+                        f"  found {r['survivors_found_pct']:.1f}%"
+                        f"  UAVs up {r['uavs_alive']}  round {rounds.round}"
+                        f"{db_counts(db_url) if db_url else ''}{seen.text()}")
+
+            def print_new() -> int:
+                for i in range(shown, len(rows)):  # every episode gets its line, even two in one second
+                    print(f"{title}: episode {i + 1}/{m.episodes}  {text(rows[i])}", flush=True)
+                return len(rows)
+
             while env.proc.poll() is None and failed is None:
                 time.sleep(0.2)
                 if hook:
                     hook.step()
                 if rows and time.monotonic() >= next_text and (progress or len(rows) > shown):
                     next_text = time.monotonic() + 1.0
-                    r = rows[-1]
-                    text = (f"tick {r['tick']}  coverage {r['coverage_pct']:.1f}%"
-                            f"  found {r['survivors_found_pct']:.1f}%"
-                            f"  UAVs up {r['uavs_alive']}  round {rounds.round}"
-                            f"{db_counts(db_url) if db_url else ''}{seen.text()}")
                     if progress:
-                        progress.update(task, completed=len(rows), last=text)
+                        progress.update(task, completed=len(rows), last=text(rows[-1]))
                     else:
-                        shown = len(rows)
-                        print(f"{title}: episode {shown}/{m.episodes}  {text}", flush=True)
+                        shown = print_new()
                 for s in services[:-1]:
                     if s.proc.poll() is not None:
                         if s.restartable and s.restarts < m.restarts:
@@ -394,6 +400,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             reader.join(timeout=2)
             if progress:
                 progress.update(task, completed=len(rows))
+            elif failed is None:
+                shown = print_new()  # the episodes that ended after the last look (the env may exit within a second)
     except KeyboardInterrupt:
         failed = "interrupted"
     finally:
