@@ -36,19 +36,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = _scenario(args)
     console = Console(width=None if sys.stdout.isatty() else 120)
     policy = "dqn" if args.checkpoint else args.policy or "greedy"
-    results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint)
+    if args.traffic and policy == "random":
+        raise ConfigError("traffic: --traffic is for greedy, lawnmower and a checkpoint, not random")
+    results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint, args.traffic)
     name = policy
     if args.checkpoint:  # one folder per checkpoint: a second evaluation never overwrites the first
         ckpt = Path(args.checkpoint)
         name = f"{ckpt.parent.name}-{ckpt.stem}" if ckpt.parent.name else ckpt.stem
+    name += "-traffic" if args.traffic else ""
     out = Path(args.out or f"runs/evaluate-{name}-{cfg.name}-s{args.seed}")
     summary = write_results(out, cfg, policy, args.seed, results)
-    title = f"{policy} on {cfg.name}: {args.episodes} episodes, seed {args.seed}, {cfg.uavs} UAVs"
+    title = (f"{policy} on {cfg.name}: {args.episodes} episodes, seed {args.seed}, {cfg.uavs} UAVs"
+             + (", traffic shield" if args.traffic else ""))
     if args.checkpoint and not args.no_baselines:  # the trained swarm beside the baselines, same seeds
         summaries = {policy: summary}
-        for name in ("random", "greedy", "lawnmower"):
+        for name in ("random", "greedy", "lawnmower"):  # with --traffic, greedy and lawnmower get it too
+            shield = args.traffic and name != "random"
             summaries[name] = write_results(out / name, cfg, name, args.seed,
-                                            evaluate(cfg, name, args.episodes, args.seed, console))
+                                            evaluate(cfg, name, args.episodes, args.seed, console, traffic=shield))
         console.print(compare_table(summaries, title))
     else:
         console.print(metrics_table(summary, title))
@@ -57,7 +62,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from services.env.world import World
         from services.uav.policies import make_policy
 
-        record_episode(World(cfg), make_policy(policy, cfg, args.seed, args.checkpoint), args.seed,
+        record_episode(World(cfg), make_policy(policy, cfg, args.seed, args.checkpoint, args.traffic), args.seed,
                        out / "episode.gif", every=max(1, cfg.max_steps // 100))
         console.print(f"picture: {out / 'episode.png'}  animation: {out / 'episode.gif'}")
     console.print(f"metrics: {out / 'evaluation.json'}  {out / 'episodes.csv'}")
@@ -233,6 +238,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--picture", action="store_true", help="also render the first episode (PNG + GIF)")
     ev.add_argument("--checkpoint", help="a trained swarm (model.pt): epsilon 0, beside the baselines")
     ev.add_argument("--no-baselines", action="store_true", help="with --checkpoint: skip the baselines")
+    ev.add_argument("--traffic", action="store_true", help="with the traffic shield: no move into a cube within one "
+                                                           "cell of another UAV (greedy, lawnmower, a checkpoint)")
     ev.set_defaults(func=cmd_evaluate)
 
     rd = sub.add_parser("render", help="write an animation (GIF) of one episode")

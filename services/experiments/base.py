@@ -140,13 +140,16 @@ class Context:
             "world": ";".join(f"{k}={v}" for k, v in sorted(cfg.overrides.items()) if k != "uavs")}
         return folder, rows
 
-    def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None) -> list[dict]:
-        """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint)."""
+    def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None,
+                 traffic: bool = False) -> list[dict]:
+        """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint),
+        with the traffic shield when ``traffic``."""
         cfg = load_scenario(self.scale.scenario, uavs=uavs, **(world or {}))
         env = World(cfg, seed=EVAL_SEED)
-        agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None)
+        agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None, traffic)
         out = []
         for i in range(self.scale.eval_episodes):
             out.append(trace_episode(env, agent, EVAL_SEED + i))
-        self.console.log(f"{self.name}: evaluated {policy} on {uavs} UAVs, {len(out)} episodes")
+        self.console.log(f"{self.name}: evaluated {policy}{' + traffic shield' if traffic else ''} on {uavs} UAVs, "
+                         f"{len(out)} episodes")
         return out

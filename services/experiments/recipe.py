@@ -23,6 +23,7 @@ from services.experiments.report import Report, Table, pm
 from services.experiments.swarm import EVAL_HEADER, _eval_rows, _steps_text, _steps_to, ahead_claims
 
 BASELINES = ("greedy", "lawnmower", "random")
+TRAFFIC = " + traffic shield"  # services.uav.traffic: an acting-time filter, given to the heuristics as well
 
 
 def _paired(ours: list[dict], theirs: list[dict], key: str) -> dict[str, float]:
@@ -38,27 +39,35 @@ def recipe(ctx: Context) -> Report:
     fig, axes = figures.figure(2)
     for size_i, n in enumerate(ctx.scale.uavs):
         n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
-        swarm, global_model, per_seed = [], [], []
+        swarm, global_model, shielded, per_seed = [], [], [], []
         for seed in range(ctx.scale.seeds):
             folder, _ = ctx.train(ctx.config(n, seed, dqn=lever.dqn))
             eps = ctx.evaluate(n, "dqn", folder / "resume.pt")
             swarm += eps
             global_model += ctx.evaluate(n, "dqn", folder / "model.pt")
+            shielded += ctx.evaluate(n, "dqn", folder / "resume.pt", traffic=True)
             per_seed.append(_eval_rows(f"swarm, training seed {seed}", eps))
-        policies = {"recipe swarm (all seeds)": swarm, "recipe global model (all seeds)": global_model}
+        policies = {"recipe swarm (all seeds)": swarm, "recipe global model (all seeds)": global_model,
+                    f"recipe swarm{TRAFFIC} (all seeds)": shielded}
         policies.update({name: ctx.evaluate(n, name) for name in BASELINES})
+        policies.update({name + TRAFFIC: ctx.evaluate(n, name, traffic=True) for name in BASELINES[:2]})
         rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
                 for name, eps in policies.items()]
         rows += [[*r, ""] for r in per_seed]
         report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: held-out seeds (epsilon 0), {ctx.scale.seeds} "
                                    f"training seeds, {lever.label[2:]}", [*EVAL_HEADER, "mean steps to 90 % covered"],
                                    rows))
-        paired = [[name, *(pm(_paired(swarm, policies[name], key)) for key in
-                           ("coverage_pct", "survivors_found_pct", "collisions"))] for name in BASELINES[:2]]
-        report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: recipe swarm minus baseline, same world, episode by "
-                                   "episode", ["baseline", "coverage points", "found points", "collisions"], paired))
+        pairs = [("recipe swarm", swarm, name) for name in BASELINES[:2]]
+        pairs += [(f"recipe swarm{TRAFFIC}", shielded, name + TRAFFIC) for name in BASELINES[:2]]
+        paired = [[who, name, *(pm(_paired(eps, policies[name], key)) for key in
+                                ("coverage_pct", "survivors_found_pct", "collisions"))] for who, eps, name in pairs]
+        report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by "
+                                   "episode", ["learned", "baseline", "coverage points", "found points", "collisions"],
+                                   paired))
         report.claims.extend(ahead_claims(swarm, policies, n, n_surv, "the recipe's swarm"))
         report.claims.extend(ahead_claims(global_model, policies, n, n_surv, "the recipe's global model"))
+        report.claims.extend(ahead_claims(shielded, policies, n, n_surv, f"the recipe's swarm{TRAFFIC}"))
+        report.claims.extend(ahead_claims(shielded, policies, n, n_surv, f"the recipe's swarm{TRAFFIC}", TRAFFIC))
         for j, (name, eps) in enumerate(policies.items()):
             found = np.mean([np.asarray(e["found_per_step"]) / n_surv * 100 for e in eps], axis=0)
             cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
@@ -78,4 +87,10 @@ def recipe(ctx: Context) -> Report:
                         f"episodes, the shield) {lever.label}. Learned rows pool {ctx.scale.seeds} training seeds x "
                         f"{ctx.scale.eval_episodes} held-out episodes; a verdict compares those pooled samples with "
                         "the baseline's episodes (agrees only beyond the larger spread).")
+    report.notes.append("The traffic shield (services/uav/traffic.py) is an acting-time filter, not part of the "
+                        "training: no move into a cube within one cell of another UAV, read from the UAVs' positions "
+                        "(what Remote ID broadcasts). Two UAVs that could enter one cube both yield, so no two moves "
+                        "clash; the networks learned without it. Greedy and lawnmower are given the same shield in "
+                        f"the rows '...{TRAFFIC}', so that a claim against them is like for like; the rows without "
+                        "it are the baselines as before.")
     return report

@@ -348,11 +348,12 @@ MEASURES = (
 
 
 def ahead_claims(learned: list[dict], policies: dict[str, list[dict]], n: int, n_surv: int,
-                 who: str = "the learned swarm") -> list[Claim]:
+                 who: str = "the learned swarm", rival: str = "") -> list[Claim]:
     """The issue's bar: ahead of greedy and of lawnmower on every measure of ``MEASURES`` (beyond the
-    spread, same held-out seeds), and fewer collisions than lawnmower."""
+    spread, same held-out seeds), and fewer collisions than lawnmower. ``rival`` is appended to the
+    baselines' names (" + traffic shield": against the baselines given the same shield)."""
     claims = []
-    for name in ("greedy", "lawnmower"):
+    for name in (f"greedy{rival}", f"lawnmower{rival}"):
         verdicts = []
         for label, get, higher in MEASURES:
             ours, theirs = get(learned, n_surv), get(policies[name], n_surv)
@@ -364,8 +365,9 @@ def ahead_claims(learned: list[dict], policies: dict[str, list[dict]], n: int, n
             "ahead by more than the spread on " + (", ".join(ahead) if ahead else "none") + "; "
             + ", ".join(f"{label}: {v}" for label, v in verdicts if v != "agrees"),
             "agrees" if len(ahead) == len(verdicts) else "differs" if not ahead else "partly"))
-    coll = [e["collisions"] for e in learned], [e["collisions"] for e in policies["lawnmower"]]
-    claims.append(Claim(f"(ours) with {n} UAVs {who} collides less than lawnmower",
+    lawnmower = policies[f"lawnmower{rival}"]
+    coll = [e["collisions"] for e in learned], [e["collisions"] for e in lawnmower]
+    claims.append(Claim(f"(ours) with {n} UAVs {who} collides less than lawnmower{rival}",
                         f"{pm(spread(coll[0]), 0)} vs {pm(spread(coll[1]), 0)}", margin_verdict(coll[1], coll[0])))
     return claims
 

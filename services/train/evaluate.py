@@ -26,10 +26,10 @@ TABLE_KEYS = ("coverage_pct", "survivors_found_pct", "collisions", "reward", "bu
 
 
 def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
-             console: Console | None = None, checkpoint: str | None = None) -> list[dict]:
-    """Run ``episodes`` seeded episodes with a live progress bar."""
+             console: Console | None = None, checkpoint: str | None = None, traffic: bool = False) -> list[dict]:
+    """Run ``episodes`` seeded episodes with a live progress bar (``traffic``: with the traffic shield)."""
     world = World(cfg, seed=seed)
-    policy = make_policy(policy_name, cfg, seed, checkpoint)
+    policy = make_policy(policy_name, cfg, seed, checkpoint, traffic)
     results = []
     columns = (TextColumn("[bold]{task.description}"), BarColumn(),
                TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[last]}"),

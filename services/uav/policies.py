@@ -22,11 +22,17 @@ import numpy as np
 from services.common.actions import DELTAS, HOVER, N_ACTIONS
 from services.env.config import WorldConfig
 from services.env.observe import ObsLayout, blocked_moves, forbidden_moves
+from services.uav.traffic import contested_moves
 
 
 class Policy(Protocol):
     def reset(self, seed: int | None = None) -> None: ...
     def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+def traffic_moves(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig) -> np.ndarray:
+    """(A, 11) the moves the traffic shield forbids for a batch holding one world's UAVs."""
+    return contested_moves(_positions(obs, layout, cfg), (cfg.size_x, cfg.size_y, cfg.size_z))
 
 
 def _positions(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig) -> np.ndarray:
@@ -55,9 +61,16 @@ def survey_altitude(cfg: WorldConfig) -> int:
     return int(z[np.argmax(gain)])
 
 
+def shielded(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig, traffic: bool) -> np.ndarray:
+    """(A, 11) the moves a heuristic never takes: those its observation shows blocked, and with
+    ``traffic`` those the traffic shield forbids (``services.uav.traffic``)."""
+    blocked = blocked_moves(obs, layout)
+    return blocked | traffic_moves(obs, layout, cfg) if traffic else blocked
+
+
 class GreedyPolicy:
-    def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
-        self.cfg, self.layout = cfg, ObsLayout.of(cfg)
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0, traffic: bool = False) -> None:
+        self.cfg, self.layout, self.traffic = cfg, ObsLayout.of(cfg), traffic
         self.altitude = survey_altitude(cfg)
         W, C = cfg.reward_window, cfg.summary_cells
         # how much each window cell / summary block counts toward each of the 11 moves
@@ -96,7 +109,7 @@ class GreedyPolicy:
         far = (np.clip(cos, 0, None) ** 2 / dist[:, None, :] * np.clip(parts["summary"], 0, None)[:, None, :])
         score = score + 0.5 * far.sum(-1) + 1e-3 * self.rng.random(score.shape)
         score[:, [0, 1]] = -np.inf  # vertical moves are decided by altitude below
-        blocked = blocked_moves(obs, self.layout)
+        blocked = shielded(obs, self.layout, cfg, self.traffic)
         score[blocked] = -np.inf
         actions = np.argmax(score, axis=1)
         actions[~np.isfinite(score.max(axis=1))] = HOVER
@@ -122,8 +135,8 @@ def _split(n: int, X: int, Y: int) -> tuple[int, int]:
 
 
 class LawnmowerPolicy:
-    def __init__(self, cfg: WorldConfig, seed: int | None = 0) -> None:
-        self.cfg, self.layout = cfg, ObsLayout.of(cfg)
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0, traffic: bool = False) -> None:
+        self.cfg, self.layout, self.traffic = cfg, ObsLayout.of(cfg), traffic
         # under the "seen" rule the top level's footprint sets the lane spacing; under "visited" a pass
         # covers one cell whatever the altitude, so it flies at the camera's best survey altitude
         self.altitude = (max(1, cfg.size_z - 1 if cfg.footprint_slope > 0 else 1) if cfg.coverage_rule == "seen"
@@ -170,7 +183,7 @@ class LawnmowerPolicy:
         self.best[reached], self.stall[reached] = np.iinfo(np.intp).max, 0
         target = np.concatenate([self.waypoints[rows, self.pointer],
                                  np.full((len(obs), 1), self.altitude)], axis=1)
-        blocked = blocked_moves(obs, self.layout)
+        blocked = shielded(obs, self.layout, self.cfg, self.traffic)
         actions = steer(pos, target, blocked, self.rng)
         if self._last is not None:  # a move refused last step (two UAVs wanted one cube): dodge at random
             last_pos, last_action = self._last
@@ -196,10 +209,12 @@ class DQNPolicy:
     """A trained swarm from a model checkpoint, acting greedily (epsilon 0).
 
     With ``shield`` (the default, as for the learner and the baselines) the argmax is over the
-    moves the observation does not show blocked.
+    moves the observation does not show blocked; ``traffic`` also removes the moves the traffic
+    shield forbids (an acting-time filter: the network learned without it).
     """
 
-    def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True) -> None:
+    def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True,
+                 traffic: bool = False) -> None:
         import torch
 
         from services.uav import qnet
@@ -209,6 +224,7 @@ class DQNPolicy:
         self._torch, self._qnet = torch, qnet
         self.params, self.band = load_policy(checkpoint, cfg)  # the band it learned under, if any
         self.layout, self.shield, self.size_z = ObsLayout.of(cfg), shield, cfg.size_z
+        self.cfg, self.traffic = cfg, traffic
         self.unstick = Unstick(self.layout, torch.Generator().manual_seed(seed or 0))
 
     def reset(self, seed: int | None = None) -> None:
@@ -221,6 +237,8 @@ class DQNPolicy:
             obs_t = self._torch.from_numpy(obs)
             q = self._qnet.forward(self.params, obs_t.unsqueeze(1)).squeeze(1)
             blocked = forbidden_moves(obs_t, self.layout, self.size_z, self.shield, self.band)
+            if self.traffic:
+                blocked = blocked | self._torch.from_numpy(traffic_moves(obs, self.layout, self.cfg))
             if not self.shield:
                 return (q if blocked is None else q.masked_fill(blocked, -self._torch.inf)).argmax(dim=1).numpy()
             return self.unstick.greedy(q, obs_t, blocked).numpy()
@@ -229,13 +247,16 @@ class DQNPolicy:
 POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}
 
 
-def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0, checkpoint: str | None = None) -> Policy:
-    """A baseline by name, or the trained swarm of ``checkpoint`` when name is 'dqn'."""
+def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0, checkpoint: str | None = None,
+                traffic: bool = False) -> Policy:
+    """A baseline by name, or the trained swarm of ``checkpoint`` when name is 'dqn'; ``traffic``
+    adds the traffic shield (``services.uav.traffic``) to greedy, lawnmower and the swarm."""
     if name == "dqn":
         if not checkpoint:
             raise ValueError("policy: 'dqn' needs a checkpoint")
-        return DQNPolicy(cfg, checkpoint, seed)
-    try:
-        return POLICIES[name](cfg, seed)
-    except KeyError:
-        raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)}, dqn)") from None
+        return DQNPolicy(cfg, checkpoint, seed, traffic=traffic)
+    if name not in POLICIES:
+        raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)}, dqn)")
+    if traffic and name == "random":
+        raise ValueError("policy: the traffic shield is for greedy, lawnmower and dqn, not random")
+    return POLICIES[name](cfg, seed, traffic=traffic) if traffic else POLICIES[name](cfg, seed)

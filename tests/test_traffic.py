@@ -1,0 +1,72 @@
+"""The traffic shield: no move into a cube within one cell of another UAV, so no two moves clash."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.common.actions import DELTAS, HOVER, N_ACTIONS
+from services.env.config import load_scenario
+from services.env.rollout import rollout
+from services.env.world import World
+from services.uav.policies import make_policy
+from services.uav.traffic import contested_moves
+
+SHAPE = (10, 10, 5)
+PY = [sys.executable, "-m", "services.cli"]
+
+
+def _brute(pos: np.ndarray, world: np.ndarray) -> np.ndarray:
+    """The definition, one UAV and one move at a time."""
+    out = np.zeros((len(pos), N_ACTIONS), dtype=bool)
+    for i, p in enumerate(pos):
+        for a in range(N_ACTIONS):
+            t = p + DELTAS[a]
+            out[i, a] = a != HOVER and any(
+                j != i and world[j] == world[i] and np.abs(pos[j] - t).max() <= 1 for j in range(len(pos)))
+    return out
+
+
+def test_two_uavs_two_cells_apart_both_yield_the_cube_between_them():
+    pos = np.array([[2, 2, 2], [4, 2, 2]])
+    c = contested_moves(pos, SHAPE)
+    east, west = next(a for a in range(N_ACTIONS) if tuple(DELTAS[a]) == (1, 0, 0)), \
+        next(a for a in range(N_ACTIONS) if tuple(DELTAS[a]) == (-1, 0, 0))
+    assert c[0, east] and c[1, west]
+    assert not c[0, west] and not c[1, east]  # moving apart stays free
+    assert not c[:, HOVER].any()
+    assert not contested_moves(pos[:1], SHAPE).any()  # alone, nothing is contested
+
+
+def test_contested_moves_match_the_definition_and_worlds_do_not_interact():
+    rng = np.random.default_rng(0)
+    pos = np.stack([rng.integers(0, n, 60) for n in SHAPE], axis=1)
+    world = rng.integers(0, 3, 60)
+    got = contested_moves(pos, SHAPE, world)
+    assert np.array_equal(got, _brute(pos, world))
+    assert got.any() and not got.all()
+    # UAVs of another world on the same cells change nothing
+    assert np.array_equal(contested_moves(pos[world == 0], SHAPE), got[world == 0])
+
+
+@pytest.mark.parametrize("name", ["greedy", "lawnmower"])
+def test_with_the_traffic_shield_no_two_moves_clash(name):
+    cfg = load_scenario("small", uavs=60)
+    world = World(cfg, seed=5)
+    plain = rollout(world, make_policy(name, cfg, 5), 5)["collisions_by_kind"]["uav"]
+    shielded = rollout(world, make_policy(name, cfg, 5, traffic=True), 5)
+    assert plain > 0  # the crowd clashes without it, so the check can fail
+    assert shielded["collisions_by_kind"]["uav"] == 0
+    assert shielded["coverage_pct"] > 0
+
+
+def test_the_traffic_shield_is_refused_for_random_with_a_reason():
+    cfg = load_scenario("tiny")
+    with pytest.raises(ValueError, match="traffic shield"):
+        make_policy("random", cfg, 0, traffic=True)
+    r = subprocess.run([*PY, "evaluate", "--scenario", "tiny", "--policy", "random", "--traffic"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "traffic" in r.stderr and len(r.stderr.strip().splitlines()) == 1
