@@ -13,7 +13,7 @@ from services.env.config import load_scenario
 from services.env.rollout import rollout
 from services.env.world import World
 from services.uav.policies import make_policy
-from services.uav.traffic import contested_moves
+from services.uav.traffic import _rank, contested_moves
 
 SHAPE = (10, 10, 5)
 PY = [sys.executable, "-m", "services.cli"]
@@ -21,24 +21,25 @@ PY = [sys.executable, "-m", "services.cli"]
 
 def _brute(pos: np.ndarray, world: np.ndarray) -> np.ndarray:
     """The definition, one UAV and one move at a time."""
+    rank = _rank(pos, SHAPE)
     out = np.zeros((len(pos), N_ACTIONS), dtype=bool)
     for i, p in enumerate(pos):
         for a in range(N_ACTIONS):
             t = p + DELTAS[a]
-            out[i, a] = a != HOVER and any(
-                j != i and world[j] == world[i] and np.abs(pos[j] - t).max() <= 1 for j in range(len(pos)))
+            out[i, a] = a != HOVER and any(j != i and world[j] == world[i] and np.abs(pos[j] - t).max() <= 1
+                                           and rank[j] < rank[i] for j in range(len(pos)))
     return out
 
 
-def test_two_uavs_two_cells_apart_both_yield_the_cube_between_them():
+def test_of_two_uavs_two_cells_apart_exactly_one_may_enter_the_cube_between_them():
     pos = np.array([[2, 2, 2], [4, 2, 2]])
     c = contested_moves(pos, SHAPE)
-    east, west = next(a for a in range(N_ACTIONS) if tuple(DELTAS[a]) == (1, 0, 0)), \
-        next(a for a in range(N_ACTIONS) if tuple(DELTAS[a]) == (-1, 0, 0))
-    assert c[0, east] and c[1, west]
+    east, west = (next(a for a in range(N_ACTIONS) if tuple(DELTAS[a]) == d) for d in ((1, 0, 0), (-1, 0, 0)))
+    assert c[0, east] != c[1, west]  # one has the right of way, the other yields
     assert not c[0, west] and not c[1, east]  # moving apart stays free
     assert not c[:, HOVER].any()
     assert not contested_moves(pos[:1], SHAPE).any()  # alone, nothing is contested
+    assert len(set(_rank(np.argwhere(np.ones(SHAPE, bool)), SHAPE).tolist())) == np.prod(SHAPE)  # ranks distinct
 
 
 def test_contested_moves_match_the_definition_and_worlds_do_not_interact():

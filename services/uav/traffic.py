@@ -1,4 +1,4 @@
-"""The traffic shield: a UAV does not fly into a cube that another UAV could also fly into.
+"""The traffic shield: a UAV does not fly into a cube that another UAV has the right of way to.
 
 The world refuses both moves when two UAVs move into one free cube in the same step, and counts a
 collision for each. The observation shield (``observe.blocked_moves``) cannot prevent that: with
@@ -7,15 +7,16 @@ UAVs two cells apart never see each other coming. At the survey altitude these c
 the learned swarm's collisions (497 of 547 in one held-out episode at 150 UAVs).
 
 The traffic shield reads what a swarm's traffic link would carry (the positions of the UAVs, as
-Remote ID broadcasts them to every aircraft nearby) and forbids every move into a cube within one
-cell of another UAV. Any two UAVs that could enter one cube are then both within one cell of it,
-so each sees the other's cube as contested: no clash is possible, at the price of UAVs keeping
-one cell apart (both yield; the move away is always free). It needs no intent exchange and no
-round of negotiation, so it runs in one vectorised pass over the batch.
+Remote ID broadcasts them to every aircraft nearby) and gives every cube one UAV with the right of
+way: of the UAVs within one cell of a cube (the only ones that can enter it this step), the one
+whose cell ranks first. The others do not move into it. Any two UAVs that could enter one cube see
+the same candidates, so at most one of them may: no clash is possible, and no negotiation round
+is needed (one vectorised pass over the batch). The rank is a fixed hash of the UAV's cell, so
+the right of way favours no direction of the map.
 
-Trade-off: it is conservative (a UAV that would have stayed put still blocks the cubes around it)
-and it needs the positions of all UAVs of a world in one batch (the in-process evaluation and
-trainer have them; a UAV service sees only its own UAVs and does not use it).
+Trade-off: it is conservative (the UAV with the right of way may hover or go elsewhere, and the
+others yielded for nothing), and it needs the positions of all UAVs of a world in one batch (the
+in-process evaluation has them; a UAV service sees only its own UAVs and does not use it).
 """
 
 from __future__ import annotations
@@ -27,27 +28,35 @@ from services.common.actions import DELTAS, HOVER
 _NEIGHBOURS = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
 
 
-def contested_moves(pos: np.ndarray, shape: tuple[int, int, int], world: np.ndarray | None = None) -> np.ndarray:
-    """(A, 11) True where the cube a move reaches lies within one cell (Chebyshev) of another UAV.
+def _rank(pos: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """A distinct rank per cell: Knuth's multiplicative hash of the flat index (a bijection mod 2^32)."""
+    X, Y, Z = shape
+    flat = (pos[:, 0] * Y + pos[:, 1]) * Z + pos[:, 2]
+    return (flat.astype(np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)
 
-    ``pos`` holds the UAVs' integer (x, y, z) cells, ``shape`` the grid's (X, Y, Z); ``world`` the
-    world index of each UAV when the batch holds several worlds (UAVs of different worlds never
-    contest a cube). Hover is never contested. Moves that leave the grid read as uncontested (the
-    observation shield blocks them as the boundary).
+
+def contested_moves(pos: np.ndarray, shape: tuple[int, int, int], world: np.ndarray | None = None) -> np.ndarray:
+    """(A, 11) True where the cube a move reaches has another UAV with the right of way: one within
+    one cell (Chebyshev) of it whose cell ranks before this UAV's.
+
+    ``pos`` holds the UAVs' integer (x, y, z) cells (distinct within a world), ``shape`` the grid's
+    (X, Y, Z); ``world`` the world index of each UAV when the batch holds several worlds (UAVs of
+    different worlds never contest a cube). Hover is never contested. Moves that leave the grid
+    read as uncontested (the observation shield blocks them as the boundary).
     """
     pos = np.asarray(pos, dtype=np.intp)
     A = len(pos)
     w = np.zeros(A, dtype=np.intp) if world is None else np.asarray(world, dtype=np.intp)
     n_worlds = int(w.max()) + 1 if A else 1
     X, Y, Z = shape
-    # how many UAVs lie within one cell of each cube (a one-cell pad so that every sum stays inside)
-    near = np.zeros((n_worlds, X + 4, Y + 4, Z + 4), dtype=np.int32)
+    rank = _rank(pos, shape)
+    # the first rank among the UAVs within one cell of each cube (padded so that every index fits)
+    first = np.full((n_worlds, X + 4, Y + 4, Z + 4), np.iinfo(np.uint64).max, dtype=np.uint64)
     p = pos + 2
     for d in _NEIGHBOURS:
-        np.add.at(near, (w, p[:, 0] + d[0], p[:, 1] + d[1], p[:, 2] + d[2]), 1)
+        np.minimum.at(first, (w, p[:, 0] + d[0], p[:, 1] + d[1], p[:, 2] + d[2]), rank)
     tgt = p[:, None, :] + DELTAS[None, :, :]
-    # every target of a UAV is within one cell of the UAV itself: it counts once, not as another
-    others = near[w[:, None], tgt[..., 0], tgt[..., 1], tgt[..., 2]] - 1
-    contested = others > 0
+    # every target of a UAV is within one cell of the UAV itself, so first <= its own rank
+    contested = first[w[:, None], tgt[..., 0], tgt[..., 1], tgt[..., 2]] < rank[:, None]
     contested[:, HOVER] = False
     return contested
