@@ -199,6 +199,8 @@ def _train_parser(tr: argparse.ArgumentParser) -> None:
     tr.add_argument("--hidden", type=int, nargs="+", default=list(DQNConfig.hidden),
                     help=f"hidden layer widths (default {' '.join(map(str, DQNConfig.hidden))})")
     add_field_option(tr, DQNConfig, "double", help="Double DQN targets")
+    add_field_option(tr, DQNConfig, "traffic", help="the traffic shield while acting: no move into a cube another "
+                                                    "UAV has the right of way to (no two moves clash)")
     tr.add_argument("--no-shield", action="store_true",
                     help="let the learner pick moves its observation shows blocked (the paper's setting)")
     tr.add_argument("--no-srmb", action="store_true", help="plain DQN: no sorter, no SRMB (the paper's DRL, FDRL)")

@@ -71,3 +71,28 @@ def test_the_traffic_shield_is_refused_for_random_with_a_reason():
     r = subprocess.run([*PY, "evaluate", "--scenario", "tiny", "--policy", "random", "--traffic"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "traffic" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_learner_with_the_traffic_shield_never_clashes_even_exploring(tmp_path):
+    from services.train.trainer import TrainConfig, Trainer
+    from services.uav.dqn import DQNConfig
+
+    def clashes(traffic: bool) -> int:
+        dqn = DQNConfig(hidden=(16,), batch_size=16, buffer_size=400, srmb_size=200, traffic=traffic)
+        cfg = TrainConfig(scenario="small", overrides={"uavs": 60, "max_steps": 60}, episodes=1, seed=2, dqn=dqn)
+        t = Trainer(cfg, tmp_path / str(traffic))
+        t.run()
+        return t.world.metrics()["collisions_by_kind"]["uav"]
+
+    assert clashes(False) > 0  # exploring at epsilon 1, a crowd clashes
+    assert clashes(True) == 0
+
+
+def test_a_uav_service_s_learner_refuses_the_traffic_shield_with_a_reason():
+    from services.common.config import ConfigError
+    from services.env.observe import ObsLayout
+    from services.uav.dqn import BatchedDQN, DQNConfig
+
+    cfg = load_scenario("tiny")
+    with pytest.raises(ConfigError, match="every UAV of a world in one batch"):
+        BatchedDQN(2, ObsLayout.of(cfg), cfg.size_z, DQNConfig(traffic=True))

@@ -88,9 +88,10 @@ def recipe(ctx: Context) -> Report:
                         f"{ctx.scale.eval_episodes} held-out episodes; a verdict compares those pooled samples with "
                         "the baseline's episodes (agrees only beyond the larger spread).")
     report.notes.append("The traffic shield (services/uav/traffic.py) is an acting-time filter, not part of the "
-                        "training: no move into a cube within one cell of another UAV, read from the UAVs' positions "
-                        "(what Remote ID broadcasts). Two UAVs that could enter one cube both yield, so no two moves "
-                        "clash; the networks learned without it. Greedy and lawnmower are given the same shield in "
+                        "training: of the UAVs within one cell of a cube (the only ones that can enter it), one "
+                        "has the right of way (the first by a fixed hash of its cell) and the others do not move "
+                        "into it, read from the UAVs' positions (what Remote ID broadcasts), so no two moves clash; "
+                        "the networks learned without it. Greedy and lawnmower are given the same shield in "
                         f"the rows '...{TRAFFIC}', so that a claim against them is like for like; the rows without "
                         "it are the baselines as before.")
     return report

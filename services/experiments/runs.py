@@ -81,6 +81,10 @@ def run_key(cfg: TrainConfig) -> str:
     doc = cfg.to_json()
     for volatile in ("threads", "checkpoint_every"):
         doc.pop(volatile)
+    # a learner field added after runs were stored is left out at its default: those runs keep their keys
+    for added, default in (("traffic", False),):
+        if doc["dqn"].get(added) == default:
+            doc["dqn"].pop(added)
     digest = hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:8]
     world = cfg.world_config()
     return f"{world.name}-u{world.uavs}-{cfg.aggregator.name}-k{cfg.aggregator.k}-s{cfg.seed}-e{cfg.episodes}-{digest}"

@@ -9,7 +9,6 @@ the CLI can report where a frame's time goes without re-running anything.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -19,41 +18,28 @@ import numpy as np
 
 from services.common.codec import EMOTIONS
 from services.perception.detector import DetectorConfig, PersonDetector, Persons, Tracks, check_image
+from services.perception.encodings import ENCODED, REUSED, TOO_SMALL, EncodingRule
 
 
 @dataclass(frozen=True)
 class ChainConfig:
     """``threads``: torch CPU threads for the detector and the emotion net (one process-wide setting);
     ``encode``: compute 128-d face encodings (dlib, ~0.1 s a face, the slowest stage: off when only
-    counting people); ``detector``: YOLO settings (its own ``threads`` is overridden by ``threads``).
-    ``encode_refresh``, ``encode_grow``, ``encode_tracks``: the per-track encoding cache of a stream (see
-    ``TrackEncodings``: re-encode a tracked face after that many frames, or when it is seen that many times larger;
-    at most that many tracks kept). Lower refresh: faster recovery from a tracker's id switch, more dlib time.
-    ``encode_min_px``: faces narrower than this (px, geometric mean of the box sides) get emotion scores but no
-    encoding. The face stage finds faces down to ~10 px (it enlarges small head regions for the cascade), but dlib
-    aligns a 150 px chip: from under 24 px (the cascade's own smallest window) it is mostly interpolation, matches
-    nobody reliably, and still costs the full ~90 ms; on the rendered frames every face seen from the lowest
-    altitude is 32-46 px and every one from higher up 10-15 px, so 24 px loses no useful encoding. 0 encodes all."""
+    counting people); ``detector``: YOLO settings (its own ``threads`` is overridden by ``threads``);
+    ``encoding``: which faces are encoded and how long a track's encoding is reused (``EncodingRule``, the same
+    rule as the bus's manager: faces under 24 px get none, a tracked face is encoded again after 30 frames or
+    when seen 1.3 times larger)."""
 
     threads: int = 2
     encode: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
-    encode_refresh: int = 30
-    encode_grow: float = 1.3
-    encode_tracks: int = 4096
-    encode_min_px: float = 24.0
+    encoding: EncodingRule = field(default_factory=EncodingRule)
 
     def __post_init__(self) -> None:
         if not 1 <= self.threads <= 256:
             raise ValueError(f"threads must be in [1, 256], got {self.threads}")
-        if self.encode_refresh < 1:
-            raise ValueError(f"encode_refresh must be >= 1 frame, got {self.encode_refresh}")
-        if not (math.isfinite(self.encode_grow) and self.encode_grow >= 1.0):
-            raise ValueError(f"encode_grow must be a finite number >= 1, got {self.encode_grow}")
-        if self.encode_tracks < 1:
-            raise ValueError(f"encode_tracks must be >= 1, got {self.encode_tracks}")
-        if not (math.isfinite(self.encode_min_px) and self.encode_min_px >= 0):
-            raise ValueError(f"encode_min_px must be a finite number >= 0, got {self.encode_min_px}")
+        if not isinstance(self.encoding, EncodingRule):
+            raise ValueError(f"encoding must be an EncodingRule, got {type(self.encoding).__name__}")
 
 
 @dataclass
@@ -87,19 +73,17 @@ class Chain:
         self.detector = PersonDetector(replace(cfg.detector, threads=cfg.threads))
         self.faces = FaceDetector()
         self.emotions = EmotionClassifier(EmotionConfig(threads=cfg.threads))
-        from services.perception.encodings import TrackEncodings
-
         self.encoder = None
         if cfg.encode:
             from services.perception.encodings import FaceEncoder
 
             self.encoder = FaceEncoder()
         self.tracks = Tracks()
-        self.encodings = TrackEncodings(cfg.encode_refresh, cfg.encode_grow, cfg.encode_tracks)
+        self.encodings = cfg.encoding.cache()
         self.timings_ms: dict[str, float] = {}
         #: faces encoded by dlib, given a tracked face's cached encoding, or left without one (under
-        #: ``encode_min_px``), since construction
-        self.encode_counts: dict[str, int] = {"encoded": 0, "reused": 0, "too_small": 0}
+        #: ``encoding.min_px``), since construction
+        self.encode_counts: dict[str, int] = {ENCODED: 0, REUSED: 0, TOO_SMALL: 0}
 
     def _timed(self, stage: str, t0: float) -> float:
         now = time.perf_counter()
@@ -126,30 +110,25 @@ class Chain:
         return persons
 
     def _encode(self, image: np.ndarray, with_face: list[Person], uav_id: int | None) -> None:
-        """Encodings for faced persons of at least ``encode_min_px``: all of them for a photo; on a stream
-        (``uav_id``) only the tracked faces the cache says need it (new, clearly larger, or due for a refresh), the
-        rest from the cache. One dlib call for all faces to encode."""
+        """Encodings for the faced persons as ``cfg.encoding`` decides (``EncodingRule.decide``): on a photo every
+        face big enough; on a stream (``uav_id``) only the tracked faces the cache says need it (new, clearly
+        larger, or due for a refresh), the rest from the cache. One dlib call for all faces to encode."""
         assert self.encoder is not None
-        sides = [math.sqrt(max(p.face[2] - p.face[0], 0) * max(p.face[3] - p.face[1], 0)) for p in with_face]
-        big = [i for i, s in enumerate(sides) if s >= self.cfg.encode_min_px]
-        self.encode_counts["too_small"] += len(sides) - len(big)
-        with_face, sides = [with_face[i] for i in big], [sides[i] for i in big]
-        keys = [(uav_id, p.track_id) for p in with_face]
-        todo = [i for i in range(len(with_face)) if uav_id is None or self.encodings.need(keys[i], sides[i])]
+        cache = None if uav_id is None else self.encodings
+        decided = [(p, self.cfg.encoding.decide(p.face, (uav_id, p.track_id), cache)) for p in with_face]
+        for _, what in decided:
+            self.encode_counts[what] += 1
+        todo = [p for p, what in decided if what == ENCODED]
         if todo:
-            vectors = self.encoder.encode(image, np.array([with_face[i].face for i in todo]))
-            for i, v in zip(todo, vectors, strict=True):
-                with_face[i].encoding = [round(float(x), 6) for x in v]
+            vectors = self.encoder.encode(image, np.array([p.face for p in todo]))
+            for p, v in zip(todo, vectors, strict=True):
+                p.encoding = [round(float(x), 6) for x in v]
                 if uav_id is not None:
-                    self.encodings.put(keys[i], v, sides[i])
-        done = set(todo)
-        for i in range(len(with_face)):
-            if i not in done:
-                cached = self.encodings.get(keys[i])
-                assert cached is not None  # need() is False only for a cached key
-                with_face[i].encoding = [round(float(x), 6) for x in cached]
-        self.encode_counts["encoded"] += len(todo)
-        self.encode_counts["reused"] += len(with_face) - len(todo)
+                    self.encodings.put((uav_id, p.track_id), v, EncodingRule.side(p.face))
+        for p in (p for p, what in decided if what == REUSED):
+            cached = self.encodings.get((uav_id, p.track_id))
+            assert cached is not None  # need() is False only for a cached key
+            p.encoding = [round(float(x), 6) for x in cached]
 
     def run(self, image: np.ndarray, uav_id: int | None = None) -> list[Person]:
         """The persons in one BGR uint8 frame, with face, emotion and encoding where a face was found.

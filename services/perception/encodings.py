@@ -17,9 +17,11 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-import dlib
 import numpy as np
+
+from services.common.config import check, setting
 
 MODELS_PACKAGE = "face_recognition_models"
 LANDMARKS_FILE = "shape_predictor_5_face_landmarks.dat"
@@ -95,7 +97,10 @@ class FaceEncoder:
     """dlib landmarks + ResNet descriptor; loads both models once (~1 s), then ~0.1 s a face on a CPU."""
 
     def __init__(self, cfg: EncoderConfig = EncoderConfig()) -> None:  # noqa: B008 (frozen, so a shared default is safe)
+        import dlib  # here, not at the top: the encoding rule and cache below are used where no model loads
+
         self.cfg = cfg
+        self._dlib = dlib
         self._landmarks = dlib.shape_predictor(str(model_path(LANDMARKS_FILE)))
         self._resnet = dlib.face_recognition_model_v1(str(model_path(RESNET_FILE)))
 
@@ -109,6 +114,7 @@ class FaceEncoder:
         clipped = clip_boxes(boxes, rgb.shape[:2])
         if len(clipped) == 0:
             return np.zeros((0, ENCODING_DIM), dtype=np.float32)
+        dlib = self._dlib
         shapes = dlib.full_object_detections()
         for x0, y0, x1, y1 in clipped.tolist():
             # dlib rectangles are inclusive of right/bottom, our boxes exclusive.
@@ -213,3 +219,49 @@ class TrackEncodings:
 
     def __len__(self) -> int:
         return len(self._entries)
+
+
+ENCODED, REUSED, TOO_SMALL = "encoded", "reused", "too_small"
+
+
+@dataclass(frozen=True)
+class EncodingRule:
+    """Which faces get a 128-d encoding: one rule for ``dreus perceive`` (``chain.Chain``) and the bus (the
+    manager in ``pipeline.Pipeline`` decides, the describe workers encode), so both give a frame the same
+    encodings.
+
+    A face's size is ``side``: the geometric mean of its box sides, sqrt(w * h), in px. Faces under ``min_px`` get
+    emotion scores but no encoding. The face stage finds faces down to ~10 px (it enlarges small head regions for
+    the cascade), but dlib aligns a 150 px chip: from under 24 px (the cascade's own smallest window) it is mostly
+    interpolation, matches nobody reliably, and still costs the full ~90 ms; on the rendered frames every face
+    seen from the lowest altitude is 32-46 px and every one from higher up 10-15 px, so 24 px loses no useful
+    encoding. 0 encodes all. On a stream a tracked face is encoded once and then reused (``TrackEncodings``),
+    again after ``refresh`` frames of its track or when seen ``grow`` times larger; at most ``max_tracks`` tracks
+    are kept. Lower refresh: faster recovery from a tracker's id switch, more dlib time."""
+
+    min_px: float = setting(24.0, 0.0, 10_000.0, doc="faces smaller than this (px, sqrt(w*h)) get no encoding")
+    refresh: int = setting(30, 1, 1_000_000, doc="frames of a track before its face is encoded again")
+    grow: float = setting(1.3, 1.0, 1000.0, doc="a tracked face seen this many times larger is encoded again")
+    max_tracks: int = setting(4096, 1, 10_000_000, doc="tracks whose encoding is kept (least recently used dropped)")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+    @staticmethod
+    def side(face: Any) -> float:
+        """The size of a face box (x0, y0, x1, y1) in px: sqrt(w * h), 0 for an empty box."""
+        x0, y0, x1, y1 = (float(v) for v in face)
+        return math.sqrt(max(x1 - x0, 0.0) * max(y1 - y0, 0.0))
+
+    def cache(self) -> TrackEncodings:
+        """An empty per-track cache with this rule's refresh, grow and size (one per chain or manager)."""
+        return TrackEncodings(self.refresh, self.grow, self.max_tracks)
+
+    def decide(self, face: Any, key: Hashable, cache: TrackEncodings | None) -> str:
+        """What to do with one face now: ``TOO_SMALL`` (no encoding), ``ENCODED`` (run dlib on it) or ``REUSED``
+        (its track's cached encoding stands). ``cache`` None (a photo): every face big enough is encoded. Counts
+        one frame of the track in the cache (``TrackEncodings.need``), so call it once per face per frame."""
+        side = self.side(face)
+        if side < self.min_px:
+            return TOO_SMALL
+        return ENCODED if cache is None or cache.need(key, side) else REUSED

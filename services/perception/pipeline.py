@@ -41,10 +41,11 @@ from typing import Any
 import numpy as np
 
 from services.common import codec
-from services.common.config import check, setting
+from services.common.config import ConfigError, check, setting
 from services.common.view import GroundView
+from services.perception.detector import Persons, Tracks
+from services.perception.encodings import ENCODED, REUSED, TOO_SMALL, EncodingRule
 from services.perception.queues import Dispatcher, LatencyStats, StageQueue
-from services.perception.stages import person_keypoints
 
 STAGES = codec.PERCEPTION_STAGES
 
@@ -55,11 +56,14 @@ class PipelineConfig:
     total: int = setting(64, 1, 100_000, doc="frames waiting at a stage in all")
     job_timeout_s: float = setting(10.0, 0.1, 3600.0, doc="a job unanswered this long is queued again")
     resend_s: float = setting(30.0, 0.0, 1e6, doc="world seconds before a (UAV, track) is reported again")
-    encode_refresh: int = setting(30, 1, 1_000_000, doc="frames of a track before its face is encoded again")
     untracked_conf: float = setting(0.5, 0.0, 1.0, doc="report an untracked faceless person from this score up")
+    #: which faces the describe stage encodes, and how long a track's encoding is reused: the chain's rule
+    encoding: EncodingRule = field(default_factory=EncodingRule)
 
     def __post_init__(self) -> None:
         check(self)
+        if not isinstance(self.encoding, EncodingRule):
+            raise ConfigError(f"encoding: expected an EncodingRule, got {type(self.encoding).__name__}")
 
 
 @dataclass
@@ -90,9 +94,6 @@ class Pipeline:
     clock: Callable[[], float] = time.monotonic
 
     def __post_init__(self) -> None:
-        from services.perception.detector import Tracks
-        from services.perception.encodings import TrackEncodings
-
         c = self.cfg
         self.queues = {s: StageQueue(c.per_uav, c.total, self.clock) for s in STAGES}
         self.replicas = {s: Dispatcher() for s in STAGES}
@@ -101,7 +102,8 @@ class Pipeline:
         self.counts = {s: Counter() for s in STAGES}
         self.totals: Counter = Counter()  # frames_in, bad_frames, sightings, late_results, unknown_results
         self.tracks = Tracks()
-        self.encodings = TrackEncodings(refresh=c.encode_refresh)
+        self.encodings = c.encoding.cache()
+        self.encode_counts: Counter = Counter({ENCODED: 0, REUSED: 0, TOO_SMALL: 0})  # faces, as Chain.encode_counts
         self._pending: dict[int, _Pending] = {}
         self._next_id = 0
         self._people: dict[int, bool] = {}  # UAV -> its last detected frame had people (its next frames go first)
@@ -132,6 +134,10 @@ class Pipeline:
             return []
         self.replicas[msg.stage].done(pending.replica)
         counts = self.counts[msg.stage]
+        try:
+            found = Persons.from_msg(msg.persons) if msg.stage == "detect" and not msg.error else None
+        except ValueError as err:  # a detector answering in a shape this manager cannot use
+            msg.error = str(err)
         if msg.error:
             counts["failed"] += 1
             self.totals["bad_frames"] += 1
@@ -139,8 +145,8 @@ class Pipeline:
         counts["done"] += 1
         self.busy[msg.stage].add(msg.busy_ms)
         work = pending.work
-        if msg.stage == "detect":
-            return self._detected(work.meta, msg.persons)
+        if found is not None:
+            return self._detected(work.meta, found)
         if msg.stage == "face":
             return self._faced(work, msg.faces)
         return self._described(work, msg.described)
@@ -196,46 +202,41 @@ class Pipeline:
         self.counts[p.stage]["requeued"] += 1
         self._offer(p.stage, p.source, p.work, p.urgent)
 
-    def _detected(self, frame: codec.CameraFrame, persons: codec.PersonBoxes) -> list[codec.Sighting]:
-        from services.perception.detector import Persons
-
-        n = len(persons.persons)
-        self._people[frame.uav_id] = n > 0
-        if n == 0:
+    def _detected(self, frame: codec.CameraFrame, found: Persons) -> list[codec.Sighting]:
+        self._people[frame.uav_id] = len(found) > 0
+        if not len(found):
             return []
-        found = Persons(
-            np.array([[p.x0, p.y0, p.x1, p.y1] for p in persons.persons], np.float32),
-            np.array([p.confidence for p in persons.persons], np.float32),
-            np.array([person_keypoints(p.keypoints) for p in persons.persons], np.float32),
-            np.zeros(n, np.int64))
-        tracked = self.tracks.update(frame.uav_id, found)
-        for p, tid in zip(persons.persons, tracked.track_id.tolist(), strict=True):
-            p.track_id = tid
+        persons = self.tracks.update(frame.uav_id, found).to_msg(frame.tick, frame.uav_id)
         job = codec.PerceptionJob(schema=codec.SCHEMA_VERSION, stage="face", frame=frame, persons=persons)
         self._offer("face", frame.uav_id, _Work(job, frame), True)
         return []
 
     def _faced(self, work: _Work, faces: codec.FaceCrops) -> list[codec.Sighting]:
         """Sightings of the persons without a face now; the faces go on to be described."""
-        frame, persons = work.meta, work.job.persons.persons
-        ground = view_of(frame).feet(np.array([[p.x0, p.y0, p.x1, p.y1] for p in persons], np.float64))
+        frame, found = work.meta, Persons.from_msg(work.job.persons)
+        ground = view_of(frame).feet(found.boxes.astype(np.float64))
+        owner = [_person_of(f, found) for f in faces.faces]  # each face's person (index into found), or None
         with_face = {f.track_id for f in faces.faces if f.track_id}
+        untracked_faced = {i for f, i in zip(faces.faces, owner, strict=True) if not f.track_id and i is not None}
         out = []
-        for i, (p, (gx, gy)) in enumerate(zip(persons, ground.tolist(), strict=True)):
-            if p.track_id:
-                if p.track_id not in with_face and self._due(frame.uav_id, p.track_id, frame.time_s, False):
-                    out.append(_sighting(frame, p.track_id, gx, gy, p.confidence))
-            elif p.confidence >= self.cfg.untracked_conf and not _has_face(p, faces):  # else describe reports it
-                out.append(_sighting(frame, 0, gx, gy, p.confidence, suffix=f"u{i}"))
-        for f in faces.faces:  # every face at its person's ground position, tracked or not
-            i = _person_of(f, persons)
-            if i is None:  # no person box holds it: the ground under the face itself
-                f.ground_x, f.ground_y = view_of(frame).feet(np.array([[f.x0, f.y0, f.x1, f.y1]], np.float64))[0]
+        for i, (track, conf, (gx, gy)) in enumerate(zip(found.track_id.tolist(), found.confidence.tolist(),
+                                                       ground.tolist(), strict=True)):
+            if track:
+                if track not in with_face and self._due(frame.uav_id, track, frame.time_s, False):
+                    out.append(_sighting(frame, track, gx, gy, conf))
+            elif conf >= self.cfg.untracked_conf and i not in untracked_faced:  # else describe reports it
+                out.append(_sighting(frame, 0, gx, gy, conf, suffix=f"u{i}"))
+        rule = self.cfg.encoding
+        for f, i in zip(faces.faces, owner, strict=True):  # every face at its person's ground position, tracked or not
+            box = (f.x0, f.y0, f.x1, f.y1)
+            if i is None:  # no person box overlaps it: the ground under the face itself
+                f.ground_x, f.ground_y = view_of(frame).feet(np.array([box], np.float64))[0]
             else:
                 f.ground_x, f.ground_y = ground[i].tolist()
-                f.confidence = persons[i].confidence
-            side = max(f.x1 - f.x0, f.y1 - f.y0)
-            f.encode = self.encodings.need((frame.uav_id, f.track_id), side)
+                f.confidence = float(found.confidence[i])
+            what = rule.decide(box, (frame.uav_id, f.track_id), self.encodings)
+            self.encode_counts[what] += 1
+            f.encode = what == ENCODED
         if faces.faces:
             faces.tick, faces.uav_id = frame.tick, frame.uav_id
             faces.schema = codec.SCHEMA_VERSION
@@ -253,7 +254,7 @@ class Pipeline:
                 continue
             key = (frame.uav_id, f.track_id)
             if d.encoding:
-                self.encodings.put(key, np.asarray(d.encoding, np.float32), max(f.x1 - f.x0, f.y1 - f.y0))
+                self.encodings.put(key, np.asarray(d.encoding, np.float32), EncodingRule.side((f.x0, f.y0, f.x1, f.y1)))
             if f.track_id and not self._due(frame.uav_id, f.track_id, frame.time_s, True) and not d.encoding:
                 continue  # a face of this track was reported within resend_s and nothing new came
             s = _sighting(frame, f.track_id, f.ground_x, f.ground_y, f.confidence,
@@ -273,25 +274,20 @@ class Pipeline:
         return True
 
 
-def _person_of(f: Any, persons: list) -> int | None:
-    """Index of the person a face belongs to: the one of its track, or for an untracked face the first
-    untracked person whose box holds it (faces carry no person index)."""
-    for i, p in enumerate(persons):
-        if f.track_id and p.track_id == f.track_id:
-            return i
-        if not f.track_id and not p.track_id and _holds(p, f):
-            return i
-    return None
-
-
-def _holds(p: Any, f: Any) -> bool:
-    """Whether person box ``p`` holds face box ``f``."""
-    return p.x0 <= f.x0 and f.x1 <= p.x1 and p.y0 <= f.y0 and f.y1 <= p.y1
-
-
-def _has_face(p: Any, faces: codec.FaceCrops) -> bool:
-    """Whether an untracked person's box holds one of the frame's untracked faces (faces carry no person index)."""
-    return any(f.track_id == 0 and _holds(p, f) for f in faces.faces)
+def _person_of(f: Any, found: Persons) -> int | None:
+    """Index of the person a face belongs to (faces carry no person index): the one of its track; for an untracked
+    face the untracked person whose box holds it, else the one whose box overlaps it most (a face cut a little
+    past its person's box is still that person's), None when no untracked box touches it."""
+    if f.track_id:
+        hits = np.flatnonzero(found.track_id == f.track_id)
+        return int(hits[0]) if hits.size else None
+    b = found.boxes.astype(np.float64)
+    w = np.clip(np.minimum(b[:, 2], f.x1) - np.maximum(b[:, 0], f.x0), 0, None)
+    h = np.clip(np.minimum(b[:, 3], f.y1) - np.maximum(b[:, 1], f.y0), 0, None)
+    holds = (b[:, 0] <= f.x0) & (f.x1 <= b[:, 2]) & (b[:, 1] <= f.y0) & (f.y1 <= b[:, 3])
+    score = np.where(found.track_id == 0, holds * 1e12 + w * h, -1.0)  # holding first, then the overlap
+    i = int(np.argmax(score)) if len(score) else -1
+    return i if i >= 0 and (holds[i] or w[i] * h[i] > 0) and found.track_id[i] == 0 else None
 
 
 def view_of(frame: codec.CameraFrame) -> GroundView:

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from services.common import codec
-from services.perception.detector import N_KEYPOINTS, DetectorConfig, decode_jpeg
+from services.perception.detector import DetectorConfig, Persons, decode_jpeg
 
 CROP_MARGIN = 0.5  # of the face side, on each side of the face in a crop
 CROP_JPEG_QUALITY = 92
@@ -70,29 +70,24 @@ class StageWorker:
 
     # ------------------------------------------------------------------ stages
     def _detect(self, frame: codec.CameraFrame) -> codec.PersonBoxes:
-        image = frame_image(frame)
-        found = self.detector.detect(image)
-        return codec.PersonBoxes(schema=codec.SCHEMA_VERSION, tick=frame.tick, uav_id=frame.uav_id, persons=[
-            codec.PersonBoxes.Person(x0=b[0], y0=b[1], x1=b[2], y1=b[3], confidence=c, keypoints=k.ravel().tolist())
-            for b, c, k in zip(found.boxes.tolist(), found.confidence.tolist(), found.keypoints, strict=True)])
+        return self.detector.detect(frame_image(frame)).to_msg(frame.tick, frame.uav_id)
 
     def _face(self, frame: codec.CameraFrame, persons: codec.PersonBoxes) -> codec.FaceCrops:
         image = frame_image(frame)
         out = codec.FaceCrops(schema=codec.SCHEMA_VERSION, tick=frame.tick, uav_id=frame.uav_id)
-        if not persons.persons:
+        found = Persons.from_msg(persons)  # the same float32 arrays the detector gave, as the chain uses them
+        if not len(found):
             return out
-        boxes = np.array([[p.x0, p.y0, p.x1, p.y1] for p in persons.persons], np.float64)
-        kps = np.array([person_keypoints(p.keypoints) for p in persons.persons], np.float64)
-        for p, face in zip(persons.persons, self.faces.in_people(image, boxes, kps), strict=True):
+        faces = self.faces.in_people(image, found.boxes, found.keypoints)
+        for track, conf, face in zip(found.track_id.tolist(), found.confidence.tolist(), faces, strict=True):
             if face is None:
                 continue
             crop, (cx, cy) = crop_with_margin(image, face)
             ok, jpeg = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, CROP_JPEG_QUALITY])
             if not ok:
-                raise ValueError(f"track {p.track_id}: the face crop could not be encoded")
-            out.faces.append(codec.FaceCrops.Face(track_id=p.track_id, jpeg=jpeg.tobytes(), x0=face[0], y0=face[1],
-                                                  x1=face[2], y1=face[3], crop_x0=cx, crop_y0=cy,
-                                                  confidence=p.confidence))
+                raise ValueError(f"track {track}: the face crop could not be encoded")
+            out.faces.append(codec.FaceCrops.Face(track_id=track, jpeg=jpeg.tobytes(), x0=face[0], y0=face[1],
+                                                  x1=face[2], y1=face[3], crop_x0=cx, crop_y0=cy, confidence=conf))
         return out
 
     def _describe(self, faces: codec.FaceCrops) -> list[codec.Described]:
@@ -134,8 +129,3 @@ def crop_with_margin(image: np.ndarray, face: Any) -> tuple[np.ndarray, tuple[in
     cx0, cy0, cx1, cy1 = max(0, x0 - m), max(0, y0 - m), min(w, x1 + m), min(h, y1 + m)
     return image[cy0:cy1, cx0:cx1], (cx0, cy0)
 
-
-def person_keypoints(flat: Any) -> np.ndarray:
-    """(17, 3) keypoints from a ``PersonBoxes.Person``'s flat list (zeros, i.e. unknown, when it has none)."""
-    a = np.asarray(flat, np.float64)
-    return a.reshape(N_KEYPOINTS, 3) if a.size == N_KEYPOINTS * 3 else np.zeros((N_KEYPOINTS, 3))

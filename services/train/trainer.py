@@ -76,7 +76,7 @@ class Trainer:
         self.world_cfg = cfg.world_config()
         self.world = World(self.world_cfg)
         self.learner = BatchedDQN(self.world.n_agents, self.world.layout, self.world_cfg.size_z, cfg.dqn,
-                                  seed=cfg.seed)
+                                  seed=cfg.seed, grid=(self.world_cfg.size_x, self.world_cfg.size_y))
         self.aggregator = make_aggregator(cfg.aggregator)
         self.global_model: dict[str, torch.Tensor] | None = None
         if self.aggregator is not None and self.aggregator.inputs == "gradients":

@@ -25,6 +25,7 @@ from services.common.config import check, setting
 from services.env.observe import ObsLayout, forbidden_moves
 from services.uav import qnet
 from services.uav.replay import Replay, SignificanceSorter
+from services.uav.traffic import contested_moves
 from services.uav.unstick import Unstick
 
 
@@ -55,6 +56,7 @@ class DQNConfig:
     srmb: bool = True  # False: plain DQN (the paper's DRL): no sorter, one regular buffer of both sizes
     common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)
     altitude_band: tuple = ()  # (lo, hi): head for the band, then stay in it (the camera's survey band)
+    traffic: bool = False  # the traffic shield while acting (services/uav/traffic.py); not in the targets
 
     def __post_init__(self) -> None:
         check(self)
@@ -76,10 +78,18 @@ class BatchedDQN:
     """A DQN learners, one per agent, for observations laid out as ``layout``."""
 
     def __init__(self, n_agents: int, layout: ObsLayout, size_z: int, cfg: DQNConfig, seed: int = 0,
-                 init_seed: int | None = None) -> None:
+                 init_seed: int | None = None, grid: tuple[int, int] | None = None) -> None:
         """``init_seed`` draws the initial networks from a generator of their own (UAV processes with
-        different ``seed`` then still start from one common network); by default ``seed``'s stream."""
+        different ``seed`` then still start from one common network); by default ``seed``'s stream.
+        ``grid`` (X, Y): the world's ground size, which the traffic shield needs to read positions; a
+        batch with it holds every UAV of one world (the in-process trainer), as the shield assumes."""
+        if cfg.traffic and grid is None:
+            from services.common.config import ConfigError
+
+            raise ConfigError("traffic: the traffic shield needs every UAV of a world in one batch (dreus train), "
+                              "not a UAV service's share of them")
         self.cfg, self.n_agents, self.layout, self.size_z = cfg, n_agents, layout, size_z
+        self.grid = grid
         self.generator = torch.Generator().manual_seed(seed)
         self.sizes = qnet.layer_sizes(layout.size, tuple(cfg.hidden), N_ACTIONS)
         init_gen = self.generator if init_seed is None else torch.Generator().manual_seed(init_seed)
@@ -104,6 +114,11 @@ class BatchedDQN:
         (the shield) and those leaving the altitude band; None when neither is on."""
         return forbidden_moves(obs, self.layout, self.size_z, self.cfg.shield, self.cfg.altitude_band)
 
+    def _traffic(self, obs: Tensor) -> Tensor:
+        scale = torch.tensor([self.grid[0] - 1, self.grid[1] - 1, self.size_z - 1], dtype=obs.dtype).clamp(min=1)
+        pos = torch.round(obs[:, self.layout.slices["position"]] * scale).long().numpy()
+        return torch.from_numpy(contested_moves(pos, (*self.grid, self.size_z)))
+
     @property
     def epsilon(self) -> float:
         c = self.cfg
@@ -123,6 +138,8 @@ class BatchedDQN:
         eps = self.epsilon if epsilon is None else epsilon
         q = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1)
         blocked = self.blocked(obs)
+        if self.cfg.traffic:  # acting only: a target's next state is judged without the others' positions
+            blocked = self._traffic(obs) if blocked is None else blocked | self._traffic(obs)
         greedy = q.argmax(dim=1) if blocked is None else self.unstick.greedy(q, obs, blocked)
         if eps <= 0:
             return greedy
