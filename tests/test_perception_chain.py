@@ -24,7 +24,7 @@ from skimage import data
 from services.common.codec import EMOTIONS
 from services.perception.chain import Chain, ChainConfig, Person, annotate
 from services.perception.detector import DetectorConfig
-from services.perception.encodings import TrackEncodings
+from services.perception.encodings import ENCODED, REUSED, TOO_SMALL, EncodingRule, TrackEncodings
 
 # found without importing ultralytics: the detector sets its offline environment before that import
 ASSETS = Path(importlib.util.find_spec("ultralytics").submodule_search_locations[0]) / "assets"
@@ -200,11 +200,30 @@ def test_track_encodings_bad_calls() -> None:
         cache.put((1, 1), np.zeros(64), 50)
 
 
-@pytest.mark.parametrize(("field", "value"), [("encode_refresh", 0), ("encode_grow", 0.5), ("encode_tracks", 0),
-                                              ("encode_min_px", -1.0), ("encode_min_px", float("inf"))])
-def test_chain_config_cache_validation(field: str, value: float) -> None:
+@pytest.mark.parametrize(("field", "value"), [("refresh", 0), ("refresh", 2.5), ("grow", 0.5), ("max_tracks", 0),
+                                              ("min_px", -1.0), ("min_px", float("inf"))])
+def test_encoding_rule_validation(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
-        ChainConfig(**{field: value})
+        EncodingRule(**{field: value})
+
+
+def test_encoding_rule_measures_sqrt_w_h_and_decides() -> None:
+    """The one rule both paths use: size sqrt(w * h), nothing under min_px, the cache's verdict otherwise."""
+    rule = EncodingRule()
+    assert (rule.min_px, rule.refresh, rule.grow, rule.max_tracks) == (24.0, 30, 1.3, 4096)
+    assert ChainConfig().encoding == rule
+    assert EncodingRule.side((10, 10, 46, 26)) == 24.0 and EncodingRule.side((5, 5, 3, 9)) == 0.0
+    cache = rule.cache()
+    assert (cache.refresh, cache.grow, cache.max_tracks) == (30, 1.3, 4096)
+    # 36 x 16: max(w, h) would call it 36 px, sqrt(w * h) 24 (enough); 35 x 16 is 23.7 px, too small
+    assert rule.decide((0, 0, 35, 16), (1, 5), cache) == TOO_SMALL and len(cache) == 0
+    assert rule.decide((0, 0, 36, 16), (1, 5), None) == ENCODED  # a photo: no cache, every big face
+    assert rule.decide((0, 0, 36, 16), (1, 5), cache) == ENCODED
+    cache.put((1, 5), _vec(0), 24.0)
+    assert rule.decide((0, 0, 36, 16), (1, 5), cache) == REUSED
+    assert rule.decide((0, 0, 40, 40), (1, 5), cache) == ENCODED  # 40 >= 1.3 x 24: a clearly larger view
+    with pytest.raises(ValueError, match="encoding"):
+        ChainConfig(encoding={"min_px": 10})
 
 
 class _Counting:
@@ -282,10 +301,10 @@ def test_larger_face_re_encodes(chain: Chain, images: dict[str, np.ndarray], mon
 
 def test_small_faces_get_no_encoding(chain: Chain, images: dict[str, np.ndarray],
                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    """Faces under ``encode_min_px`` keep their emotion but get no encoding, and dlib is not called for them."""
+    """Faces under the rule's ``min_px`` keep their emotion but get no encoding, and dlib is not called for them."""
     count = _Counting(chain, monkeypatch)
     before = chain.encode_counts["too_small"]
-    monkeypatch.setattr(chain, "cfg", dataclasses.replace(chain.cfg, encode_min_px=1000.0))
+    monkeypatch.setattr(chain, "cfg", dataclasses.replace(chain.cfg, encoding=EncodingRule(min_px=1000.0)))
     faced = _faced(chain.run(images["bus"]))
     assert len(faced) == 2 and count.calls == []
     assert all(p.emotion_top is not None and p.encoding is None for p in faced)

@@ -148,6 +148,71 @@ def test_tracks_empty_frame() -> None:
     assert len(got) == 0 and got.track_id.dtype == np.int64
 
 
+
+def _persons(n: int = 3, seed: int = 0) -> Persons:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 500, (n, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(10, 100, (n, 2))], axis=1)
+    return Persons(boxes, rng.uniform(0.3, 1.0, n), rng.uniform(0, 600, (n, 17, 3)), np.arange(n) * 3)
+
+
+def test_persons_round_trip_through_the_bus_message(detector: PersonDetector, bus: np.ndarray) -> None:
+    """to_msg -> from_msg gives the same arrays, bit for bit (the message holds the same float32 values)."""
+    from services.common import codec
+
+    for p in (Tracks().update(3, detector.detect(bus)), _persons(), Persons.empty()):
+        msg = p.to_msg(tick=12, uav_id=3)
+        codec.validate(msg)
+        assert (msg.tick, msg.uav_id, len(msg.persons)) == (12, 3, len(p))
+        back = Persons.from_msg(codec.decode(codec.encode(msg), codec.PersonBoxes))
+        for name in ("boxes", "confidence", "keypoints", "track_id"):
+            a, b = getattr(p, name), getattr(back, name)
+            assert a.dtype == b.dtype and a.shape == b.shape
+            np.testing.assert_array_equal(a, b)
+    msg = _persons(2).to_msg()
+    del msg.persons[1].keypoints[:]  # a detector without a pose head: keypoints unknown, i.e. zeros
+    assert not Persons.from_msg(msg).keypoints[1].any()
+    del msg.persons[0].keypoints[6:]
+    with pytest.raises(ValueError, match="person 0 .* 6 keypoint values"):
+        Persons.from_msg(msg)
+
+
+def test_persons_index_like_their_arrays() -> None:
+    p = _persons(5)
+    one = p[1]
+    assert isinstance(one, Persons) and len(one) == 1 and one.boxes.shape == (1, 4)
+    np.testing.assert_array_equal(one.keypoints[0], p.keypoints[1])
+    np.testing.assert_array_equal(p[-1].track_id, [12])
+    assert p[1:4].track_id.tolist() == [3, 6, 9] and len(p[5:]) == 0
+    mask = p.confidence > np.median(p.confidence)
+    np.testing.assert_array_equal(p[mask].boxes, p.boxes[mask])
+    np.testing.assert_array_equal(p[[4, 0]].track_id, [12, 0])
+    with pytest.raises(IndexError):
+        p[5]
+    with pytest.raises(IndexError, match="mask"):
+        p[np.ones(4, bool)]
+
+
+@pytest.mark.parametrize("change, reason", [
+    (lambda p: {"boxes": p.boxes[:, :3]}, r"boxes must be \(P, 4\)"),
+    (lambda p: {"confidence": p.confidence[:2]}, r"confidence must be \(3,\) for 3 boxes"),
+    (lambda p: {"keypoints": p.keypoints[:, :5]}, r"keypoints must be \(3, 17, 3\)"),
+    (lambda p: {"track_id": p.track_id[:, None]}, "track_id must be"),
+    (lambda p: {"track_id": p.track_id + 0.5}, "track_id must be integers"),
+    (lambda p: {"track_id": p.track_id - 1}, "track ids must be >= 0"),
+    (lambda p: {"boxes": np.where(np.eye(3, 4, dtype=bool), np.nan, p.boxes)}, "boxes contain NaN"),
+    (lambda p: {"confidence": np.array([0.5, np.inf, 0.5])}, "confidence contain NaN or inf"),
+    (lambda p: {"keypoints": np.full_like(p.keypoints, np.nan)}, "keypoints contain NaN"),
+    (lambda p: {"boxes": p.boxes[:, [2, 1, 0, 3]]}, "box 0 has its corners out of order"),
+])
+def test_persons_refuse_bad_arrays_with_a_reason(change, reason: str) -> None:
+    import dataclasses
+
+    p = _persons()
+    with pytest.raises(ValueError, match=reason):
+        dataclasses.replace(p, **change(p))
+
+
 def test_decode_jpeg_round_trip(bus: np.ndarray) -> None:
     ok, buf = cv2.imencode(".jpg", bus)
     assert ok

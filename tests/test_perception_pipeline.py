@@ -178,3 +178,55 @@ def test_an_untracked_faceless_person_is_reported_only_from_untracked_conf(pipe:
     (_, rep, job), = pipe.dispatch()
     out = pipe.result(result(job, rep, faces=codec.FaceCrops(schema=1)))
     assert [(s.write_id, s.confidence) for s in out] == [("p-1-1-0u0", pytest.approx(0.9))]
+
+
+def _face_job(p: Pipeline, boxes) -> codec.PerceptionJob:
+    """One frame of UAV 1 through detect: the face job the manager sends on."""
+    p.frame(frame(1, 1))
+    (_, rep, job), = p.dispatch()
+    p.result(result(job, rep, persons=persons(*boxes)))
+    (stage, _, job), = p.dispatch()
+    assert stage == "face"
+    return job
+
+
+def _faces(job: codec.PerceptionJob, *boxes) -> codec.FaceCrops:
+    return codec.FaceCrops(schema=1, faces=[codec.FaceCrops.Face(track_id=0, jpeg=JPEG, x0=b[0], y0=b[1], x1=b[2],
+                                                                y1=b[3]) for b in boxes])
+
+
+def test_an_untracked_face_cut_past_its_person_s_box_is_at_that_person_s_feet(pipe: Pipeline) -> None:
+    """Faces carry no person index: an untracked face's person is the untracked box that holds it, else the one
+    it overlaps most, so its sighting is at that person's feet, not under the face nor at (0, 0)."""
+    boxes = [(100, 200, 160, 400), (400, 300, 460, 500)]
+    job = _face_job(pipe, boxes)
+    assert [p.track_id for p in job.persons.persons] == [0, 0]  # a stream's first frame: nothing tracked yet
+    faces = _faces(job, (410, 290, 440, 320), (110, 210, 140, 240))  # person 1's face pokes out of its box's top
+    assert pipe.result(result(job, "0", faces=faces)) == []  # both persons have a face: describe reports them
+    (_, rep, djob), = pipe.dispatch()
+    feet = view_of(frame(1, 1)).feet(np.array(boxes, float))
+    got = [(f.ground_x, f.ground_y) for f in djob.faces.faces]
+    np.testing.assert_allclose(got, feet[[1, 0]], rtol=1e-6)
+    described = [codec.Described(track_id=0, emotion_scores=[1 / 7] * 7) for _ in djob.faces.faces]
+    sent = pipe.result(result(djob, rep, described=described))
+    assert [s.write_id for s in sent] == ["p-1-1-0f0", "p-1-1-0f1"]
+    np.testing.assert_allclose([(s.x, s.y) for s in sent], feet[[1, 0]], rtol=1e-6)
+
+
+def test_the_manager_asks_for_encodings_by_the_chain_s_rule(pipe: Pipeline) -> None:
+    """The encoding rule is the chain's (EncodingRule): size sqrt(w * h), none under 24 px. A 36 x 16 face is
+    24 px (encoded), a 35 x 16 one 23.7 px (emotion only), whatever max(w, h) would say."""
+    job = _face_job(pipe, [(100, 200, 160, 400), (400, 300, 460, 500)])
+    pipe.result(result(job, "0", faces=_faces(job, (110, 210, 146, 226), (410, 310, 445, 326))))
+    (_, _, djob), = pipe.dispatch()
+    assert [f.encode for f in djob.faces.faces] == [True, False]
+    assert pipe.encode_counts == {"encoded": 1, "reused": 0, "too_small": 1}
+
+
+def test_a_detect_result_in_a_shape_the_manager_cannot_use_is_a_failed_job(pipe: Pipeline) -> None:
+    pipe.frame(frame(1, 1))
+    (_, rep, job), = pipe.dispatch()
+    found = persons((10, 10, 60, 200))
+    del found.persons[0].keypoints[3:]  # one (x, y, score) triple, not 17
+    assert pipe.result(result(job, rep, persons=found)) == [] and pipe.dispatch() == []
+    assert pipe.stats().bad_frames == 1 and pipe.stats().stages[0].failed == 1

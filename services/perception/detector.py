@@ -167,7 +167,7 @@ class Persons:
         return codec.PersonBoxes(schema=codec.SCHEMA_VERSION, tick=tick, uav_id=uav_id, persons=[
             codec.PersonBoxes.Person(track_id=t, x0=b[0], y0=b[1], x1=b[2], y1=b[3], confidence=c, keypoints=k)
             for b, c, k, t in zip(self.boxes.tolist(), self.confidence.tolist(),
-                                  self.keypoints.reshape(len(self), -1).tolist(), self.track_id.tolist(),
+                                  self.keypoints.reshape(len(self), N_KEYPOINTS * 3).tolist(), self.track_id.tolist(),
                                   strict=True)])
 
 

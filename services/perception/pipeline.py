@@ -133,12 +133,13 @@ class Pipeline:
             self.totals["late_results"] += 1  # answered after a requeue, or for a previous manager
             return []
         self.replicas[msg.stage].done(pending.replica)
-        counts = self.counts[msg.stage]
-        try:
-            found = Persons.from_msg(msg.persons) if msg.stage == "detect" and not msg.error else None
-        except ValueError as err:  # a detector answering in a shape this manager cannot use
-            msg.error = str(err)
-        if msg.error:
+        counts, error, found = self.counts[msg.stage], msg.error, None
+        if msg.stage == "detect" and not error:
+            try:
+                found = Persons.from_msg(msg.persons)
+            except ValueError as err:  # a detector answering in a shape this manager cannot use: a failed job
+                error = str(err)
+        if error:
             counts["failed"] += 1
             self.totals["bad_frames"] += 1
             return []
@@ -276,18 +277,19 @@ class Pipeline:
 
 def _person_of(f: Any, found: Persons) -> int | None:
     """Index of the person a face belongs to (faces carry no person index): the one of its track; for an untracked
-    face the untracked person whose box holds it, else the one whose box overlaps it most (a face cut a little
-    past its person's box is still that person's), None when no untracked box touches it."""
+    face the first untracked person whose box holds it, else the untracked one whose box overlaps it most (a face
+    cut a little past its person's box is still that person's); None when there is none."""
     if f.track_id:
         hits = np.flatnonzero(found.track_id == f.track_id)
         return int(hits[0]) if hits.size else None
-    b = found.boxes.astype(np.float64)
-    w = np.clip(np.minimum(b[:, 2], f.x1) - np.maximum(b[:, 0], f.x0), 0, None)
-    h = np.clip(np.minimum(b[:, 3], f.y1) - np.maximum(b[:, 1], f.y0), 0, None)
+    untracked = np.flatnonzero(found.track_id == 0)
+    b = found.boxes[untracked].astype(np.float64)
     holds = (b[:, 0] <= f.x0) & (f.x1 <= b[:, 2]) & (b[:, 1] <= f.y0) & (f.y1 <= b[:, 3])
-    score = np.where(found.track_id == 0, holds * 1e12 + w * h, -1.0)  # holding first, then the overlap
-    i = int(np.argmax(score)) if len(score) else -1
-    return i if i >= 0 and (holds[i] or w[i] * h[i] > 0) and found.track_id[i] == 0 else None
+    if holds.any():
+        return int(untracked[np.argmax(holds)])
+    overlap = (np.clip(np.minimum(b[:, 2], f.x1) - np.maximum(b[:, 0], f.x0), 0, None)
+               * np.clip(np.minimum(b[:, 3], f.y1) - np.maximum(b[:, 1], f.y0), 0, None))
+    return int(untracked[np.argmax(overlap)]) if overlap.size and overlap.max() > 0 else None
 
 
 def view_of(frame: codec.CameraFrame) -> GroundView:

@@ -29,6 +29,7 @@ from services.common.config import ConfigError, add_field_option, check, config_
 from services.common.logs import event
 from services.common.outbox import Outbox
 from services.common.process import shutdown_event
+from services.perception.encodings import EncodingRule
 from services.perception.pipeline import STAGES, Pipeline, PipelineConfig
 
 MANAGER_ROLE = "perception"
@@ -221,11 +222,13 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     m = ps.add_parser("manager", help="queues, dispatch, tracking and sightings (through an outbox)")
     BusConfig.add_arguments(m)
     add_field_option(m, ManagerConfig, "outbox", metavar="FILE", required=True)
-    for name in ("per_uav", "total", "job_timeout_s", "resend_s", "encode_refresh", "untracked_conf"):
+    for name in ("per_uav", "total", "job_timeout_s", "resend_s", "untracked_conf"):
         add_field_option(m, PipelineConfig, name)
+    for name in ("min_px", "refresh", "grow"):  # the encoding rule, the same as dreus perceive's
+        add_field_option(m, EncodingRule, name, flag=f"--encode-{name.replace('_', '-')}")
     add_field_option(m, ManagerConfig, "stats_s")
     m.set_defaults(func=lambda a: main_manager(BusConfig.from_args(a), config_from_args(
-        ManagerConfig, a, pipeline=config_from_args(PipelineConfig, a))))
+        ManagerConfig, a, pipeline=config_from_args(PipelineConfig, a, encoding=config_from_args(EncodingRule, a)))))
 
     w = ps.add_parser("worker", help="one replica of one stage's models")
     BusConfig.add_arguments(w)
