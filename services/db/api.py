@@ -29,7 +29,7 @@ from sqlalchemy import text
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import sessionmaker
 
-from services.db import routes_data, routes_models
+from services.db import routes_data, routes_models, web
 from services.db.auth import ROLES, AuthConfig
 from services.db.cache import ResponseCache
 from services.db.metrics import CONTENT_TYPE, Metrics
@@ -40,7 +40,8 @@ MAX_JSON_BYTES = 64 * 1024
 
 DESCRIPTION = f"""The DREUS swarm's shared database, for rescue teams and the ground station.
 
-**Authentication**: every route but `/healthz`, `/readyz` and `/metrics` needs `Authorization: Bearer <token>`.
+**Authentication**: every route but `/healthz`, `/readyz`, `/metrics` and the pages (`/docs`, `/static/`) needs
+`Authorization: Bearer <token>` (the Authorize button here sets it).
 Roles, each including the ones before it: {', '.join(f'`{r}`' for r in ROLES)}.
 
 - `reader` (rescue teams): survivors, sightings, coverage, damage, alerts, UAVs. Never face encodings.
@@ -188,7 +189,8 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
         raise TypeError("auth must be an AuthConfig (the API never starts without tokens)")
     # FastAPI's OpenTelemetry hooks cost ~0.5 ms of CPU a request even with no exporter, a tenth of the
     # latency budget of GET /survivors; /metrics covers what this service needs, so they are off.
-    app = FastAPI(title="DREUS swarm database", description=DESCRIPTION, version="1", docs_url="/docs",
+    # docs_url=None: FastAPI's own page loads Swagger UI from a CDN; web.add_pages serves it offline
+    app = FastAPI(title="DREUS swarm database", description=DESCRIPTION, version="1", docs_url=None,
                   redoc_url=None, telemetry={"tracing": False, "metrics": False, "logs": False,
                                              "operation_spans": False})
     app.state.sessions = sessions
@@ -203,6 +205,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.include_router(routes_data.router)
     app.include_router(routes_models.router)
     _health_routes(app)
+    web.add_pages(app)
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
