@@ -17,8 +17,9 @@ import cv2
 import numpy as np
 
 from services.common.codec import EMOTIONS
-from services.perception.detector import DetectorConfig, PersonDetector, Persons, Tracks, check_image
+from services.perception.detector import DetectorConfig, PersonDetector, Tracks, check_image
 from services.perception.encodings import ENCODED, REUSED, TOO_SMALL, EncodingRule
+from services.perception.persons import Persons
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,9 @@ import numpy as np
 from services.common import codec
 from services.common.config import ConfigError, check, setting
 from services.common.view import GroundView
-from services.perception.detector import Persons, Tracks
+from services.perception.detector import Tracks
 from services.perception.encodings import ENCODED, REUSED, TOO_SMALL, EncodingRule
+from services.perception.persons import Persons
 from services.perception.queues import Dispatcher, LatencyStats, StageQueue
 
 STAGES = codec.PERCEPTION_STAGES

@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 
 from services.common import codec
-from services.perception.detector import DetectorConfig, Persons, decode_jpeg
+from services.perception.detector import DetectorConfig, decode_jpeg
+from services.perception.persons import Persons
 
 CROP_MARGIN = 0.5  # of the face side, on each side of the face in a crop
 CROP_JPEG_QUALITY = 92
