@@ -39,16 +39,18 @@ def recipe(ctx: Context) -> Report:
     fig, axes = figures.figure(2)
     for size_i, n in enumerate(ctx.scale.uavs):
         n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
-        swarm, global_model, shielded, per_seed = [], [], [], []
+        swarm, global_model, shielded, shielded_global, per_seed = [], [], [], [], []
         for seed in range(ctx.scale.seeds):
             folder, _ = ctx.train(ctx.config(n, seed, dqn=lever.dqn))
             eps = ctx.evaluate(n, "dqn", folder / "resume.pt")
             swarm += eps
             global_model += ctx.evaluate(n, "dqn", folder / "model.pt")
             shielded += ctx.evaluate(n, "dqn", folder / "resume.pt", traffic=True)
+            shielded_global += ctx.evaluate(n, "dqn", folder / "model.pt", traffic=True)
             per_seed.append(_eval_rows(f"swarm, training seed {seed}", eps))
         policies = {"recipe swarm (all seeds)": swarm, "recipe global model (all seeds)": global_model,
-                    f"recipe swarm{TRAFFIC} (all seeds)": shielded}
+                    f"recipe swarm{TRAFFIC} (all seeds)": shielded,
+                    f"recipe global model{TRAFFIC} (all seeds)": shielded_global}
         policies.update({name: ctx.evaluate(n, name) for name in BASELINES})
         policies.update({name + TRAFFIC: ctx.evaluate(n, name, traffic=True) for name in BASELINES[:2]})
         rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
@@ -59,6 +61,7 @@ def recipe(ctx: Context) -> Report:
                                    rows))
         pairs = [("recipe swarm", swarm, name) for name in BASELINES[:2]]
         pairs += [(f"recipe swarm{TRAFFIC}", shielded, name + TRAFFIC) for name in BASELINES[:2]]
+        pairs += [(f"recipe global model{TRAFFIC}", shielded_global, name + TRAFFIC) for name in BASELINES[:2]]
         paired = [[who, name, *(pm(_paired(eps, policies[name], key)) for key in
                                 ("coverage_pct", "survivors_found_pct", "collisions"))] for who, eps, name in pairs]
         report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by "
@@ -68,6 +71,8 @@ def recipe(ctx: Context) -> Report:
         report.claims.extend(ahead_claims(global_model, policies, n, n_surv, "the recipe's global model"))
         report.claims.extend(ahead_claims(shielded, policies, n, n_surv, f"the recipe's swarm{TRAFFIC}"))
         report.claims.extend(ahead_claims(shielded, policies, n, n_surv, f"the recipe's swarm{TRAFFIC}", TRAFFIC))
+        report.claims.extend(ahead_claims(shielded_global, policies, n, n_surv, f"the recipe's global model{TRAFFIC}",
+                                          TRAFFIC))
         for j, (name, eps) in enumerate(policies.items()):
             found = np.mean([np.asarray(e["found_per_step"]) / n_surv * 100 for e in eps], axis=0)
             cov = np.mean([e["coverage_per_step"] for e in eps], axis=0)
