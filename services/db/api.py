@@ -32,6 +32,7 @@ from sqlalchemy.orm import sessionmaker
 from services.db import routes_data, routes_models, web
 from services.db.auth import ROLES, AuthConfig
 from services.db.cache import ResponseCache
+from services.db.geo import Georef
 from services.db.metrics import CONTENT_TYPE, Metrics
 
 log = logging.getLogger(__name__)
@@ -178,12 +179,13 @@ def _health_routes(app: FastAPI) -> None:
 def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
                stats: Callable[[], dict] | None = None,
                ready: Callable[[], tuple[bool, str]] | None = None,
-               cors_origins: tuple[str, ...] = (), cache_s: float = 0.5) -> FastAPI:
+               cors_origins: tuple[str, ...] = (), cache_s: float = 0.5, georef: Georef | None = None) -> FastAPI:
     """The REST API over ``sessions`` for ``mission`` (the default of every ``?mission=``).
 
     ``stats`` feeds extra ``dreus_db_<key>`` gauges into ``/metrics``; ``ready`` is asked by ``/readyz``
     (``(False, reason)`` makes it 503); ``cors_origins`` opens CORS to exactly those origins;
-    ``cache_s``: list responses may be served this old from memory (``cache.py``; 0: never).
+    ``cache_s``: list responses may be served this old from memory (``cache.py``; 0: never);
+    ``georef``: where the grid lies on Earth, for the WGS84 exports (``geo.py``; default: null island).
     """
     if not isinstance(auth, AuthConfig):
         raise TypeError("auth must be an AuthConfig (the API never starts without tokens)")
@@ -195,6 +197,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
                                              "operation_spans": False})
     app.state.sessions = sessions
     app.state.mission = mission
+    app.state.georef = georef if georef is not None else Georef()
     app.state.auth = auth
     app.state.stats = stats
     app.state.ready = ready

@@ -12,6 +12,7 @@ cannot both win, and the loser sees the state the winner left (idempotent ack, o
 
 from __future__ import annotations
 
+import json
 from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Literal
 
@@ -23,6 +24,7 @@ from sqlalchemy import case, func, select, update
 from sqlalchemy.orm import Session
 
 from services.common.codec import EMOTIONS
+from services.db import geo
 from services.db.auth import Principal, require
 from services.db.coverage import coverage_png, covered_mask, reward_map
 from services.db.models import (
@@ -54,6 +56,8 @@ from services.db.schemas import (
 )
 
 router = APIRouter(responses=errors(401, 403, 422, 503))
+#: the most rows one export (``?format=csv|geojson`` without ``limit``) holds; more is a 400 that says how to narrow
+EXPORT_MAX = 50_000
 
 
 async def get_session(request: Request) -> AsyncIterator[Session]:
@@ -167,9 +171,30 @@ def _bbox(raw: str) -> tuple[float, float, float, float]:
     return min(xa, xb), min(ya, yb), max(xa, xb), max(ya, yb)
 
 
-@router.get("/survivors", response_model=Page[SurvivorOut], tags=["survivors"],
-            summary="Survivors, most urgent first (filters combine with AND)")
-def list_survivors(principal: Reader, session: Db, mission: MissionId,
+_GEOJSON = "application/geo+json"
+_CSV = "text/csv; charset=utf-8"
+
+
+def _filename(kind: str, mission: str, ext: str) -> str:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in mission)
+    return f'attachment; filename="{kind}-{safe}.{ext}"'
+
+
+def _mission_cell_m(session: Session, request: Request, mission: str) -> float:
+    """The cell size the exports use: the georeference's, else the mission's (404 for an unknown mission)."""
+    georef: geo.Georef = request.app.state.georef
+    m = session.get(Mission, mission)
+    if m is None and not georef.cell_m:
+        raise HTTPException(404, detail=f"no mission {mission!r}")
+    return georef.resolved_cell_m(m.cell_m if m is not None else 0.0)
+
+
+@router.get("/survivors", response_model=Page[SurvivorOut], tags=["survivors"], responses={
+    **errors(400, 404),
+    200: {"content": {_GEOJSON: {}, "text/csv": {}}, "description": "JSON page; or every match as "
+          "GeoJSON (RFC 7946 FeatureCollection of Points, WGS84) or CSV with lon / lat columns"}},
+            summary="Survivors, most urgent first (filters combine with AND); ?format=csv|geojson exports")
+def list_survivors(principal: Reader, session: Db, mission: MissionId, request: Request,
                    min_priority: Annotated[float | None, Query(ge=0, le=1)] = None,
                    emotion: Annotated[list[Emotion] | None, Query(description="repeatable")] = None,
                    status: Annotated[list[SurvivorStatus] | None, Query(description="repeatable")] = None,
@@ -177,7 +202,13 @@ def list_survivors(principal: Reader, session: Db, mission: MissionId,
                        "x0,y0,x1,y1: two opposite corners in cells (any order), inclusive"))] = None,
                    since: Annotated[float | None, Query(allow_inf_nan=False,
                                                         description="last_seen_s >= since (world s)")] = None,
-                   limit: Limit = 50, offset: Offset = 0, sort: SurvivorSort = "-priority") -> Response:
+                   limit: Annotated[int | None, Query(ge=1, le=500, description=(
+                       "page size (default 50; a csv or geojson export without it has every match, "
+                       f"up to {EXPORT_MAX:,})"))] = None,
+                   offset: Offset = 0, sort: SurvivorSort = "-priority",
+                   fmt: Annotated[Literal["json", "csv", "geojson"], Query(alias="format", description=(
+                       "json (a page), csv or geojson (WGS84, by the service's georeference)"))] = "json",
+                   ) -> Response:
     conds = [Survivor.mission == mission]
     if min_priority is not None:
         conds.append(Survivor.priority >= min_priority)
@@ -190,9 +221,32 @@ def list_survivors(principal: Reader, session: Db, mission: MissionId,
         conds += [Survivor.x.between(x0, x1), Survivor.y.between(y0, y1)]
     if since is not None:
         conds.append(Survivor.last_seen_s >= since)
-    items, total = _page(session, Survivor, select(*_SURVIVOR_COLS), conds, _order(sort, _SURVIVOR_KEYS, Survivor.id),
-                         limit, offset, _SURVIVORS)
+    order = _order(sort, _SURVIVOR_KEYS, Survivor.id)
+    if fmt != "json":
+        return _export_survivors(session, request, mission, conds, order, limit, offset, fmt)
+    limit = 50 if limit is None else limit
+    items, total = _page(session, Survivor, select(*_SURVIVOR_COLS), conds, order, limit, offset, _SURVIVORS)
     return _json(Page[SurvivorOut](items=items, total=total, limit=limit, offset=offset), total)
+
+
+def _export_survivors(session: Session, request: Request, mission: str, conds: list, order: tuple,
+                      limit: int | None, offset: int, fmt: str) -> Response:
+    cell_m = _mission_cell_m(session, request, mission)
+    take = EXPORT_MAX + 1 if limit is None else limit
+    rows = session.execute(select(*_SURVIVOR_COLS).where(*conds).order_by(*order).limit(take).offset(offset)).all()
+    if limit is None and len(rows) > EXPORT_MAX:
+        raise HTTPException(400, detail=f"more than {EXPORT_MAX:,} survivors match: narrow the export (min_priority, "
+                                        "status, bbox, since) or page it with limit and offset")
+    total = (offset + len(rows) if limit is None or 0 < len(rows) < limit
+             else session.scalar(select(func.count()).select_from(Survivor).where(*conds)) or 0)
+    items = [{k: v for k, v in item.items() if k != "encoding"}
+             for item in _SURVIVORS.dump_python(_SURVIVORS.validate_python(_dicts(rows)), mode="json")]
+    georef: geo.Georef = request.app.state.georef
+    headers = {"X-Total-Count": str(total), "Content-Disposition": _filename("survivors", mission, fmt)}
+    if fmt == "csv":
+        return Response(geo.survivors_csv(items, georef, cell_m), media_type=_CSV, headers=headers)
+    body = geo.survivors_geojson(items, georef, cell_m, mission=mission, total=total)
+    return Response(json.dumps(body, separators=(",", ":")), media_type=_GEOJSON, headers=headers)
 
 
 def _survivor(session: Session, mission: str, survivor_id: int) -> Survivor:
@@ -230,11 +284,12 @@ def list_sightings(survivor_id: RowId, principal: Reader, session: Db, mission: 
 
 
 @router.get("/coverage", response_model=CoverageOut, tags=["coverage"],
-            summary="The shared ground reward map of an episode (JSON, or ?format=png)",
-            responses={**errors(404), 200: {"content": {"image/png": {}}}})
-def get_coverage(principal: Reader, session: Db, mission: MissionId,
+            summary="The shared ground reward map of an episode (JSON, ?format=png, or ?format=geojson: a "
+                    "polygon per cell in WGS84)",
+            responses={**errors(404), 200: {"content": {"image/png": {}, _GEOJSON: {}}}})
+def get_coverage(principal: Reader, session: Db, mission: MissionId, request: Request,
                  episode: Annotated[int | None, Query(ge=0, description="default: the latest")] = None,
-                 fmt: Annotated[Literal["json", "png"], Query(alias="format")] = "json"):
+                 fmt: Annotated[Literal["json", "png", "geojson"], Query(alias="format")] = "json"):
     m = session.get(Mission, mission)
     if m is None:
         raise HTTPException(404, detail=f"no mission {mission!r}")
@@ -249,6 +304,12 @@ def get_coverage(principal: Reader, session: Db, mission: MissionId,
     now = m.last_tick if ep == m.last_episode or not len(arr) else int(arr[:, 2].max())
     start = int(arr[:, 1].min()) if len(arr) else now
     reward = reward_map(m.size_x, m.size_y, arr[:, 0], arr[:, 2], now, start, m.initial_cell_reward)
+    if fmt == "geojson":
+        georef: geo.Georef = request.app.state.georef
+        body = geo.cells_geojson(m.size_x, m.size_y, arr[:, 0], reward, arr[:, 1], arr[:, 2], now, georef,
+                                 georef.resolved_cell_m(m.cell_m), mission=mission, episode=ep, tick=now)
+        return Response(json.dumps(body, separators=(",", ":")), media_type=_GEOJSON,
+                        headers={"Content-Disposition": _filename(f"coverage-ep{ep}", mission, "geojson")})
     if fmt == "png":
         png = coverage_png(reward, covered_mask(m.size_x, m.size_y, arr[:, 0]),
                            f"{mission} episode {ep} tick {now}: {len(arr)}/{total} cells covered")

@@ -147,7 +147,8 @@ class ErrorOut(BaseModel):
 
 def errors(*codes: int) -> dict[int, dict]:
     """OpenAPI ``responses`` for these error statuses, each with the one error body."""
-    text = {401: "no token, or an unknown one (WWW-Authenticate: Bearer)", 403: "the token's role is too low",
+    text = {400: "the request cannot be answered as asked (the reason says how to narrow it)",
+            401: "no token, or an unknown one (WWW-Authenticate: Bearer)", 403: "the token's role is too low",
             404: "no such row in this mission", 409: "the row's state forbids it (retry or read it first)",
             413: "the body is over the size limit", 422: "a parameter or the body is invalid",
             503: "the database is unavailable (Retry-After)"}

@@ -30,6 +30,7 @@ from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 from services.db import admit
 from services.db.engine import check_url, open_db
+from services.db.geo import Georef
 from services.db.http_guard import ConnectionLimits
 from services.db.identify import MatchConfig
 from services.db.ingest import Ingestor, MissionInfo, Write
@@ -53,6 +54,7 @@ class DbServiceConfig:
     refresh_s: float = setting(2.0, 0.05, 3600.0, doc="re-score priorities this often")
     cache_ms: int = setting(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
+    georef: Georef = field(default_factory=Georef)  # where the grid lies on Earth (the WGS84 exports)
 
     def __post_init__(self) -> None:
         check(self)
@@ -233,7 +235,7 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
             bus.open()
         service.start(bus, bus_cfg.mission)
         app = create_app(service.sessions, service.mission, auth, stats=service.stats, ready=service.ready,
-                         cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000)
+                         cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000, georef=cfg.georef)
         port = sock.getsockname()[1]
         print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
                           "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
@@ -294,8 +296,14 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     limit("keepalive_s", "--keepalive", metavar="S", help="idle keep-alive limit")
     limit("max_connections")
     limit("max_per_client")
+    place = functools.partial(add_field_option, s, Georef)
+    place("origin_lat", metavar="DEG", help="georeference for the WGS84 exports")
+    place("origin_lon", metavar="DEG")
+    place("cell_m", "--geo-cell-m", metavar="M")
+    place("rotation_deg", "--rotation", metavar="DEG")
     s.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
-        DbServiceConfig, a, cors=tuple(a.cors), bus=not a.no_bus, connections=config_from_args(ConnectionLimits, a))))
+        DbServiceConfig, a, cors=tuple(a.cors), bus=not a.no_bus, connections=config_from_args(ConnectionLimits, a),
+        georef=config_from_args(Georef, a))))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
     add_field_option(mg, DbServiceConfig, "db", metavar="URL", help="SQLAlchemy URL of the database to migrate")
     mg.set_defaults(func=cmd_migrate)
