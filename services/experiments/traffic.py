@@ -1,0 +1,95 @@
+"""``dreus experiment traffic``: the traffic shield added at acting time or learned with, against the
+heuristics given the same shield (ours, beyond the paper).
+
+The recipe report shows the shield as an acting-time filter on networks that learned without it,
+and that the heuristics gain from it as much (greedy most). Here the recipe is also trained with
+the shield on (``DQNConfig.traffic``: it acts and explores with it, the targets stay without it),
+so that a learner that never wastes a step on a clash during training can learn around the
+others' right of way. Both learned arms fly the held-out episodes with the shield; the heuristics
+fly with it too, so every comparison is like for like. The training curves show what the shield
+does during training (collisions per episode, coverage).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.env.config import load_scenario
+from services.experiments import figures
+from services.experiments.base import Context
+from services.experiments.levers import kept
+from services.experiments.measure import margin_verdict, spread
+from services.experiments.recipe import TRAFFIC, _paired
+from services.experiments.report import Claim, Report, Table, pm
+from services.experiments.swarm import EVAL_HEADER, _eval_rows, _steps_text, _steps_to, ahead_claims
+
+ARMS = ("added at acting time", "learned with")
+FILES = (("swarm", "resume.pt"), ("global model", "model.pt"))  # every UAV's own network; the global one
+
+
+def traffic(ctx: Context) -> Report:
+    lever = kept(ctx.scale.scenario)
+    report = Report("traffic", "The traffic shield: added at acting time or learned with",
+                    "(none: ours, beyond the paper)", ctx.scale.describe(), ctx.command)
+    fig, axes = figures.figure(2)
+    for size_i, n in enumerate(ctx.scale.uavs):
+        n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
+        learned: dict[str, list[dict]] = {}
+        curves: dict[str, list[list[dict]]] = {}
+        for arm, dqn in zip(ARMS, (lever.dqn, {**lever.dqn, "traffic": True}), strict=True):
+            learned.update({f"{which}, shield {arm}": [] for which, _ in FILES})
+            curves[arm] = []
+            for seed in range(ctx.scale.seeds):
+                folder, rows = ctx.train(ctx.config(n, seed, dqn=dqn))
+                curves[arm].append(rows)
+                for which, file in FILES:
+                    learned[f"{which}, shield {arm}"] += ctx.evaluate(n, "dqn", folder / file, traffic=True)
+        policies = dict(learned)
+        policies.update({name + TRAFFIC: ctx.evaluate(n, name, traffic=True) for name in ("greedy", "lawnmower")})
+        rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
+                for name, eps in policies.items()]
+        report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: held-out seeds (epsilon 0), every policy with the "
+                                   f"traffic shield, {ctx.scale.seeds} training seeds, {lever.label[2:]}",
+                                   [*EVAL_HEADER, "mean steps to 90 % covered"], rows))
+        paired = [[who, name, *(pm(_paired(policies[who], policies[name], key)) for key in
+                                ("coverage_pct", "survivors_found_pct", "collisions"))]
+                  for who in learned for name in (f"greedy{TRAFFIC}", f"lawnmower{TRAFFIC}")]
+        report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by "
+                                   "episode", ["learned", "baseline", "coverage points", "found points", "collisions"],
+                                   paired))
+        for who, eps in learned.items():
+            report.claims.extend(ahead_claims(eps, policies, n, n_surv, f"the recipe's {who}", TRAFFIC))
+        for which in ("swarm", "global model"):
+            after, during = learned[f"{which}, shield {ARMS[0]}"], learned[f"{which}, shield {ARMS[1]}"]
+            verdicts = {key: margin_verdict([e[key] for e in during], [e[key] for e in after])
+                        for key in ("coverage_pct", "survivors_found_pct")}
+            report.claims.append(Claim(
+                f"(ours) with {n} UAVs the {which} that learned with the shield covers more and finds more than the "
+                "one given it at acting time only",
+                ", ".join(f"{k.removesuffix('_pct').replace('_', ' ')}: "
+                          f"{pm(spread([e[k] for e in during]))} vs {pm(spread([e[k] for e in after]))}"
+                          for k in verdicts),
+                "agrees" if all(v == "agrees" for v in verdicts.values())
+                else "differs" if all(v == "differs" for v in verdicts.values()) else "partly"))
+        style = ("-", "--", ":")[size_i % 3]
+        for j, arm in enumerate(ARMS):
+            for key, ax in zip(("collisions", "coverage_pct"), axes, strict=True):
+                per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
+                ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
+                        label=f"trained, shield {arm}, {n} UAVs")
+        report.data[f"evaluations_u{n}"] = {
+            name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct", "collisions", "steps_to_90")}
+                   for e in eps] for name, eps in policies.items()}
+    for ax, label in zip(axes, ("collisions per training episode", "coverage per training episode (%)"), strict=True):
+        ax.set(xlabel="training episode", ylabel=label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0].set_title(f"training curves, mean of {ctx.scale.seeds} seeds")
+    report.figures.append(figures.save(fig, ctx.out / "traffic.png"))
+    report.notes.append(f"Both arms are the recipe (SRMB-FDRL, FedAvg every 6 episodes, the shield) {lever.label}; "
+                        "'learned with' also has DQNConfig.traffic on in training (acting and exploring; the "
+                        "targets' max stays over the observation shield's moves). Every row flies the held-out "
+                        "episodes with the traffic shield (services/uav/traffic.py). Learned rows pool "
+                        f"{ctx.scale.seeds} training seeds x {ctx.scale.eval_episodes} held-out episodes; a verdict "
+                        "compares the pooled samples (agrees only beyond the larger spread).")
+    return report
