@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import pickle
 import shutil
+import struct
 import subprocess
 import sys
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -30,6 +33,9 @@ from services.common.pb.dreus.v1 import chaos_pb2, db_pb2, fl_pb2, perception_pb
 
 REPO = Path(__file__).resolve().parents[1]
 JPEG = b"\xff\xd8\xff\xe0" + bytes(range(40))  # only the start-of-image marker is checked
+# a face crop as the face stage sends it: an 8x8 BGR PNG (its kind, size and checksums are checked)
+CROP_PIXELS = np.arange(8 * 8 * 3, dtype=np.uint8).reshape(8, 8, 3)
+PNG = cv2.imencode(".png", CROP_PIXELS)[1].tobytes()
 # top-level messages that travel only inside payloads
 PARTS = {"dreus.v1.Tensor", "dreus.v1.KnownSurvivor", "dreus.v1.Described"}
 
@@ -66,9 +72,9 @@ SAMPLES: dict[str, Callable[[], Message]] = {
                                               keypoints=[1.0, 2.0, 0.5] * 17)]),
     "dreus.v1.FaceCrops": lambda: perception_pb2.FaceCrops(
         schema=1, tick=9, uav_id=4, faces=[
-            perception_pb2.FaceCrops.Face(track_id=7, jpeg=JPEG, x0=1, y0=2, x1=5, y1=6,
-                                          ground_x=3.25, ground_y=8.75, crop_x0=0.5, crop_y0=1.5,
-                                          encode=True, confidence=0.75)]),
+            perception_pb2.FaceCrops.Face(track_id=7, image=PNG, format=perception_pb2.FaceCrops.Face.PNG,
+                                          x0=1, y0=2, x1=5, y1=6, ground_x=3.25, ground_y=8.75, crop_x0=0.5,
+                                          crop_y0=1.5, encode=True, confidence=0.75, pad_grey=117.5)]),
     "dreus.v1.PerceptionJob": lambda: perception_pb2.PerceptionJob(
         schema=1, job_id=12, stage="face", frame=_frame(), persons=SAMPLES["dreus.v1.PersonBoxes"](),
         faces=SAMPLES["dreus.v1.FaceCrops"]()),
@@ -283,7 +289,56 @@ def _bad_person(**changes: object) -> Callable[[], Message]:
     return make
 
 
+def _bad_face(**changes: object) -> Callable[[], Message]:
+    def make() -> Message:
+        msg = SAMPLES["dreus.v1.FaceCrops"]()
+        for field, value in changes.items():
+            setattr(msg.faces[0], field, value)
+        return msg
+
+    return make
+
+
+def _chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def _png(width: int = 8, height: int = 8, depth: int = 8, colour: int = 2, idat: bytes | None = None) -> bytes:
+    """A PNG with well-formed, checksummed chunks around any header and data (what a forger can write)."""
+    if idat is None:
+        idat = zlib.compress(bytes((width * 3 + 1) * height))
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, 0))
+            + _chunk(b"IDAT", idat) + _chunk(b"IEND", b""))
+
+
+def _flipped(data: bytes, at: int) -> bytes:
+    out = bytearray(data)
+    out[at] ^= 0x10
+    return bytes(out)
+
+
 INVALID = {
+    "crop format": (_bad_face(format=0), "format 0 is not PNG"),
+    "crop is a jpeg": (_bad_face(image=JPEG), "not a PNG image"),
+    "crop empty": (_bad_face(image=b""), "not a PNG image"),
+    "crop bit flip": (_bad_face(image=_flipped(PNG, len(PNG) // 2)), "fails its checksum"),
+    "crop truncated": (_bad_face(image=PNG[:-5]), "cut short"),
+    "crop header only": (_bad_face(image=PNG[:33]), "no IEND"),
+    "crop trailing bytes": (_bad_face(image=PNG + b"\0"), "1 bytes after"),
+    "crop grey": (_bad_face(image=cv2.imencode(".png", CROP_PIXELS[:, :, 0])[1].tobytes()), "colour type 0"),
+    "crop with alpha": (_bad_face(image=cv2.imencode(".png", np.zeros((8, 8, 4), np.uint8))[1].tobytes()),
+                        "colour type 6"),
+    "crop 16-bit": (_bad_face(image=cv2.imencode(".png", CROP_PIXELS.astype(np.uint16))[1].tobytes()),
+                    "bit depth 16"),
+    "crop huge": (_bad_face(image=_png(9000, 9000, idat=b"x")), "9000x9000 px"),
+    "crop no side": (_bad_face(image=_png(0, 8)), "0x8 px"),
+    "crop no data": (_bad_face(image=_png(idat=b"")[:-12 - 12] + _chunk(b"IEND", b"")), "without image data"),
+    "crop no header": (_bad_face(image=b"\x89PNG\r\n\x1a\n" + _chunk(b"IEND", b"")), "without IHDR first"),
+    "crop face outside": (_bad_face(x1=9.0), "is not inside its 8x8 crop"),
+    "crop corner": (_bad_face(crop_x0=float("nan")), "crop corner"),
+    "crop pad": (_bad_face(pad_grey=300.0), "pad_grey 300.0"),
+    "describe job crop": (lambda: perception_pb2.PerceptionJob(schema=1, job_id=1, stage="describe",
+                                                               faces=_bad_face(image=PNG[:-1])()), "cut short"),
     "obs length": (_with("dreus.v1.Observation", dim=28), "bytes for dim 28"),
     "obs dim 0": (_with("dreus.v1.Observation", dim=0, values=b""), "dim is 0"),
     "action range": (_with("dreus.v1.Action", action=11), "action 11 out of range"),
@@ -336,6 +391,14 @@ def test_validation_failures(case: str) -> None:
     assert err.kind == "invalid" and words in err.reason, err.reason
     with pytest.raises(ValidationError, match=words.replace("(", r"\(")):
         encode(msg)
+
+
+def test_a_face_crop_is_a_checked_lossless_png() -> None:
+    """The codec reads the PNG's size from its checked header; the pixels come back bit for bit."""
+    assert codec.png_size(PNG) == (8, 8) and codec.png_size(_png(5, 3)) == (5, 3)
+    back = decode(encode(SAMPLES["dreus.v1.FaceCrops"]()), perception_pb2.FaceCrops)
+    pixels = cv2.imdecode(np.frombuffer(back.faces[0].image, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(pixels, CROP_PIXELS)
 
 
 def test_empty_optional_lists_are_valid() -> None:

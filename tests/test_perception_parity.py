@@ -1,4 +1,5 @@
-"""`dreus perceive`'s chain and the bus pipeline give the same persons, faces and encodings on the same frames.
+"""`dreus perceive`'s chain and the bus pipeline give the same persons, faces, emotions and encodings on the same
+frames.
 
 The bus path runs in-process: the manager's pure core (``Pipeline``) hands its jobs to one real ``StageWorker`` per
 stage and gets their results back, exactly the messages the processes exchange over Zenoh, without Zenoh. The
@@ -6,6 +7,11 @@ frames are the camera renderer's (four survivors at the lowest altitude, faces 3
 publishes them; the chain gets the same JPEG decoded, which is what the detect worker sees. Two UAV streams of three
 frames each: frame 1 is untracked (ByteTrack confirms on a track's second frame), frame 2 encodes the new tracks,
 frame 3 reuses their encodings.
+
+The describe stage sees each face only through its crop, sent as PNG: lossless, so it works on the frame's own
+pixels and its emotion scores and 128-d encodings equal the chain's (to ``ATOL``; they are in fact bit-identical
+on these frames: same pixels, same models, same threads). The quality-92 JPEG crop it used to get moved an
+encoding by 0.06-0.19.
 """
 
 from __future__ import annotations
@@ -20,17 +26,16 @@ from services.common import codec
 from services.env.camera import Camera, CameraConfig
 from services.perception.chain import Chain
 from services.perception.detector import Persons, decode_jpeg
-from services.perception.encodings import EncodingRule, distance
+from services.perception.encodings import EncodingRule
 from services.perception.pipeline import Pipeline, PipelineConfig, view_of
 from services.perception.stages import StageWorker
 
 SURVIVORS = [(5.25, 5.1), (5.75, 5.1), (5.25, 5.55), (5.75, 5.55)]
 STREAMS = {0: 5, 1: 2}  # UAV -> camera seed: 3 and 2 faces found, 32-39 px, on rendered frames
 TICKS = (1, 2, 3)
-#: The describe stage sees the face through a JPEG crop (quality 92), the chain the frame itself: that alone moves
-#: dlib's encoding of a 32-45 px face by 0.06-0.19 (measured; the same crop without the JPEG gives the identical
-#: vector). Same-person matches are under 0.6, different faces 0.69 apart.
-CROP_JPEG_DISTANCE = 0.25
+#: Largest difference allowed between the two paths' emotion scores and encodings (float32 values in [0, 1] and
+#: about [-0.3, 0.3]): room for a float summation order only, 4 orders of magnitude under what a lossy crop does.
+ATOL = 1e-5
 
 
 def camera_frame(uav: int, seed: int, tick: int) -> codec.CameraFrame:
@@ -69,7 +74,8 @@ def _key(face) -> tuple[int, ...]:
 
 def run_chain(chain: Chain, frames: list[codec.CameraFrame], monkeypatch: pytest.MonkeyPatch,
               rule: EncodingRule) -> tuple[dict, dict]:
-    """Per frame (uav, tick): (persons as (box, track), faces, {face: fresh encoding}); and the encode counts."""
+    """Per frame (uav, tick): (persons as (box, track), faces, {face: fresh encoding}, {face: emotion scores});
+    and the encode counts. Both are recorded as the models return them (float32), not as ``Person`` rounds them."""
     monkeypatch.setattr(chain, "cfg", dataclasses.replace(chain.cfg, encoding=rule))
     monkeypatch.setattr(chain, "encodings", rule.cache())
     fresh: dict[tuple[int, ...], np.ndarray] = {}
@@ -81,13 +87,18 @@ def run_chain(chain: Chain, frames: list[codec.CameraFrame], monkeypatch: pytest
         return vectors
 
     monkeypatch.setattr(chain.encoder, "encode", recorded)
+    scores: list[np.ndarray] = []
+    predict = chain.emotions.predict
+    monkeypatch.setattr(chain.emotions, "predict", lambda crops: scores.append(predict(crops)) or scores[-1])
     counts = dict(chain.encode_counts)
     out = {}
     for f in frames:
         fresh.clear()
+        scores.clear()
         persons = chain.run(decode_jpeg(f.jpeg), uav_id=f.uav_id)
-        out[f.uav_id, f.tick] = ([(p.box, p.track_id) for p in persons],
-                                 sorted(_key(p.face) for p in persons if p.face is not None), dict(fresh))
+        faced = [_key(p.face) for p in persons if p.face is not None]  # the order the chain's emotions come in
+        emotions = dict(zip(faced, scores[0], strict=True)) if faced else {}
+        out[f.uav_id, f.tick] = ([(p.box, p.track_id) for p in persons], sorted(faced), dict(fresh), emotions)
     for uav in STREAMS:
         chain.forget(uav)
     return out, {k: v - counts[k] for k, v in chain.encode_counts.items()}
@@ -101,7 +112,7 @@ def run_bus(workers: dict[str, StageWorker], frames: list[codec.CameraFrame], ru
     out, seen = {}, {}
     for f in frames:
         pipe.frame(f)
-        found, faces, fresh, sightings, described = Persons.empty(), [], {}, [], []
+        found, faces, fresh, sightings, described, emotions = Persons.empty(), [], {}, [], [], {}
         while jobs := pipe.dispatch():
             for stage, _, job in jobs:
                 res = workers[stage].handle(job)
@@ -112,37 +123,46 @@ def run_bus(workers: dict[str, StageWorker], frames: list[codec.CameraFrame], ru
                                                                          for c in res.faces.faces)
                 elif stage == "describe":
                     described = [(c.x0, c.y0, c.x1, c.y1) for c in job.faces.faces]
-                    fresh.update((_key((c.x0, c.y0, c.x1, c.y1)), np.array(d.encoding))
+                    fresh.update((_key((c.x0, c.y0, c.x1, c.y1)), np.array(d.encoding, np.float32))
                                  for c, d in zip(job.faces.faces, res.described, strict=True) if d.encoding)
+                    emotions.update((_key((c.x0, c.y0, c.x1, c.y1)), np.array(d.emotion_scores, np.float32))
+                                    for c, d in zip(job.faces.faces, res.described, strict=True))
         persons = [([round(float(v), 1) for v in b], t) for b, t in zip(found.boxes, found.track_id.tolist(),
                                                                         strict=True)]
-        out[f.uav_id, f.tick] = (persons, faces, fresh)
+        out[f.uav_id, f.tick] = (persons, faces, fresh, emotions)
         seen[f.uav_id, f.tick] = (f, found, described, sightings)
     return out, dict(pipe.encode_counts), seen
 
 
 @pytest.mark.parametrize("min_px", [EncodingRule().min_px, 36.0])
-def test_the_chain_and_the_bus_give_the_same_persons_faces_and_encodings(chain, workers, frames, monkeypatch,
-                                                                         min_px: float) -> None:
+def test_the_chain_and_the_bus_give_the_same_persons_faces_emotions_and_encodings(chain, workers, frames,
+                                                                                  monkeypatch, min_px: float) -> None:
     """At the default rule every face is encoded; at 36 px the 32-35 px faces get none, on both paths (the bus
-    used to measure max(w, h) and have no minimum at all)."""
+    used to measure max(w, h) and have no minimum at all). Every face's emotion scores and every fresh encoding
+    are the chain's to ``ATOL``."""
     rule = EncodingRule(min_px=min_px)
     by_chain, chain_counts = run_chain(chain, frames, monkeypatch, rule)
     by_bus, bus_counts, _ = run_bus(workers, frames, rule)
     assert by_chain.keys() == by_bus.keys()
     for frame_id in by_chain:
-        (c_persons, c_faces, c_fresh), (b_persons, b_faces, b_fresh) = by_chain[frame_id], by_bus[frame_id]
+        (c_persons, c_faces, c_fresh, c_emotions), (b_persons, b_faces, b_fresh, b_emotions) = (by_chain[frame_id],
+                                                                                                by_bus[frame_id])
         assert c_persons == b_persons, frame_id  # boxes (to 0.1 px, as the chain reports them) and track ids
         assert c_faces == b_faces, frame_id
         assert c_fresh.keys() == b_fresh.keys(), frame_id  # the same faces encoded in this frame
         for face, v in c_fresh.items():
-            assert distance(v, b_fresh[face]) < CROP_JPEG_DISTANCE, (frame_id, face)
+            assert v.shape == b_fresh[face].shape == (128,)
+            np.testing.assert_allclose(b_fresh[face], v, rtol=0, atol=ATOL, err_msg=str((frame_id, face)))
+        assert c_emotions.keys() == b_emotions.keys() == set(c_faces), frame_id  # every face described
+        for face, p in c_emotions.items():
+            assert p.shape == b_emotions[face].shape == (7,)
+            np.testing.assert_allclose(b_emotions[face], p, rtol=0, atol=ATOL, err_msg=str((frame_id, face)))
     assert chain_counts == bus_counts
-    n_faces = sum(len(faces) for _, faces, _ in by_chain.values())
+    n_faces = sum(len(faces) for _, faces, _, _ in by_chain.values())
     assert n_faces == len(TICKS) * 5  # 3 + 2 faces a tick, every tick
-    tracked = [t for persons, _, _ in by_chain.values() for _, t in persons]
+    tracked = [t for persons, _, _, _ in by_chain.values() for _, t in persons]
     assert 0 in tracked and any(tracked)  # the untracked first frames and the tracked later ones
-    sizes = sorted({EncodingRule.side(f) for _, faces, _ in by_chain.values() for f in faces})
+    sizes = sorted({EncodingRule.side(f) for _, faces, _, _ in by_chain.values() for f in faces})
     assert sizes[0] < 36.0 <= sizes[-1]  # so min_px 36 parts the faces
     small = len(TICKS) * sum(EncodingRule.side(f) < min_px for f in by_chain[0, 1][1] + by_chain[1, 1][1])
     assert chain_counts["too_small"] == small and (small > 0) == (min_px > 24)

@@ -10,6 +10,8 @@ from services.common.config import ConfigError
 from services.perception.pipeline import Pipeline, PipelineConfig, view_of
 
 JPEG = b"\xff\xd8\xff\xe0" + bytes(20)
+PNG = codec.FaceCrops.Face.PNG  # the pure core never opens a crop: the bytes are a stand-in
+CROP = b"\x89PNG\r\n\x1a\n"
 
 
 class Clock:
@@ -40,8 +42,8 @@ def faces_for(job: codec.PerceptionJob, which: list[int]) -> codec.FaceCrops:
     out = codec.FaceCrops(schema=1)
     for i in which:
         p = job.persons.persons[i]
-        out.faces.append(codec.FaceCrops.Face(track_id=p.track_id, jpeg=JPEG, x0=p.x0 + 10, y0=p.y0, x1=p.x0 + 40,
-                                              y1=p.y0 + 30))
+        out.faces.append(codec.FaceCrops.Face(track_id=p.track_id, image=CROP, format=PNG, x0=p.x0 + 10, y0=p.y0,
+                                              x1=p.x0 + 40, y1=p.y0 + 30))
     return out
 
 
@@ -191,8 +193,8 @@ def _face_job(p: Pipeline, boxes) -> codec.PerceptionJob:
 
 
 def _faces(job: codec.PerceptionJob, *boxes) -> codec.FaceCrops:
-    return codec.FaceCrops(schema=1, faces=[codec.FaceCrops.Face(track_id=0, jpeg=JPEG, x0=b[0], y0=b[1], x1=b[2],
-                                                                y1=b[3]) for b in boxes])
+    return codec.FaceCrops(schema=1, faces=[codec.FaceCrops.Face(track_id=0, image=CROP, format=PNG, x0=b[0], y0=b[1],
+                                                                x1=b[2], y1=b[3]) for b in boxes])
 
 
 def test_an_untracked_face_cut_past_its_person_s_box_is_at_that_person_s_feet(pipe: Pipeline) -> None:

@@ -144,3 +144,44 @@ def test_the_env_publishes_every_uav_s_camera_with_its_pose_and_the_truth_apart(
     assert any(len(t.survivor_ids) for t in truths.values())
     for t in truths.values():
         assert len(t.boxes) == 4 * len(t.survivor_ids) and all(0 <= i < world.survivors for i in t.survivor_ids)
+
+
+def test_a_malformed_face_crop_on_the_bus_is_dropped_counted_and_logged(router) -> None:
+    """A describe job (or a face result) whose crop is not a well-formed PNG never reaches the worker's handler:
+    the bus drops it, counts it under its key and logs why, as any malformed payload; the next good job goes on."""
+    import logging
+
+    from conftest import subscribed
+
+    good_crop = cv2.imencode(".png", np.zeros((40, 40, 3), np.uint8))[1].tobytes()
+
+    def describe_job(job_id: int, image: bytes) -> codec.PerceptionJob:
+        return codec.PerceptionJob(schema=1, job_id=job_id, stage="describe", faces=codec.FaceCrops(
+            schema=1, tick=1, uav_id=0, faces=[codec.FaceCrops.Face(track_id=1, image=image,
+                                                                   format=codec.FaceCrops.Face.PNG, x0=10, y0=10,
+                                                                   x1=30, y1=30, pad_grey=80.0)]))
+
+    class Records(logging.Handler):
+        def __init__(self) -> None:
+            super().__init__()
+            self.items: list[logging.LogRecord] = []
+
+        def emit(self, record: logging.LogRecord) -> None:
+            self.items.append(record)
+
+    log, records, got = logging.getLogger("test.crops"), Records(), []
+    log.addHandler(records)
+    flipped = bytearray(good_crop)
+    flipped[len(flipped) // 2] ^= 0x10
+    with Bus(BusConfig(mission="p3", connect=(router,)), "worker", 0, log=log) as worker, \
+            Bus(BusConfig(mission="p3", connect=(router,)), "manager", 0) as manager:
+        key = worker.keys.perception("work", "describe", 0)
+        worker.subscribe(key, codec.PerceptionJob, lambda k, m: got.append(m.job_id))
+        assert subscribed(manager.session, key)
+        for job_id, image in ((1, bytes(flipped)), (2, good_crop[:-8]), (3, b"\xff\xd8\xff\xe0 a jpeg")):
+            manager.session.put(key, describe_job(job_id, image).SerializeToString(),
+                                encoding=codec.encoding_of(codec.PerceptionJob))  # past the publisher's own check
+        manager.publish(key, describe_job(4, good_crop))
+        assert wait_for(lambda: got == [4] and worker.counts[f"dropped:{key}"] == 3, 10), (got, worker.counts)
+    warnings = [r for r in records.items if r.getMessage() == "dropped a malformed message"]
+    assert warnings and "fails its checksum" in warnings[0].fields["reason"]  # one line a second per key

@@ -48,12 +48,17 @@ def test_the_three_stages_turn_a_photo_into_described_faces(workers, zidane) -> 
         p.track_id = i + 1
     faces = workers["face"].handle(job("face", frame=f, persons=det.persons))
     assert faces.error == "" and len(faces.faces.faces) == 1  # as the chain: Zidane's lowered head shows no face
+    image = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
     for fc in faces.faces.faces:
-        crop = cv2.imdecode(np.frombuffer(fc.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert fc.format == codec.FaceCrops.Face.PNG
+        crop = cv2.imdecode(np.frombuffer(fc.image, np.uint8), cv2.IMREAD_UNCHANGED)
         # the crop holds the face with a margin, and its corner says where it was cut
         assert fc.crop_x0 <= fc.x0 and fc.crop_y0 <= fc.y0
         assert fc.crop_x0 + crop.shape[1] >= fc.x1 and fc.crop_y0 + crop.shape[0] >= fc.y1
         assert crop.shape[1] > fc.x1 - fc.x0
+        # lossless: exactly the frame's pixels there
+        cx, cy = int(fc.crop_x0), int(fc.crop_y0)
+        assert np.array_equal(crop, image[cy:cy + crop.shape[0], cx:cx + crop.shape[1]])
     faces.faces.faces.append(faces.faces.faces[0])  # the same face again, under another track
     faces.faces.faces[1].track_id = 9
     for fc in faces.faces.faces:
@@ -82,6 +87,71 @@ def test_the_described_encoding_matches_the_whole_frame_encoding(workers, zidane
     whole = FaceEncoder().encode(image, np.array([[fc.x0, fc.y0, fc.x1, fc.y1] for fc in faces.faces], int))
     for d, w in zip(described, whole, strict=True):
         assert distance(np.array(d.encoding), w) < 0.2
+
+
+def test_a_face_at_the_frame_s_edge_is_described_as_the_chain_describes_it(workers, zidane) -> None:
+    """fer pads the frame where its crop passes the edge, with the grey of the frame's bottom rows: a crop's own
+    bottom rows give another grey (here 3e-3 on a score), so the face stage sends the frame's (``pad_grey``)."""
+    from services.perception.emotion import crop_face
+    from services.perception.stages import decode_crop
+
+    f = frame_of(zidane[:250])  # cut 8 px under Ancelotti's chin: fer's 10 px margin passes the bottom edge
+    det = workers["detect"].handle(job("detect", frame=f))
+    faces = workers["face"].handle(job("face", frame=f, persons=det.persons)).faces
+    (fc,) = faces.faces
+    fc.encode = True
+    (d,) = workers["describe"].handle(job("describe", faces=faces)).described
+    image = cv2.imdecode(np.frombuffer(f.jpeg, np.uint8), cv2.IMREAD_COLOR)
+    x0, y0, x1, y1 = (int(v) for v in (fc.x0, fc.y0, fc.x1, fc.y1))
+    assert y1 + 10 > image.shape[0]  # the case: fer's crop leaves the frame
+    emotions, encoder = workers["describe"].emotions, workers["describe"].encoder
+    chain = emotions.predict([crop_face(image, (x0, y0, x1 - x0, y1 - y0))])[0]  # what the chain computes
+    np.testing.assert_array_equal(np.array(d.emotion_scores, np.float32), chain)
+    whole = encoder.encode(image, np.array([[x0, y0, x1, y1]]))[0]
+    np.testing.assert_array_equal(np.array(d.encoding, np.float32), whole)
+    crop = decode_crop(fc)
+    own = emotions.predict([crop_face(crop, (x0 - int(fc.crop_x0), y0 - int(fc.crop_y0), x1 - x0, y1 - y0))])[0]
+    assert np.abs(own - chain).max() > 1e-3  # without the frame's pad grey the scores would differ
+
+
+def _forged_png(width: int, height: int, idat: bytes) -> bytes:
+    """A PNG whose chunks are well formed and checksummed around image data that is not a zlib stream: it passes
+    the codec's checks (kind, size, CRCs) and fails only when decoded."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def test_a_crop_that_does_not_decode_is_refused_and_the_worker_goes_on(workers, zidane) -> None:
+    """Through the manager's core: the codec passes such a crop (its checksums match), describe refuses it with a
+    reason (the worker logs it), the manager counts the job failed, and the worker answers the next good job."""
+    from services.perception.pipeline import Pipeline
+
+    pipe = Pipeline()
+    for stage in codec.PERCEPTION_STAGES:
+        pipe.ready(stage, "0", 1)
+    pipe.frame(frame_of(zidane))
+    ((_, _, detect),) = pipe.dispatch()
+    pipe.result(workers["detect"].handle(detect))
+    ((_, _, face),) = pipe.dispatch()
+    faced = workers["face"].handle(face)
+    good = codec.FaceCrops()
+    good.CopyFrom(faced.faces)
+    fc = faced.faces.faces[0]
+    fc.image = _forged_png(int(fc.x1 - fc.crop_x0), int(fc.y1 - fc.crop_y0), b"not a zlib stream")
+    codec.validate(faced)  # well formed on the wire
+    pipe.result(faced)
+    ((stage, _, describe),) = pipe.dispatch()
+    out = workers["describe"].handle(describe)
+    assert stage == "describe" and "does not decode as a BGR image" in out.error and not out.described
+    codec.validate(out)
+    assert pipe.result(out) == [] and pipe.counts["describe"]["failed"] == 1 and pipe.totals["bad_frames"] == 1
+    assert len(workers["describe"].handle(job("describe", faces=good)).described) == 1
 
 
 @pytest.mark.parametrize("bad, words", [

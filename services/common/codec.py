@@ -20,7 +20,9 @@ do not pay for it.
 from __future__ import annotations
 
 import math
+import struct
 import sys
+import zlib
 from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -82,6 +84,10 @@ LinkRules = chaos_pb2.LinkRules
 
 _MODULES = (world_pb2, perception_pb2, db_pb2, fl_pb2, chaos_pb2)
 _JPEG_SOI = b"\xff\xd8\xff"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: Largest side of a face crop, px: a crop is cut from a frame, and frames past 8192 px are refused
+#: (``services.perception.detector.MAX_SIDE``); the bound keeps a forged header from asking for gigabytes.
+FACE_CROP_MAX_SIDE = 8192
 _BIG_ENDIAN = sys.byteorder == "big"
 
 
@@ -317,16 +323,68 @@ def _person_boxes(m: Any) -> str | None:
     return None
 
 
+def png_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of an 8-bit, 3-channel PNG (what ``cv2.imencode(".png")`` writes for a BGR image).
+
+    Raises ValueError naming the first thing wrong: not a PNG, another kind of PNG (grey, alpha, 16-bit,
+    palette), a side of 0 or over :data:`FACE_CROP_MAX_SIDE`, or a chunk cut short, with a bad checksum, or
+    after IEND. Every chunk's CRC is checked (zlib, ~10 us for a 12 KB crop), so a flipped or truncated
+    byte is refused here rather than by the decoder; only a forged, checksummed stream still fails there.
+    """
+    if not data.startswith(_PNG_SIGNATURE):
+        raise ValueError("not a PNG image")
+    pos, size, idat = len(_PNG_SIGNATURE), None, False
+    while True:
+        if pos + 12 > len(data):
+            raise ValueError("PNG cut short (no IEND)")
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        if end > len(data):
+            raise ValueError(f"PNG chunk {kind!r} cut short")
+        body = data[pos + 8:end - 4]
+        if zlib.crc32(kind + body) != struct.unpack_from(">I", data, end - 4)[0]:
+            raise ValueError(f"PNG chunk {kind!r} fails its checksum")
+        if size is None:
+            if kind != b"IHDR" or length != 13:
+                raise ValueError("PNG without IHDR first")
+            w, h, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", body)
+            if (depth, colour) != (8, 2) or compression or filtering or interlace > 1:
+                raise ValueError(f"PNG of bit depth {depth}, colour type {colour}: needs 8-bit RGB (type 2)")
+            if not (1 <= w <= FACE_CROP_MAX_SIDE and 1 <= h <= FACE_CROP_MAX_SIDE):
+                raise ValueError(f"PNG of {w}x{h} px (sides 1..{FACE_CROP_MAX_SIDE})")
+            size = (w, h)
+        idat |= kind == b"IDAT"
+        pos = end
+        if kind == b"IEND":
+            break
+    if not idat:
+        raise ValueError("PNG without image data")
+    if pos != len(data):
+        raise ValueError(f"{len(data) - pos} bytes after the PNG's IEND")
+    return size
+
+
 @validator(FaceCrops)
 def _face_crops(m: Any) -> str | None:
     for f in m.faces:
-        if not f.jpeg.startswith(_JPEG_SOI):
-            return f"track {f.track_id}: jpeg is not a JPEG image"
+        if f.format != FaceCrops.Face.PNG:
+            return f"track {f.track_id}: image format {f.format} is not PNG"
+        try:
+            w, h = png_size(f.image)
+        except ValueError as err:
+            return f"track {f.track_id}: image: {err}"
         reason = _box_problem(f.x0, f.y0, f.x1, f.y1)
         if reason is not None:
             return f"track {f.track_id}: {reason}"
+        if not _finite(f.crop_x0, f.crop_y0):
+            return f"track {f.track_id}: crop corner is not finite"
+        if not (f.crop_x0 <= f.x0 and f.crop_y0 <= f.y0 and f.x1 <= f.crop_x0 + w and f.y1 <= f.crop_y0 + h):
+            return (f"track {f.track_id}: face box ({f.x0}, {f.y0}, {f.x1}, {f.y1}) is not inside its {w}x{h} crop"
+                    f" at ({f.crop_x0}, {f.crop_y0})")
         if not _finite(f.ground_x, f.ground_y):
             return f"track {f.track_id}: ground position is not finite"
+        if not 0.0 <= f.pad_grey <= 255.0:
+            return f"track {f.track_id}: pad_grey {f.pad_grey} is not a grey level (0-255)"
     return None
 
 

@@ -172,10 +172,12 @@ def load_weights(path: str | Path | None = None) -> MiniXception:
     return model.eval()
 
 
-def crop_face(image: np.ndarray, box: Sequence[int], offsets: tuple[int, int] = FER_OFFSETS) -> np.ndarray:
+def crop_face(image: np.ndarray, box: Sequence[int], offsets: tuple[int, int] = FER_OFFSETS,
+              pad: float | None = None) -> np.ndarray:
     """The grey face crop ``fer`` feeds its net for a detector box ``(x, y, w, h)``: the box squared on its
     longer side, widened by ``offsets`` px, cut from the grey image padded by 40 px with the mean of its bottom
-    two rows (so a face at the border still gets its margin). Returns a grey uint8 crop for :meth:`predict`."""
+    two rows (so a face at the border still gets its margin). Returns a grey uint8 crop for :meth:`predict`.
+    ``pad`` overrides that grey: a crop cut from a frame (the bus's describe stage) pads as the frame would."""
     grey = _to_grey(image)
     x, y, w, h = (int(v) for v in box)
     if w <= 0 or h <= 0:
@@ -184,7 +186,7 @@ def crop_face(image: np.ndarray, box: Sequence[int], offsets: tuple[int, int] = 
         x, w = x - (h - w) // 2, h
     elif w > h:
         y, h = y - (w - h) // 2, w
-    mean = cv2.mean(grey[-2:])[0]
+    mean = cv2.mean(grey[-2:])[0] if pad is None else float(pad)
     padded = cv2.copyMakeBorder(grey, *(FER_PADDING,) * 4, cv2.BORDER_CONSTANT, value=(mean, mean, mean))
     x1, y1 = max(0, x - offsets[0] + FER_PADDING), max(0, y - offsets[1] + FER_PADDING)
     x2, y2 = x + w + offsets[0] + FER_PADDING, y + h + offsets[1] + FER_PADDING

@@ -1,5 +1,6 @@
 from . import world_pb2 as _world_pb2
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
@@ -39,9 +40,15 @@ class PersonBoxes(_message.Message):
 class FaceCrops(_message.Message):
     __slots__ = ("schema", "tick", "uav_id", "faces")
     class Face(_message.Message):
-        __slots__ = ("track_id", "jpeg", "x0", "y0", "x1", "y1", "ground_x", "ground_y", "crop_x0", "crop_y0", "encode", "confidence")
+        __slots__ = ("track_id", "image", "x0", "y0", "x1", "y1", "ground_x", "ground_y", "crop_x0", "crop_y0", "encode", "confidence", "format", "pad_grey")
+        class Format(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+            __slots__ = ()
+            FORMAT_UNSPECIFIED: _ClassVar[FaceCrops.Face.Format]
+            PNG: _ClassVar[FaceCrops.Face.Format]
+        FORMAT_UNSPECIFIED: FaceCrops.Face.Format
+        PNG: FaceCrops.Face.Format
         TRACK_ID_FIELD_NUMBER: _ClassVar[int]
-        JPEG_FIELD_NUMBER: _ClassVar[int]
+        IMAGE_FIELD_NUMBER: _ClassVar[int]
         X0_FIELD_NUMBER: _ClassVar[int]
         Y0_FIELD_NUMBER: _ClassVar[int]
         X1_FIELD_NUMBER: _ClassVar[int]
@@ -52,8 +59,10 @@ class FaceCrops(_message.Message):
         CROP_Y0_FIELD_NUMBER: _ClassVar[int]
         ENCODE_FIELD_NUMBER: _ClassVar[int]
         CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+        FORMAT_FIELD_NUMBER: _ClassVar[int]
+        PAD_GREY_FIELD_NUMBER: _ClassVar[int]
         track_id: int
-        jpeg: bytes
+        image: bytes
         x0: float
         y0: float
         x1: float
@@ -64,7 +73,9 @@ class FaceCrops(_message.Message):
         crop_y0: float
         encode: bool
         confidence: float
-        def __init__(self, track_id: _Optional[int] = ..., jpeg: _Optional[bytes] = ..., x0: _Optional[float] = ..., y0: _Optional[float] = ..., x1: _Optional[float] = ..., y1: _Optional[float] = ..., ground_x: _Optional[float] = ..., ground_y: _Optional[float] = ..., crop_x0: _Optional[float] = ..., crop_y0: _Optional[float] = ..., encode: _Optional[bool] = ..., confidence: _Optional[float] = ...) -> None: ...
+        format: FaceCrops.Face.Format
+        pad_grey: float
+        def __init__(self, track_id: _Optional[int] = ..., image: _Optional[bytes] = ..., x0: _Optional[float] = ..., y0: _Optional[float] = ..., x1: _Optional[float] = ..., y1: _Optional[float] = ..., ground_x: _Optional[float] = ..., ground_y: _Optional[float] = ..., crop_x0: _Optional[float] = ..., crop_y0: _Optional[float] = ..., encode: _Optional[bool] = ..., confidence: _Optional[float] = ..., format: _Optional[_Union[FaceCrops.Face.Format, str]] = ..., pad_grey: _Optional[float] = ...) -> None: ...
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
     UAV_ID_FIELD_NUMBER: _ClassVar[int]
