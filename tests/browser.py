@@ -13,6 +13,7 @@ import shutil
 import socket
 import subprocess
 import time
+from html.parser import HTMLParser
 from pathlib import Path
 
 import httpx
@@ -46,6 +47,43 @@ def dump_dom(url: str, profile: Path, budget_ms: int = 15000, timeout_s: float =
                           capture_output=True, text=True, timeout=timeout_s, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     return done.stdout, done.stderr
+
+
+class PageRefs(HTMLParser):
+    """Every URL a page references (src, href) and the text of every inline script."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.urls: list[str] = []
+        self.inline_scripts: list[str] = []
+        self.handlers: list[str] = []
+        self._in_script = False
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        self.urls += [attrs[a] for a in ("src", "href") if attrs.get(a)]
+        self.handlers += [a for a in attrs if a.startswith("on")]
+        if tag == "script":
+            self._in_script = "src" not in attrs
+            if self._in_script:
+                self.inline_scripts.append("")
+
+    def handle_endtag(self, tag):
+        if tag == "script":
+            self._in_script = False
+
+    def handle_data(self, data):
+        if self._in_script:
+            self.inline_scripts[-1] += data
+
+
+def policy(header: str) -> dict[str, list[str]]:
+    """A Content-Security-Policy header as {directive: [values]}."""
+    out = {}
+    for part in header.split(";"):
+        name, *values = part.split()
+        out[name] = values
+    return out
 
 
 def _free_port() -> int:

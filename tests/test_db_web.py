@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from html.parser import HTMLParser
 from urllib.parse import urljoin, urlsplit
 
 import httpx
 import pytest
-from browser import chromium, dump_dom
+from browser import PageRefs, chromium, dump_dom, policy
 from db_fixtures import AUTH, READER_TOKEN, bearer, populate, serve
 
 from services.db.api import create_app
@@ -23,47 +22,11 @@ def server(tmp_path_factory):
         yield url
 
 
-class _Refs(HTMLParser):
-    """Every URL a page references (src, href) and the text of every inline script."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.urls: list[str] = []
-        self.inline_scripts: list[str] = []
-        self.handlers: list[str] = []
-        self._in_script = False
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        self.urls += [attrs[a] for a in ("src", "href") if attrs.get(a)]
-        self.handlers += [a for a in attrs if a.startswith("on")]
-        if tag == "script":
-            self._in_script = "src" not in attrs
-            if self._in_script:
-                self.inline_scripts.append("")
-
-    def handle_endtag(self, tag):
-        if tag == "script":
-            self._in_script = False
-
-    def handle_data(self, data):
-        if self._in_script:
-            self.inline_scripts[-1] += data
-
-
-def _policy(header: str) -> dict[str, list[str]]:
-    out = {}
-    for part in header.split(";"):
-        name, *values = part.split()
-        out[name] = values
-    return out
-
-
 def test_docs_references_only_local_assets_that_answer(server):
     r = httpx.get(server + "/docs")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
     assert "http://" not in r.text and "https://" not in r.text and "//cdn" not in r.text
-    refs = _Refs()
+    refs = PageRefs()
     refs.feed(r.text)
     assert not any(s.strip() for s in refs.inline_scripts) and not refs.handlers  # no inline code at all
     assert len(refs.urls) >= 4, refs.urls  # the icon, the stylesheet, Swagger UI and its set-up
@@ -86,9 +49,9 @@ def test_docs_references_only_local_assets_that_answer(server):
     assert "Apache License" in (STATIC_DIR / "swagger" / "LICENSE").read_text()
 
 
-def test_docs_has_a_strict_content_security_policy(server):
+def test_docs_has_a_strict_content_securitypolicy(server):
     r = httpx.get(server + "/docs")
-    csp = _policy(r.headers["content-security-policy"])
+    csp = policy(r.headers["content-security-policy"])
     assert csp["default-src"] == ["'none'"] and csp["script-src"] == ["'self'"]  # no inline, no eval, no CDN
     assert csp["frame-ancestors"] == ["'none'"] and csp["base-uri"] == ["'none'"]
     assert not any(v.startswith(("http", "*")) for values in csp.values() for v in values)

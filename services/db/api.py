@@ -29,6 +29,7 @@ from sqlalchemy import text
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import sessionmaker
 
+from services.db import events as events_mod
 from services.db import routes_data, routes_models, web
 from services.db.auth import ROLES, AuthConfig
 from services.db.cache import ResponseCache
@@ -173,19 +174,23 @@ def _health_routes(app: FastAPI) -> None:
                 log.exception("stats() failed while rendering /metrics")
                 extra = {"stats_errors": 1}
         extra.update(request.app.state.cache_stats)
+        extra.update(request.app.state.events.stats())
         return Response(request.app.state.metrics.render(extra), media_type=CONTENT_TYPE)
 
 
 def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
                stats: Callable[[], dict] | None = None,
                ready: Callable[[], tuple[bool, str]] | None = None,
-               cors_origins: tuple[str, ...] = (), cache_s: float = 0.5, georef: Georef | None = None) -> FastAPI:
+               cors_origins: tuple[str, ...] = (), cache_s: float = 0.5, georef: Georef | None = None,
+               events: events_mod.EventHub | None = None) -> FastAPI:
     """The REST API over ``sessions`` for ``mission`` (the default of every ``?mission=``).
 
     ``stats`` feeds extra ``dreus_db_<key>`` gauges into ``/metrics``; ``ready`` is asked by ``/readyz``
     (``(False, reason)`` makes it 503); ``cors_origins`` opens CORS to exactly those origins;
     ``cache_s``: list responses may be served this old from memory (``cache.py``; 0: never);
-    ``georef``: where the grid lies on Earth, for the WGS84 exports (``geo.py``; default: null island).
+    ``georef``: where the grid lies on Earth, for the WGS84 exports (``geo.py``; default: null island);
+    ``events``: the hub ``/events`` streams from (``events.py``), which the ingestion publishes to (default:
+    a hub of the app's own, fed by its alert transitions only).
     """
     if not isinstance(auth, AuthConfig):
         raise TypeError("auth must be an AuthConfig (the API never starts without tokens)")
@@ -198,6 +203,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.state.sessions = sessions
     app.state.mission = mission
     app.state.georef = georef if georef is not None else Georef()
+    app.state.events = events if events is not None else events_mod.EventHub()
     app.state.auth = auth
     app.state.stats = stats
     app.state.ready = ready
@@ -207,6 +213,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.add_exception_handler(RequestValidationError, _invalid_request)
     app.include_router(routes_data.router)
     app.include_router(routes_models.router)
+    app.include_router(events_mod.router)
     _health_routes(app)
     web.add_pages(app)
     if cors_origins:

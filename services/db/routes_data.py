@@ -47,6 +47,7 @@ from services.db.schemas import (
     AlertOut,
     BuildingOut,
     CoverageOut,
+    MeOut,
     Page,
     ResolveBody,
     SightingOut,
@@ -351,7 +352,7 @@ _TRANSITIONS = {  # target state: (states it may come from, the state that is an
 
 
 def _transition(session: Session, mission: str, alert_id: int, principal: Principal, note: str | None,
-                target: str) -> Alert:
+                target: str, request: Request) -> Alert:
     sources, noop, survivor_status = _TRANSITIONS[target]
     for _ in range(len(ALERT_STATES)):  # states only move forward: a lost race is retried at most twice
         alert = session.get(Alert, alert_id, populate_existing=True)
@@ -376,26 +377,34 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
         session.execute(update(Survivor).where(Survivor.id == alert.survivor_id)
                         .values(status=survivor_status).execution_options(synchronize_session=False))
         session.commit()
+        request.app.state.events.publish("alert", {"id": alert_id, "mission": mission, "state": target,
+                                                   "by": principal.name})
         return session.get(Alert, alert_id, populate_existing=True)
     raise HTTPException(409, detail=f"alert {alert_id} changed concurrently; retry")
 
 
-@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"], responses=errors(404, 409, 413),
+@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"], responses=errors(400, 404, 409, 413),
              summary="Acknowledge an open alert (responder); again without a note or with the same note: "
                      "a no-op; with a different note: 409")
-def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
+def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId, request: Request,
               body: Annotated[AckBody | None, Body()] = None) -> AlertOut:
     return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
-                                               "acknowledged"))
+                                               "acknowledged", request))
 
 
 @router.post("/alerts/{alert_id}/resolve", response_model=AlertOut, tags=["alerts"],
-             responses=errors(404, 409, 413),
+             responses=errors(400, 404, 409, 413),
              summary="Resolve an open or acknowledged alert (responder)")
-def resolve_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId,
+def resolve_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId, request: Request,
                   body: Annotated[ResolveBody | None, Body()] = None) -> AlertOut:
     return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
-                                               "resolved"))
+                                               "resolved", request))
+
+
+@router.get("/me", response_model=MeOut, tags=["auth"],
+            summary="Who this token is: its name and role (what the console shows and enables)")
+async def whoami(principal: Reader) -> MeOut:
+    return MeOut(name=principal.name, role=principal.role)
 
 
 @router.get("/uavs", response_model=Page[UavOut], tags=["uavs"], summary="Each UAV's last reported state")

@@ -72,9 +72,11 @@ _BODY_DOC = {"requestBody": {"required": True, "description": "the model's bytes
             responses=errors(409, 413),
             summary="Upload a new version of a model (admin)")
 def put_model(name: ModelName, principal: Admin, upload: Annotated[_Upload, Depends(_model_body)],
-              session: Db) -> ModelOut:
+              session: Db, request: Request) -> ModelOut:
     try:
-        return _store(name, principal, upload, session)
+        out = _store(name, principal, upload, session)
+        request.app.state.events.publish("model", {"name": out.name, "version": out.version}, role="admin")
+        return out
     finally:
         del upload
         release_freed_memory()

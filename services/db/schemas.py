@@ -139,6 +139,11 @@ class ModelOut(_Out):
     created_by: str
 
 
+class MeOut(BaseModel):
+    name: str = Field(description="the token's name (recorded on acknowledgements)")
+    role: str = Field(description="reader, responder or admin")
+
+
 class ErrorOut(BaseModel):
     """Every error's body: a reason a person can read, or (422) the list of what failed validation."""
 
@@ -147,7 +152,7 @@ class ErrorOut(BaseModel):
 
 def errors(*codes: int) -> dict[int, dict]:
     """OpenAPI ``responses`` for these error statuses, each with the one error body."""
-    text = {400: "the request cannot be answered as asked (the reason says how to narrow it)",
+    text = {400: "the request cannot be answered as asked, or its body cannot be parsed (the reason says which)",
             401: "no token, or an unknown one (WWW-Authenticate: Bearer)", 403: "the token's role is too low",
             404: "no such row in this mission", 409: "the row's state forbids it (retry or read it first)",
             413: "the body is over the size limit", 422: "a parameter or the body is invalid",

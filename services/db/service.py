@@ -30,10 +30,11 @@ from services.common.logs import event, get_logger
 from services.common.process import shutdown_event
 from services.db import admit
 from services.db.engine import check_url, open_db
+from services.db.events import EventHub
 from services.db.geo import Georef
 from services.db.http_guard import ConnectionLimits
 from services.db.identify import MatchConfig
-from services.db.ingest import Ingestor, MissionInfo, Write
+from services.db.ingest import _STATUS, Ingestor, MissionInfo, Write
 
 ACK_CHUNK = 1000  # write ids per Ack message
 
@@ -80,6 +81,7 @@ class DbService:
         self._stop = threading.Event()
         self._writer: threading.Thread | None = None
         self._mission = ""
+        self.events: EventHub | None = None  # the REST API's /events hub: told what each batch changed
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -148,14 +150,42 @@ class DbService:
                     time.sleep(0.2)
                 else:
                     self._ack(acks)
+                    self._announce(batch)
             if time.monotonic() - last_refresh >= self.cfg.refresh_s:
                 last_refresh = time.monotonic()
                 try:
-                    self.ingest.refresh(self.world_time_s)
+                    raised = self.ingest.refresh(self.world_time_s)
                 except Exception as exc:  # noqa: BLE001
                     event(self.log, "priority refresh failed", error=f"{type(exc).__name__}: {exc}")
+                else:
+                    if self.events is not None and self.events.subscribers and len(self.ingest.survivors):
+                        self.events.publish("survivors")  # priorities re-scored (time since last seen grew)
+                        if raised:
+                            self.events.publish("alerts")
             if self._stop.is_set() and self.queue.empty():
                 return
+
+    def _announce(self, batch: list[Write]) -> None:
+        """Tell the open /events streams what this batch changed (nothing to do when none is open)."""
+        hub = self.events
+        if hub is None or not hub.subscribers:
+            return
+        kinds = {w.kind for w in batch}
+        if "sighting" in kinds:
+            hub.publish("survivors")
+            hub.publish("alerts")
+        for kind, name in (("cells", "coverage"), ("damage", "damage")):
+            if kind in kinds:
+                hub.publish(name)
+        if "state" in kinds:
+            latest: dict[int, codec.UavState] = {}
+            for w in batch:
+                st = w.msg
+                if w.kind == "state" and (st.uav_id not in latest or st.tick >= latest[st.uav_id].tick):
+                    latest[st.uav_id] = st
+            hub.publish("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
+                                           "status": _STATUS.get(st.status, "unknown")}
+                                          for st in sorted(latest.values(), key=lambda s: s.uav_id)]})
 
     def _take(self) -> list[Write]:
         try:
@@ -219,6 +249,19 @@ def bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _server(config, hub: EventHub):  # uvicorn is imported lazily, so the class is made here
+    """uvicorn's Server that ends the /events streams first when it shuts down (an open stream would
+    hold the shutdown until ``timeout_graceful_shutdown``)."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets=None) -> None:
+            hub.close()
+            await super().shutdown(sockets)
+
+    return Server(config)
+
+
 def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
     """Serve until SIGTERM / SIGINT (uvicorn's handlers), then drain the queue and close the bus."""
     import uvicorn
@@ -228,6 +271,7 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
 
     auth = AuthConfig.load(cfg.tokens or None)  # no tokens: refuse to start (ConfigError, exit 2)
     service = DbService(cfg)
+    service.events = hub = EventHub()
     sock = bind(cfg.host, cfg.port)
     bus = Bus(bus_cfg, "db", 0) if cfg.bus else None
     try:
@@ -235,15 +279,17 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
             bus.open()
         service.start(bus, bus_cfg.mission)
         app = create_app(service.sessions, service.mission, auth, stats=service.stats, ready=service.ready,
-                         cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000, georef=cfg.georef)
+                         cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000, georef=cfg.georef,
+                         events=hub)
         port = sock.getsockname()[1]
         print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
                           "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
         limits = cfg.connections
         protocol = limits.protocol()
         service.http_refused = protocol.refused  # on /metrics as dreus_db_http_refused_<reason>
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False, http=protocol,
-                                               timeout_keep_alive=limits.keepalive_s))
+        server = _server(uvicorn.Config(app, log_level="warning", access_log=False, http=protocol,
+                                        timeout_keep_alive=limits.keepalive_s, timeout_graceful_shutdown=5),
+                         hub)
         # uvicorn handles SIGTERM / SIGINT while it serves, then re-raises the signal to the handler that was
         # there before: this one only records it, so the queue is drained and the process exits 0
         if not shutdown_event().is_set():  # a SIGTERM during start-up: stop without serving

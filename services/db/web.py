@@ -1,4 +1,14 @@
-"""The database's pages for people: the OpenAPI page at ``/docs``, served offline.
+"""The database's pages for people: the rescue console at ``/`` and the OpenAPI page at ``/docs``, offline.
+
+The console (``static/console/``: one HTML page, one script, one stylesheet, no framework) asks for a
+token, keeps it in the tab's ``sessionStorage`` (never in a URL, never in ``localStorage``), and shows
+from the REST API: a canvas map of the grid (cells by how long since they were seen, buildings by
+damage severity, UAVs and their trails, survivors coloured by priority, open alerts ringed), the active
+alerts most urgent first with acknowledge / resolve and a note (disabled, with the reason, for a
+reader), the survivors most urgent first, a survivor's panel with its sightings over time, and the
+mission's health (``/readyz``, ``/metrics``: ingest queue, rate, refusals). It refetches only when
+``/events`` (``events.py``) says something changed: no polling loop. Every text from the database
+(alert notes above all) goes into the page by ``textContent``, never as HTML.
 
 FastAPI's own ``/docs`` loads Swagger UI's script and styles from a public CDN, so on a ground station
 cut off from the internet (as after a collapse) it is a blank page. Here every asset ships in the
@@ -32,6 +42,9 @@ from starlette.types import Scope
 STATIC_DIR = Path(__file__).with_name("static")
 STATIC_URL = "/static"
 
+#: the console's policy: nothing inline at all, nothing from another origin
+CONSOLE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
+               "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 #: the policy of ``/docs``: Swagger UI's React rendering sets inline styles, nothing else is relaxed
 DOCS_CSP = ("default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
             "font-src 'self'; connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
@@ -66,7 +79,7 @@ class _Assets(StaticFiles):
 
 
 def add_pages(app: FastAPI) -> None:
-    """``/docs`` (Swagger UI, offline) and ``/static/`` (the vendored assets) on ``app``.
+    """``/`` (the rescue console), ``/docs`` (Swagger UI, offline) and ``/static/`` (their assets) on ``app``.
 
     ``app`` must have been made with ``docs_url=None`` (FastAPI's own page would load from a CDN).
     The paths are relative (``static/...``, ``openapi.json``), so the page also works behind a proxy
@@ -80,5 +93,11 @@ def add_pages(app: FastAPI) -> None:
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:
         return HTMLResponse(html, headers={**PAGE_HEADERS, "Content-Security-Policy": DOCS_CSP})
+
+    console = (STATIC_DIR / "console" / "index.html").read_text()
+
+    @app.get("/", include_in_schema=False)
+    def console_page() -> HTMLResponse:
+        return HTMLResponse(console, headers={**PAGE_HEADERS, "Content-Security-Policy": CONSOLE_CSP})
 
     app.mount(STATIC_URL, _Assets(directory=STATIC_DIR), name="static")
