@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -251,18 +250,22 @@ def test_batched_world_renders_the_agents_own_world():
         Camera(CameraConfig(), cfg.replace(size_x=13), 7).render(batch, 0)
 
 
-def test_a_frame_renders_and_encodes_fast():
+def test_every_frame_encodes_to_a_jpeg_of_its_size_and_warm_caches_change_no_pixel():
+    """The render speed is a benchmark figure (``render_ms`` in bench/results/perception.json), not an
+    assert; here: what the caches (textures per altitude, scaled sprites) hand back is what a cold
+    render draws, and every UAV's frame encodes to a JPEG that decodes at the frame's size."""
+    import cv2
+
     w = make_world("small", seed=2, survivors=300, debris=40)
-    cam = Camera(CameraConfig(), w.cfg, 2)
-    for u in range(w.n_agents):  # warm the caches (textures per altitude, scaled sprites)
-        cam.encode(cam.render(w, u)[0])
-    times = []
-    for _ in range(3):
-        for u in range(w.n_agents):
-            t = time.perf_counter()
-            cam.encode(cam.render(w, u)[0])
-            times.append(time.perf_counter() - t)
-    assert np.median(times) < 0.05  # ~5-10 ms on the project's 2-core machines; generous against noisy CI
+    cold = Camera(CameraConfig(), w.cfg, 2)
+    frames = [cold.render(w, u)[0] for u in range(w.n_agents)]
+    for u, frame in enumerate(frames):
+        np.testing.assert_array_equal(cold.render(w, u)[0], frame)  # warm, same pixels
+        np.testing.assert_array_equal(Camera(CameraConfig(), w.cfg, 2).render(w, u)[0], frame)  # a fresh camera
+        jpeg = cold.encode(frame)
+        decoded = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert decoded.shape == frame.shape
+        assert np.abs(decoded.astype(int) - frame.astype(int)).mean() < 8  # a JPEG of this frame, not another
 
 
 def test_sprites_come_from_installed_packages():
