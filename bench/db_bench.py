@@ -15,7 +15,10 @@ a durable outbox, resent until acked). The bench polls the database's /metrics t
    to 200 requests/s (wrk's ``delay()`` per connection), on the database now holding 100,000
    sightings; again while 1,000 sightings/s are being ingested; unpaced, for capacity; and paced
    against a second, REST-only process on the same file with the list cache off (every request a
-   query: what the cache buys).
+   query: what the cache buys);
+5. consoles: a peak burst with no console connected, then the same burst with 50 rescue consoles on
+   ``/events``, each refetching what the console page refetches when told something changed (all
+   survivors as GeoJSON, the active alerts), at most every 400 ms: how much they slow ingestion.
 """
 
 from __future__ import annotations
@@ -92,6 +95,66 @@ class Metrics(threading.Thread):
                               "queue": m.get("dreus_db_queue_depth", 0),
                               "duplicates": m.get("dreus_db_duplicates", 0),
                               "survivors": m.get("dreus_db_survivors", 0)})
+
+
+class Consoles:
+    """``n`` rescue consoles: each holds an ``/events`` stream and refetches like the page does: every
+    survivor (GeoJSON) at first and every 30 s, in between those seen since the newest it holds, and
+    the active alerts."""
+
+    ALERTS = "/alerts?state=open&state=acknowledged&limit=200&sort=-priority"
+
+    def __init__(self, url: str, n: int) -> None:
+        self.url, self.n = url, n
+        self.clients = [httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
+                        for _ in range(n)]
+        self.hello = threading.Semaphore(0)
+        self.counts: Counter = Counter()
+        self.threads = [threading.Thread(target=self._run, args=(c,), daemon=True) for c in self.clients]
+
+    def _survivors(self, client: httpx.Client, state: dict) -> int:
+        if state.get("since") is None or time.monotonic() - state["full_at"] > 30.0:
+            r = client.get("/survivors?format=geojson")
+            seen = [f["properties"]["last_seen_s"] for f in r.json()["features"]] if r.status_code == 200 else []
+            state["full_at"] = time.monotonic()
+        else:
+            r = client.get(f"/survivors?since={state['since']}&sort=-last_seen&limit=500")
+            seen = [s["last_seen_s"] for s in r.json()["items"]] if r.status_code == 200 else []
+        state["since"] = max([*seen, state.get("since") or 0.0])
+        return r.status_code
+
+    def _run(self, client: httpx.Client) -> None:
+        last, state = 0.0, {}
+        try:
+            with client.stream("GET", "/events") as r:
+                for line in r.iter_lines():
+                    if not line.startswith("event: "):
+                        continue
+                    kind = line[7:]
+                    self.counts[kind] += 1
+                    if kind == "hello":
+                        self.hello.release()
+                    elif kind in ("survivors", "alerts", "alert") and time.monotonic() - last >= 0.4:
+                        last = time.monotonic()
+                        for code in (self._survivors(client, state), client.get(self.ALERTS).status_code):
+                            self.counts["refetch_ok" if code == 200 else "refetch_bad"] += 1
+        except (httpx.HTTPError, RuntimeError):  # closed by stop()
+            pass
+
+    def start(self, timeout_s: float = 60.0) -> None:
+        for t in self.threads:
+            t.start()
+        deadline = time.monotonic() + timeout_s
+        for _ in range(self.n):  # every console has its stream open before the burst
+            if not self.hello.acquire(timeout=max(deadline - time.monotonic(), 0.01)):
+                raise RuntimeError(f"only {self.counts['hello']} of {self.n} consoles connected")
+
+    def stop(self) -> dict:
+        for c in self.clients:
+            c.close()
+        for t in self.threads:
+            t.join(10)
+        return dict(self.counts)
 
 
 def feed(router: str, tmp: Path, ident: str, count: int, rate: float, survivors: int, t0: float) -> dict:
@@ -248,6 +311,9 @@ def summary(report: dict) -> Table:
     t.add_row("sustained: sent / applied per s", f"{ing['sustained']['rate']} / {ing['sustained']['applied_per_s']}")
     t.add_row("sustained: last applied after the last send", f"{ing['sustained']['ack_lag_s']} s")
     t.add_row("peak: applied per s", f"{ing['peak']['applied_per_s']}")
+    t.add_row("burst with 0 / 50 consoles: applied per s",
+              f"{ing['peak_0_consoles']['applied_per_s']} / {ing['peak_50_consoles']['applied_per_s']}"
+              f" ({ing['consoles_slowdown_pct']} % slower)")
     idn = report["identification"]
     t.add_row("identification: purity / survivors per person", f"{idn['purity']} / {idn['survivors_per_person']}")
     for k, v in report["rest"].items():
@@ -320,6 +386,27 @@ def main(argv: list[str] | None = None) -> int:
                 raw.stop()
             for k, v in report["rest"].items():
                 log.log(f"REST {k}: {v}")
+            burst = 1000 if a.quick else 20_000  # the same burst, without and then with 50 consoles on /events
+            for name, n, ident in (("peak_0_consoles", 0, "3"), ("peak_50_consoles", 50, "4")):
+                consoles = Consoles(url, n)
+                consoles.start()
+                try:
+                    ph = phase(name, metrics, t0, lambda i=ident, w=world_t: feed(endpoint, tmp, i, burst, 0.0,
+                                                                               people, w))
+                except RuntimeError as exc:  # the feed gave up waiting for its acks: the consoles swamped the db
+                    ph = {"failed": str(exc)[-300:], "applied_per_s": None}
+                    log.log(f"{name}: {ph}")
+                finally:
+                    seen = consoles.stop()
+                ph["console_events"] = seen
+                world_t += burst / 1000.0
+                ph["polled_per_s"] = ph.pop("applied_per_s")
+                ph.update(applied_rate(tmp / "db.sqlite", set(truth(tmp, ident))), consoles=n)
+                report["ingest"][name] = ph
+            alone, crowded = (report["ingest"][k] for k in ("peak_0_consoles", "peak_50_consoles"))
+            r0, r50 = alone["applied_per_s"], crowded["applied_per_s"]
+            report["ingest"]["consoles_slowdown_pct"] = (
+                round(100 * (1 - r50 / r0), 1) if r0 and r50 and "failed" not in crowded else None)
             metrics.stop.set()
             report["series"] = metrics.rows
         finally:
@@ -331,7 +418,10 @@ def main(argv: list[str] | None = None) -> int:
             sus["rate"] >= 0.98 * TARGET_INGEST and (sus["applied_per_s"] or 0) >= 0.98 * TARGET_INGEST
             and sus["ack_lag_s"] < 2.0),
         f"GET /survivors p99 < {TARGET_P99_MS:g} ms at {TARGET_RPS:g} req/s": None if a.quick or "p99_ms" not in rest
-        else bool(rest["p99_ms"] < TARGET_P99_MS and rest["rps"] >= 0.95 * TARGET_RPS and not rest["non2xx"])}
+        else bool(rest["p99_ms"] < TARGET_P99_MS and rest["rps"] >= 0.95 * TARGET_RPS and not rest["non2xx"]),
+        "50 consoles slow ingestion by at most 10 %": None if a.quick else (
+            False if "failed" in report["ingest"]["peak_50_consoles"] or report["ingest"]["consoles_slowdown_pct"]
+            is None else bool(report["ingest"]["consoles_slowdown_pct"] <= 10.0))}
     report["targets_note"] = "from the issue; not judged with --quick"
     report["machine"]["loadavg_1m_end"] = os.getloadavg()[0]
     return finish(report, a.out, "db.png", plot, summary, t_start)

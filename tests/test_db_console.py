@@ -161,23 +161,32 @@ def test_a_stream_that_falls_behind_is_told_to_resync():
     assert dropped == 6 and kept == [6, 7, 8, 9]  # the oldest went; the stream sends resync before the next
 
 
-def test_the_writer_announces_what_a_batch_changed():
+def test_the_writer_announces_what_changed_at_most_once_a_second():
     hub = EventHub()
     sent = []
     hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
     hub._subs = {object()}  # someone is listening
+    svc = DbService.__new__(DbService)  # only the announcing state, no database or bus
+    svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
+        set(), {}, 0.0
     states = [codec.UavState(uav_id=2, tick=5, x=1, y=2, z=1), codec.UavState(uav_id=2, tick=7, x=3, y=4, z=2),
               codec.UavState(uav_id=1, tick=6, x=0, y=0, z=1), codec.UavState(uav_id=2, tick=6, x=9, y=9, z=1)]
     batch = [SimpleNamespace(kind="state", msg=s) for s in states] + [SimpleNamespace(kind="cells", msg=None)]
-    DbService._announce(SimpleNamespace(events=hub), batch)
-    kinds = [k for k, _ in sent]
-    assert "coverage" in kinds and "survivors" not in kinds and "damage" not in kinds
-    (uavs,) = [d for k, d in sent if k == "uavs"]
-    got = [(u["uav_id"], u["tick"], u["x"], u["y"], u["z"]) for u in uavs["uavs"]]
+    svc._note_changes(batch)
+    svc._announce(now=10.0)
+    assert [k for k, _ in sent] == ["coverage", "uavs"]
+    got = [(u["uav_id"], u["tick"], u["x"], u["y"], u["z"]) for u in sent[1][1]["uavs"]]
     assert got == [(1, 6, 0, 0, 1), (2, 7, 3, 4, 2)]  # each UAV's latest tick, in id order
     sent.clear()
-    DbService._announce(SimpleNamespace(events=hub), [SimpleNamespace(kind="sighting", msg=None)])
+    for _ in range(5):  # five batches of sightings within the second: nothing yet, then one announcement
+        svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+        svc._announce(now=10.5)
+    assert sent == []
+    svc._announce(now=11.0)
     assert [k for k, _ in sent] == ["survivors", "alerts"]
+    sent.clear()
+    svc._announce(now=13.0)
+    assert sent == []  # nothing changed since
 
 
 # ---------------------------------------------------------------- in a real browser (Debian's Chromium)
@@ -220,7 +229,9 @@ def test_the_console_in_chromium_live_updates_roles_and_escaped_notes(env, brows
 
     # pushed, no reload: a new survivor and a new UAV appear once the hub says so
     with env.sessions() as s:
-        s.execute(insert(Survivor), [{**env.data.survivors[0], "id": 99_001, "x": 3.0, "y": 4.0, "priority": 0.99}])
+        newest = max(x["last_seen_s"] for x in env.data.survivors)  # a survivor just seen: after every other
+        s.execute(insert(Survivor), [{**env.data.survivors[0], "id": 99_001, "x": 3.0, "y": 4.0, "priority": 0.99,
+                                      "last_seen_s": newest + 10.0}])
         s.execute(insert(Uav), [{"mission": "m1", "uav_id": 42, "tick": 501, "episode": 1, "x": 5, "y": 5, "z": 2,
                                  "status": "flying", "collisions": 0, "reward": 0.0}])
         s.commit()

@@ -14,6 +14,10 @@ with their event since they change every tick. Events (``event:`` name, JSON ``d
 - ``model`` ``{name, version}``: a model was uploaded, **admins only** (the role filter);
 - ``resync`` ``{}``: this stream fell behind and events were dropped: refetch everything.
 
+The ingestion announces at most once every ``announce_s`` (1 s; ``dreus db serve --announce-s``) what
+the batches since the last announcement changed, so a stream of batches costs the consoles one
+refetch a second, not one a batch, and the list cache answers all of them but the first.
+
 Threads: the ingestion's writer thread calls :meth:`EventHub.publish`; each subscriber is an
 ``asyncio.Queue`` on the server's event loop, filled with ``call_soon_threadsafe``, so publishing
 never blocks the writer on a slow console. A subscriber's queue is bounded: when it is full the

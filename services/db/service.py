@@ -53,6 +53,7 @@ class DbServiceConfig:
     batch_wait_ms: int = setting(50, 0, 60_000, doc="wait this long for a batch to fill")
     queue_max: int = setting(200_000, 1, 10_000_000, doc="queued writes before new ones are refused")
     refresh_s: float = setting(2.0, 0.05, 3600.0, doc="re-score priorities this often")
+    announce_s: float = setting(1.0, 0.0, 60.0, doc="tell /events streams what changed at most this often")
     cache_ms: int = setting(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
     georef: Georef = field(default_factory=Georef)  # where the grid lies on Earth (the WGS84 exports)
@@ -81,7 +82,10 @@ class DbService:
         self._stop = threading.Event()
         self._writer: threading.Thread | None = None
         self._mission = ""
-        self.events: EventHub | None = None  # the REST API's /events hub: told what each batch changed
+        self.events: EventHub | None = None  # the REST API's /events hub: told what the batches changed
+        self._changed: set[str] = set()  # kinds changed since they were last announced
+        self._uav_states: dict[int, codec.UavState] = {}  # the latest state of each UAV not yet announced
+        self._announced_at = 0.0
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -150,7 +154,7 @@ class DbService:
                     time.sleep(0.2)
                 else:
                     self._ack(acks)
-                    self._announce(batch)
+                    self._note_changes(batch)
             if time.monotonic() - last_refresh >= self.cfg.refresh_s:
                 last_refresh = time.monotonic()
                 try:
@@ -158,34 +162,48 @@ class DbService:
                 except Exception as exc:  # noqa: BLE001
                     event(self.log, "priority refresh failed", error=f"{type(exc).__name__}: {exc}")
                 else:
-                    if self.events is not None and self.events.subscribers and len(self.ingest.survivors):
-                        self.events.publish("survivors")  # priorities re-scored (time since last seen grew)
-                        if raised:
-                            self.events.publish("alerts")
+                    if len(self.ingest.survivors):
+                        self._changed.add("survivors")  # priorities re-scored (time since last seen grew)
+                    if raised:
+                        self._changed.add("alerts")
+            self._announce()
             if self._stop.is_set() and self.queue.empty():
                 return
 
-    def _announce(self, batch: list[Write]) -> None:
-        """Tell the open /events streams what this batch changed (nothing to do when none is open)."""
-        hub = self.events
-        if hub is None or not hub.subscribers:
+    def _note_changes(self, batch: list[Write]) -> None:
+        """Remember what an applied batch changed, for the next announcement."""
+        if self.events is None or not self.events.subscribers:
             return
         kinds = {w.kind for w in batch}
         if "sighting" in kinds:
-            hub.publish("survivors")
-            hub.publish("alerts")
-        for kind, name in (("cells", "coverage"), ("damage", "damage")):
-            if kind in kinds:
-                hub.publish(name)
-        if "state" in kinds:
-            latest: dict[int, codec.UavState] = {}
-            for w in batch:
-                st = w.msg
-                if w.kind == "state" and (st.uav_id not in latest or st.tick >= latest[st.uav_id].tick):
-                    latest[st.uav_id] = st
+            self._changed |= {"survivors", "alerts"}
+        self._changed |= {name for kind, name in (("cells", "coverage"), ("damage", "damage")) if kind in kinds}
+        for w in batch:
+            st = w.msg
+            if w.kind == "state" and (st.uav_id not in self._uav_states or st.tick >= self._uav_states[st.uav_id].tick):
+                self._uav_states[st.uav_id] = st
+
+    def _announce(self, now: float | None = None) -> None:
+        """Tell the open /events streams what changed, at most every ``announce_s``: fifty consoles then
+        refetch once a second, not once a batch, and the list cache answers all but the first."""
+        hub = self.events
+        now = time.monotonic() if now is None else now
+        if hub is None or not (self._changed or self._uav_states) or now - self._announced_at < self.cfg.announce_s:
+            return
+        self._announced_at = now
+        if not hub.subscribers:  # nobody to tell
+            self._changed.clear()
+            self._uav_states.clear()
+            return
+        for kind in ("survivors", "alerts", "coverage", "damage"):
+            if kind in self._changed:
+                hub.publish(kind)
+        if self._uav_states:
             hub.publish("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
                                            "status": _STATUS.get(st.status, "unknown")}
-                                          for st in sorted(latest.values(), key=lambda s: s.uav_id)]})
+                                          for st in sorted(self._uav_states.values(), key=lambda s: s.uav_id)]})
+        self._changed.clear()
+        self._uav_states.clear()
 
     def _take(self) -> list[Write]:
         try:
@@ -334,7 +352,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     option("tokens", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
     option("cors", nargs="+", type=str, metavar="ORIGIN", help="browser origins allowed (none by default)")
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
-    for name in ("batch_max", "batch_wait_ms", "queue_max", "refresh_s", "cache_ms"):
+    for name in ("batch_max", "batch_wait_ms", "queue_max", "refresh_s", "announce_s", "cache_ms"):
         option(name)
     limit = functools.partial(add_field_option, s, ConnectionLimits)
     limit("header_timeout_s", "--header-timeout", metavar="S",

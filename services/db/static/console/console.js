@@ -10,8 +10,9 @@
   const S = {
     token: null, me: null, survivors: [], alerts: [], uavs: [], damage: [], coverage: null,
     trails: new Map(), selected: null, stream: null, now: 0, pending: new Set(), timer: null,
-    lastMetrics: null, healthAt: 0,
+    lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0,
   };
+  const FULL_EVERY_MS = 30000; // all survivors re-read this often (priorities are re-scored without a sighting)
   const TRAIL = 40; // positions kept per UAV
 
   // ---------- small helpers ----------
@@ -84,6 +85,8 @@
     if (S.stream) { S.stream.abort(); S.stream = null; }
     S.trails.clear();
     S.selected = null;
+    S.byId = new Map();
+    S.since = null;
     $("app-view").hidden = true;
     $("login-view").hidden = false;
     $("logout").hidden = true;
@@ -169,10 +172,21 @@
   }
 
   // ---------- loading ----------
+  // every survivor (the GeoJSON export) at first and every 30 s; in between only those seen since the
+  // newest one held: fifty consoles on 5,000 survivors must not each download them all every second
   async function loadSurvivors() {
-    const fc = await api("survivors?format=geojson");
-    S.survivors = fc.features.map((f) => f.properties);
+    if (S.since === null || Date.now() - S.fullAt > FULL_EVERY_MS) {
+      const fc = await api("survivors?format=geojson");
+      S.byId = new Map(fc.features.map((f) => [f.properties.id, f.properties]));
+      S.fullAt = Date.now();
+    } else {
+      const page = await api(`survivors?since=${S.since}&sort=-last_seen&limit=500`);
+      if (page.total > page.items.length) { S.since = null; return loadSurvivors(); } // too many: read all
+      for (const s of page.items) S.byId.set(s.id, s);
+    }
+    S.survivors = Array.from(S.byId.values()).sort((a, b) => b.priority - a.priority || a.id - b.id);
     S.now = S.survivors.reduce((m, s) => Math.max(m, s.last_seen_s), S.now);
+    S.since = S.survivors.length ? S.now : 0;
     renderSurvivors();
     if (S.selected !== null) loadDetail(S.selected).catch(() => {});
   }
