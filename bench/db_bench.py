@@ -114,8 +114,10 @@ class Consoles:
 
     def _survivors(self, client: httpx.Client, state: dict) -> int:
         if state.get("since") is None or time.monotonic() - state["full_at"] > 30.0:
-            r = client.get("/survivors?format=geojson")
-            seen = [f["properties"]["last_seen_s"] for f in r.json()["features"]] if r.status_code == 200 else []
+            r = client.get("/survivors?format=geojson")  # downloaded, not parsed: a browser parses on its own CPU,
+            if r.status_code == 200:  # and here the consoles share the database's two cores
+                r = client.get("/survivors?sort=-last_seen&limit=1")  # the newest, to go on from
+            seen = [s["last_seen_s"] for s in r.json()["items"]] if r.status_code == 200 else []
             state["full_at"] = time.monotonic()
         else:
             r = client.get(f"/survivors?since={state['since']}&sort=-last_seen&limit=500")
