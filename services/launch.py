@@ -309,13 +309,49 @@ class LaunchHook:
         """Every service has stopped."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that the same clean-up stops every service."""
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_mission():
+    """While the mission runs, SIGTERM (what ``kill``, systemd and ``docker stop`` send) raises
+    ``Terminated`` in the main thread instead of ending the launcher at once: otherwise the
+    router, the database and every UAV process it started would be left running."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_term(signum: int, frame: object) -> None:
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = None) -> int:
+    """Run a mission to its end (exit code 0), or stop every process it started on a failure (1),
+    Ctrl-C (130) or SIGTERM (143)."""
+    services: list[Service] = []
+    closers: list[Callable[[], None]] = []  # the spares and the bus session, once made
+    with _sigterm_stops_the_mission():
+        try:
+            return _up(m, console or Console(), hook, services, closers)
+        except KeyboardInterrupt as stop:  # during start-up; later ones are handled by _up itself
+            for close in [*reversed(closers), *(s.stop for s in reversed(services))]:
+                close()
+            return 143 if isinstance(stop, Terminated) else 130
+
+
+def _up(m: Mission, console: Console, hook: LaunchHook | None, services: list[Service],
+        closers: list[Callable[[], None]]) -> int:
     from services.env.config import load_scenario
 
-    console = console or Console()
     world = load_scenario(m.scenario, **({"uavs": m.uavs} if m.uavs else {}))
     m.out.mkdir(parents=True, exist_ok=True)
-    services: list[Service] = []
     if not m.router:
         router_svc, m.router = start_router(m.out)
         services.append(router_svc)
@@ -326,13 +362,14 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
             s.argv = hook.command(s.name, s.argv)
     db_url = ""
     for s in planned:
+        services.append(s)  # before it starts: an interrupt from here on stops it
         if s.name == "db":
             db_url = start_db(s, m.out)
             console.print(f"swarm database: {db_url}/docs (tokens in {m.out / 'tokens.yaml'} unless DREUS_DB_TOKENS)")
         else:
             s.start()
-    services += planned
     spares = SparePool(m.out / "spares.log")
+    closers.append(spares.close)
     for s in services:
         spares.prime(s.spare)
     from services.common import codec
@@ -340,6 +377,7 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
 
     # the mission as the swarm sees it: rounds from the bus, episodes from the env's stdout
     rounds, watch = Rounds(), Bus(BusConfig(mission=m.mission, connect=(m.router,)), "launcher", "0").open()
+    closers.append(watch.close)
     watch.subscribe(watch.keys.fl_global, codec.GlobalModel, rounds.on_global)
     if hook:
         hook.started({s.name: s for s in [*services, env]}, db_url)
@@ -352,8 +390,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
         with console.status("perception: loading the models"):
             if not seen.wait_ready(timeout_s=120.0):
                 console.print("perception: not every stage is up after 120 s; starting the mission anyway")
-    env.start(stdout=subprocess.PIPE)
     services.append(env)
+    env.start(stdout=subprocess.PIPE)
     rows: list[dict] = []
     reader = threading.Thread(target=lambda: rows.extend(json.loads(line) for line in env.proc.stdout), daemon=True)
     reader.start()
@@ -402,8 +440,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
                 progress.update(task, completed=len(rows))
             elif failed is None:
                 shown = print_new()  # the episodes that ended after the last look (the env may exit within a second)
-    except KeyboardInterrupt:
-        failed = "interrupted"
+    except KeyboardInterrupt as stop:
+        failed = "terminated" if isinstance(stop, Terminated) else "interrupted"
     finally:
         if hook:
             hook.finished()
@@ -416,8 +454,8 @@ def up(m: Mission, console: Console | None = None, hook: LaunchHook | None = Non
         if hook:
             hook.closed()
     (m.out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    if failed == "interrupted":
-        return 130
+    if failed in ("interrupted", "terminated"):
+        return 130 if failed == "interrupted" else 143
     if failed or env.proc.returncode != 0 or len(rows) < m.episodes:
         print(f"dreus up: {failed or f'env exited with code {env.proc.returncode}'} (logs in {m.out}){final_counts}",
               flush=True)
