@@ -32,6 +32,23 @@ def _paired(ours: list[dict], theirs: list[dict], key: str) -> dict[str, float]:
     return spread([e[key] - by_seed[e["seed"]] for e in ours if e["seed"] in by_seed])
 
 
+def evaluation_tables(report: Report, n: int, caption: str, policies: dict[str, list[dict]],
+                      pairs: list[tuple[str, list[dict], str]], extra_rows: list[list] = ()) -> None:
+    """Add ``n`` UAVs' held-out table, its paired-difference table (``pairs``: learned label, its
+    episodes, the baseline's name) and the per-episode data to ``report``."""
+    rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
+            for name, eps in policies.items()]
+    report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: {caption}", [*EVAL_HEADER, "mean steps to 90 % covered"],
+                               rows + list(extra_rows)))
+    paired = [[who, name, *(pm(_paired(eps, policies[name], key)) for key in
+                            ("coverage_pct", "survivors_found_pct", "collisions"))] for who, eps, name in pairs]
+    report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by episode",
+                               ["learned", "baseline", "coverage points", "found points", "collisions"], paired))
+    report.data[f"evaluations_u{n}"] = {
+        name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct", "collisions", "steps_to_90")}
+               for e in eps] for name, eps in policies.items()}
+
+
 def recipe(ctx: Context) -> Report:
     lever = kept(ctx.scale.scenario)
     report = Report("recipe", "The learned swarm (the paper's method + the levers kept) against the heuristics",
@@ -53,20 +70,11 @@ def recipe(ctx: Context) -> Report:
                     f"recipe global model{TRAFFIC} (all seeds)": shielded_global}
         policies.update({name: ctx.evaluate(n, name) for name in BASELINES})
         policies.update({name + TRAFFIC: ctx.evaluate(n, name, traffic=True) for name in BASELINES[:2]})
-        rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
-                for name, eps in policies.items()]
-        rows += [[*r, ""] for r in per_seed]
-        report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: held-out seeds (epsilon 0), {ctx.scale.seeds} "
-                                   f"training seeds, {lever.label[2:]}", [*EVAL_HEADER, "mean steps to 90 % covered"],
-                                   rows))
         pairs = [("recipe swarm", swarm, name) for name in BASELINES[:2]]
         pairs += [(f"recipe swarm{TRAFFIC}", shielded, name + TRAFFIC) for name in BASELINES[:2]]
         pairs += [(f"recipe global model{TRAFFIC}", shielded_global, name + TRAFFIC) for name in BASELINES[:2]]
-        paired = [[who, name, *(pm(_paired(eps, policies[name], key)) for key in
-                                ("coverage_pct", "survivors_found_pct", "collisions"))] for who, eps, name in pairs]
-        report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by "
-                                   "episode", ["learned", "baseline", "coverage points", "found points", "collisions"],
-                                   paired))
+        evaluation_tables(report, n, f"held-out seeds (epsilon 0), {ctx.scale.seeds} training seeds, "
+                          f"{lever.label[2:]}", policies, pairs, [[*r, ""] for r in per_seed])
         report.claims.extend(ahead_claims(swarm, policies, n, n_surv, "the recipe's swarm"))
         report.claims.extend(ahead_claims(global_model, policies, n, n_surv, "the recipe's global model"))
         report.claims.extend(ahead_claims(shielded, policies, n, n_surv, f"the recipe's swarm{TRAFFIC}"))
@@ -79,9 +87,6 @@ def recipe(ctx: Context) -> Report:
             style = ("-", "--", ":")[size_i % 3]
             axes[0].plot(np.arange(1, len(found) + 1), found, style, color=f"C{j}", label=f"{name}, {n} UAVs")
             axes[1].plot(np.arange(1, len(cov) + 1), cov, style, color=f"C{j}", label=f"{name}, {n} UAVs")
-        report.data[f"evaluations_u{n}"] = {
-            name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct", "collisions", "steps_to_90")}
-                   for e in eps] for name, eps in policies.items()}
     for ax, label in zip(axes, ("survivors found (%)", "area covered (%)"), strict=True):
         ax.set(xlabel="step", ylabel=label)
         ax.grid(alpha=0.3)

@@ -19,9 +19,9 @@ from services.experiments import figures
 from services.experiments.base import Context
 from services.experiments.levers import kept
 from services.experiments.measure import margin_verdict, spread
-from services.experiments.recipe import TRAFFIC, _paired
-from services.experiments.report import Claim, Report, Table, pm
-from services.experiments.swarm import EVAL_HEADER, _eval_rows, _steps_text, _steps_to, ahead_claims
+from services.experiments.recipe import TRAFFIC, evaluation_tables
+from services.experiments.report import Claim, Report, pm
+from services.experiments.swarm import ahead_claims
 
 ARMS = ("added at acting time", "learned with")
 FILES = (("swarm", "resume.pt"), ("global model", "model.pt"))  # every UAV's own network; the global one
@@ -46,17 +46,9 @@ def traffic(ctx: Context) -> Report:
                     learned[f"{which}, shield {arm}"] += ctx.evaluate(n, "dqn", folder / file, traffic=True)
         policies = dict(learned)
         policies.update({name + TRAFFIC: ctx.evaluate(n, name, traffic=True) for name in ("greedy", "lawnmower")})
-        rows = [[*_eval_rows(name, eps), _steps_text(_steps_to(eps, "coverage_per_step", 90))]
-                for name, eps in policies.items()]
-        report.tables.append(Table(f"evaluation_u{n}", f"{n} UAVs: held-out seeds (epsilon 0), every policy with the "
-                                   f"traffic shield, {ctx.scale.seeds} training seeds, {lever.label[2:]}",
-                                   [*EVAL_HEADER, "mean steps to 90 % covered"], rows))
-        paired = [[who, name, *(pm(_paired(policies[who], policies[name], key)) for key in
-                                ("coverage_pct", "survivors_found_pct", "collisions"))]
-                  for who in learned for name in (f"greedy{TRAFFIC}", f"lawnmower{TRAFFIC}")]
-        report.tables.append(Table(f"paired_u{n}", f"{n} UAVs: learned minus baseline, same world, episode by "
-                                   "episode", ["learned", "baseline", "coverage points", "found points", "collisions"],
-                                   paired))
+        pairs = [(who, eps, name + TRAFFIC) for who, eps in learned.items() for name in ("greedy", "lawnmower")]
+        evaluation_tables(report, n, f"held-out seeds (epsilon 0), every policy with the traffic shield, "
+                          f"{ctx.scale.seeds} training seeds, {lever.label[2:]}", policies, pairs)
         for who, eps in learned.items():
             report.claims.extend(ahead_claims(eps, policies, n, n_surv, f"the recipe's {who}", TRAFFIC))
         for which in ("swarm", "global model"):
@@ -77,9 +69,6 @@ def traffic(ctx: Context) -> Report:
                 per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
                 ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
                         label=f"trained, shield {arm}, {n} UAVs")
-        report.data[f"evaluations_u{n}"] = {
-            name: [{k: e[k] for k in ("seed", "coverage_pct", "survivors_found_pct", "collisions", "steps_to_90")}
-                   for e in eps] for name, eps in policies.items()}
     for ax, label in zip(axes, ("collisions per training episode", "coverage per training episode (%)"), strict=True):
         ax.set(xlabel="training episode", ylabel=label)
         ax.grid(alpha=0.3)
