@@ -224,14 +224,30 @@ def test_compose_refuses_a_database_without_api_tokens():
 def test_dockerfile_facts():
     text = DOCKERFILE.read_text()
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    assert lines[0] == "FROM python:3.11-slim"
+    assert lines[:2] == ["ARG BASE=python:3.11-slim", "FROM ${BASE}"]  # builds unchanged where the base pulls
     assert 'ENTRYPOINT ["dreus"]' in lines
     users = [ln.split()[1] for ln in lines if ln.startswith("USER ")]
     assert users and users[-1] not in ("root", "0")
     assert 'VOLUME ["/data"]' in lines
-    assert "requirements.lock" in text and "--no-deps" in text and "-e ." in text
-    assert not re.search(r"pip install[^\n]*opencv", text)  # opencv is filtered out, never installed
+    # both locks: the runtime pins (opencv-python-headless among them) and the --no-deps perception packages
+    assert "COPY requirements.lock requirements-nodeps.lock ./" in lines
+    assert "pip install -r /tmp/runtime.txt" in text
+    assert "--no-deps --no-build-isolation -r requirements-nodeps.lock" in text
+    assert "opencv" not in text.replace("opencv-python", "")  # no filter drops OpenCV any more
+    assert "import cv2, torch, torchvision, ultralytics" in text  # the build fails where perception cannot import
+    # the CA bundle only as a build secret: never COPY'd or ADD'ed, never an ARG or ENV
+    assert "--mount=type=secret,id=pip_cert" in text
+    assert not [ln for ln in lines if re.match(r"(COPY|ADD|ARG|ENV)\b.*(cert|\.crt|\.pem)", ln, re.I)]
     assert "COPY deploy ./deploy" in lines and "COPY services ./services" in lines  # the commands' files
+
+
+def test_the_image_gets_what_the_runtime_imports():
+    """The image installs requirements.lock up to its `# dev` line: what the services import at run time
+    must be there (requests: Ultralytics and supervision import it; opencv: the perception stages)."""
+    lock = (ROOT / "requirements.lock").read_text().split("\n# dev\n")[0]
+    names = {ln.split("==")[0].lower() for ln in lock.splitlines() if "==" in ln}
+    assert {"opencv-python-headless", "requests", "torch", "torchvision", "h5py", "dlib-bin"} <= names
+    assert not {"pytest", "ruff", "keras"} & names  # test tools stay out of the image
 
 
 def _kind(args: list[str]) -> tuple[str, ...]:
