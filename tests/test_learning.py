@@ -109,6 +109,28 @@ def test_ring_buffers_wrap_around():
     assert sorted(rep.reward[0, :4].tolist()) == [6.0, 7.0, 8.0, 9.0]
 
 
+def test_a_sample_keeps_each_transitions_obs_with_its_next_obs():
+    rep = Replay(2, 50, 50, LAYOUT.size)
+    for i in range(60):  # obs i, next obs -i, reward i: a drawn row must match on all three
+        rep.add(torch.tensor([i % 3 == 0, i % 2 == 0]), torch.full((2, LAYOUT.size), float(i)),
+                torch.zeros(2, dtype=torch.int64), torch.full((2,), float(i)),
+                torch.full((2, LAYOUT.size), -float(i)), torch.zeros(2, dtype=torch.bool))
+    obs, _, reward, next_obs, _, _ = rep.sample(64, 0.5, torch.Generator().manual_seed(0))
+    assert torch.equal(obs, reward.unsqueeze(2).expand_as(obs))
+    assert torch.equal(next_obs, -obs)
+
+
+def test_a_replay_saved_before_the_paired_store_loads():
+    rep = _filled(regular=80, srmb=80)
+    old = {k: v for k, v in rep.state().items() if k != "pair"}
+    old["obs"], old["next_obs"] = rep.obs.clone(), rep.next_obs.clone()  # the earlier layout's two stores
+    fresh = Replay(2, 100, 100, LAYOUT.size)
+    fresh.load_state(old)
+    draw = lambda r: r.sample(64, 0.66, torch.Generator().manual_seed(3))  # noqa: E731
+    for a, b in zip(draw(rep), draw(fresh), strict=True):
+        assert torch.equal(a, b)
+
+
 def _bandit(agents: int, steps: int, cfg: DQNConfig, seed: int = 0) -> tuple[BatchedDQN, torch.Tensor]:
     """A contextual bandit: agent a is rewarded for action (a + 3 * bit) % 11, bit = obs[0] > 0.
 

@@ -33,15 +33,17 @@ class Replay:
     Slots [0, regular) of an agent's row are its regular ring, slots [regular, regular + srmb) its
     SRMB ring. One store means one ``index_copy_`` to add a transition for every agent (whichever
     buffer each goes to) and one ``index_select`` to draw a mixed batch: the per-step cost does not
-    depend on how the sorter split the swarm.
+    depend on how the sorter split the swarm. A transition's observation and next observation lie
+    side by side in one row of ``pair`` ([A, slots, 2, D]): one gather of 2D-wide rows draws both,
+    2.3x faster here than two gathers of D-wide rows (8 against 18 ms for 150 agents x 64 from a
+    full paper-preset replay), the largest cost of a gradient step after the matmuls.
     """
 
     def __init__(self, n_agents: int, regular: int, srmb: int, obs_dim: int,
                  dtype: torch.dtype = torch.float32) -> None:
         self.n_agents, self.regular_capacity, self.srmb_capacity = n_agents, regular, srmb
         slots = regular + srmb
-        self.obs = _store(n_agents, slots, obs_dim, dtype)
-        self.next_obs = _store(n_agents, slots, obs_dim, dtype)
+        self.pair = _store(n_agents, slots, 2 * obs_dim, dtype).view(n_agents, slots, 2, obs_dim)
         self.action = torch.zeros(n_agents, slots, dtype=torch.int64)
         self.reward = torch.zeros(n_agents, slots)
         self.done = torch.zeros(n_agents, slots, dtype=torch.bool)
@@ -56,9 +58,8 @@ class Replay:
         """One transition per agent: into its SRMB where ``significant``, else its regular buffer."""
         slot = torch.where(significant, self.regular_capacity + self._srmb_head, self._regular_head)
         flat = self._row + slot
-        D = self.obs.shape[-1]
-        self.obs.view(-1, D).index_copy_(0, flat, obs.to(self.obs.dtype))
-        self.next_obs.view(-1, D).index_copy_(0, flat, next_obs.to(self.obs.dtype))
+        pair = torch.stack([obs, next_obs], dim=1).to(self.pair.dtype)  # [A, 2, D]
+        self.pair.view(-1, *self.pair.shape[2:]).index_copy_(0, flat, pair)
         self.action.view(-1).index_copy_(0, flat, action)
         self.reward.view(-1).index_copy_(0, flat, reward)
         self.done.view(-1).index_copy_(0, flat, done)
@@ -78,23 +79,32 @@ class Replay:
                                                       generator)
         flat = (self._row.unsqueeze(1) + torch.where(from_srmb, self.regular_capacity + i_srmb, i_regular))
         flat = flat.view(-1)
-        A, D = self.n_agents, self.obs.shape[-1]
+        A = self.n_agents
         take = lambda t: t.view(-1, *t.shape[2:]).index_select(0, flat)  # noqa: E731
-        # (gathering obs and next_obs on two threads halves this in isolation, but in the training
-        # loop the extra thread fights torch's own two for the two cores: 15k against 24k
-        # agent-steps/s on the paper preset, so it is not done)
-        obs = take(self.obs).view(A, batch, D).float()
-        next_obs = take(self.next_obs).view(A, batch, D).float()
+        pair = take(self.pair).view(A, batch, 2, -1).float()
+        obs, next_obs = pair[:, :, 0], pair[:, :, 1]  # strided views: baddbmm reads them as they are
         return (obs, take(self.action).view(A, batch),
                 take(self.reward).view(A, batch), next_obs, take(self.done).view(A, batch), from_srmb)
+
+    @property
+    def obs(self) -> Tensor:
+        """[A, slots, D] the stored observations (a view: writing to it writes the store)."""
+        return self.pair[:, :, 0]
+
+    @property
+    def next_obs(self) -> Tensor:
+        """[A, slots, D] the stored next observations (a view)."""
+        return self.pair[:, :, 1]
 
     def state(self) -> dict[str, Tensor]:
         return {k: v for k, v in self.__dict__.items() if isinstance(v, Tensor)}
 
     def load_state(self, state: dict[str, Tensor]) -> None:
+        state = dict(state)
+        if "obs" in state:  # a checkpoint from before obs and next_obs shared one store
+            state["pair"] = torch.stack([state.pop("obs"), state.pop("next_obs")], dim=2)
         for k, v in state.items():
             setattr(self, k, v.clone())
-
 
 
 
