@@ -14,9 +14,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,6 +33,7 @@ from services.common.process import shutdown_event
 from services.env.config import load_scenario
 from services.env.observe import ObsLayout
 from services.uav.dqn import BatchedDQN, DQNConfig
+from services.uav.lease import BlockLease, blocks_of
 from services.uav.model_file import load_policy
 
 
@@ -44,12 +48,15 @@ def parse_ids(text: str) -> tuple[int, ...]:
     return tuple(sorted(ids))
 
 
+AUTO_BLOCK = 5  # --ids auto without --block: the small preset's 10 UAVs in two processes
 FEDSGD_BATCHES = AggregatorConfig().fedsgd_batches  # minibatches in one FedSGD gradient
 
 
 @dataclass(frozen=True)
 class UavServiceConfig:
-    ids: tuple = (0,)
+    ids: tuple = (0,)  # () with a block size: claim a free block over the bus (services/uav/lease.py)
+    block: int = setting(0, 0, 1_000_000, doc="with --ids auto: UAVs a process flies (0: 5)")
+    ready_file: str = setting("", doc="write the ids flown (or 'spare') here once ready")
     scenario: str = "small"
     overrides: dict = field(default_factory=dict)
     dqn: DQNConfig = field(default_factory=DQNConfig)
@@ -62,8 +69,10 @@ class UavServiceConfig:
 
     def __post_init__(self) -> None:
         check(self)
-        if not self.ids:
-            raise ConfigError("ids: at least one UAV id")
+        if not self.ids and not self.block:
+            raise ConfigError("ids: at least one UAV id (or auto with a block size)")
+        if self.ids and self.block:
+            raise ConfigError("block: only with --ids auto (a fixed --ids range is its own block)")
 
 
 class UavService:
@@ -126,7 +135,8 @@ class UavService:
                 self._global = (msg, model)
 
     # ------------------------------------------------------------------ main loop
-    def run(self, bus: Bus, stop: threading.Event) -> None:
+    def run(self, bus: Bus, stop: threading.Event, ready: Path | None = None) -> None:
+        """Fly until the mission is over or ``stop``; ``ready`` is written once every UAV's token is declared."""
         self.bus = bus
         keys = bus.keys
         for u in self.ids:
@@ -136,6 +146,8 @@ class UavService:
         self.bus.subscribe(keys.fl_global, codec.GlobalModel, self._on_global)
         for u in self.ids:
             self.bus.declare_alive("uav", u)
+        _write_ready(ready, f"{self.ids[0]}-{self.ids[-1]}" if self.ids == list(range(self.ids[0], self.ids[-1] + 1))
+                     else ",".join(map(str, self.ids)))
         previous: tuple[int, torch.Tensor, torch.Tensor] | None = None
         while not stop.is_set():
             tick, msgs = self._next_tick(stop)
@@ -229,19 +241,56 @@ def warm_up() -> None:
 
 
 def main(bus_cfg: BusConfig, cfg: UavServiceConfig, stop: threading.Event | None = None) -> int:
+    """Fly ``cfg.ids``, or (``ids=()``) the block of ``cfg.block`` ids this process leases on the bus."""
     stop = stop or shutdown_event()
-    ident = f"{cfg.ids[0]}-{cfg.ids[-1]}"
-    service = UavService(cfg)
-    with Bus(bus_cfg, "uavproc", ident) as bus:
-        service.run(bus, stop)
+    ready = Path(cfg.ready_file) if cfg.ready_file else None
+    if ready is not None:
+        ready.unlink(missing_ok=True)  # left from a run before a restart of the same container
+    if cfg.ids:
+        service = UavService(cfg)
+        with Bus(bus_cfg, "uavproc", f"{cfg.ids[0]}-{cfg.ids[-1]}") as bus:
+            service.run(bus, stop, ready)
+        return 0
+    uavs = load_scenario(cfg.scenario, **cfg.overrides).uavs
+    blocks_of(uavs, cfg.block)  # a bad block size fails here, before the bus is opened
+    with Bus(bus_cfg, "uavproc", f"auto-{secrets.token_hex(4)}") as bus:
+        lease = BlockLease(bus, uavs, cfg.block)
+        ids = lease.acquire(stop, on_standby=lambda: _write_ready(ready, "spare"))
+        if ids is None:
+            return 0
+        service = UavService(dataclasses.replace(cfg, ids=ids, block=0))
+        stop_both = threading.Event()
+        threading.Thread(target=lambda: (_first(stop, lease.lost), stop_both.set()), daemon=True).start()
+        service.run(bus, stop_both, ready)
+        if lease.lost.is_set():
+            event(bus.log, "exiting: another process holds these UAV ids", level=logging.ERROR, ids=list(ids))
+            return 1
     return 0
+
+
+def _first(*events: threading.Event) -> None:
+    """Return once any of ``events`` is set."""
+    while not any(e.wait(0.1) for e in events):
+        pass
+
+
+def _write_ready(path: Path | None, text: str) -> None:
+    """The readiness file (a healthcheck reads it): the ids flown, or ``spare``."""
+    if path is not None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(text + "\n")
+        tmp.replace(path)
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("uav", help="fly UAV agents (own DQN + SRMB each) as a service on the bus")
-    p.add_argument("--ids", required=True, help="UAV ids, e.g. 0-9 or 0,2,5-7")
+    p.add_argument("--ids", required=True,
+                   help="UAV ids, e.g. 0-9 or 0,2,5-7; or auto: lease a free block of --block ids over the bus "
+                        "(replicas of one command fly every UAV once; spares stand by)")
     BusConfig.add_arguments(p)
     option = functools.partial(add_field_option, p, UavServiceConfig)
+    option("block", metavar="B")
+    option("ready_file", metavar="FILE")
     option("scenario", help="preset name (tiny, small, paper) or YAML path")
     p.add_argument("--uavs", type=int, help="swarm size (default: the scenario's)")
     option("k")
@@ -255,7 +304,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--altitude-band", type=int, nargs=2, metavar=("LO", "HI"),
                    help="fly between these altitudes (default: the checkpoint's band, if it was trained with one)")
     p.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
-        UavServiceConfig, a, ids=parse_ids(a.ids), overrides={"uavs": a.uavs} if a.uavs else {}, learn=not a.no_learn,
+        UavServiceConfig, a, ids=() if a.ids == "auto" else parse_ids(a.ids),
+        block=(a.block or AUTO_BLOCK) if a.ids == "auto" else a.block,
+        overrides={"uavs": a.uavs} if a.uavs else {}, learn=not a.no_learn,
         dqn=config_from_args(DQNConfig, a, eps_start=_eps(a), altitude_band=tuple(a.altitude_band or ())))))
 
 
