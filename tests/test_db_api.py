@@ -380,7 +380,7 @@ def test_openapi_declares_the_bearer_scheme_and_every_error(env):
     extra = {"/survivors/{survivor_id}": {"404"}, "/survivors/{survivor_id}/sightings": {"404"},
              "/alerts/{alert_id}/ack": {"404", "409", "413"}, "/alerts/{alert_id}/resolve": {"404", "409", "413"},
              "/models/{name}": {"409", "413"}, "/models/{name}/latest": {"404"},
-             "/models/{name}/{version}/content": {"404"}}
+             "/models/{name}/{version}/content": {"404"}, "/webhooks/{hook_id}": {"404"}}
     for path, ops in spec["paths"].items():
         if path in public:
             continue
@@ -388,7 +388,7 @@ def test_openapi_declares_the_bearer_scheme_and_every_error(env):
             assert op.get("security"), f"{method} {path} declares no security"
             codes = set(op["responses"])
             assert {"401", "403", "422", "503"} | extra.get(path, set()) <= codes, (path, codes)
-            for code in codes - {"200", "201"}:
+            for code in codes - {"200", "201", "204"}:
                 ref = op["responses"][code]["content"]["application/json"]["schema"]["$ref"]
                 assert ref.endswith("/ErrorOut"), (path, code, ref)
     # a bbox the schema's pattern refuses is a 422 in the same documented shape

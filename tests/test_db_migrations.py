@@ -45,7 +45,7 @@ def test_dreus_db_migrate_reports_the_revision(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.cli", "db", "migrate", "--db",
                           f"sqlite:///{tmp_path / 'x.sqlite'}"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["revision"] == "0003"
+    assert json.loads(out.stdout)["revision"] == "0004"
 
 
 def test_0003_moves_existing_face_encodings_into_their_own_table(tmp_path):

@@ -46,8 +46,12 @@ log = logging.getLogger("dreus.outbox")
 
 SendFn = Callable[[str, str, bytes], None]
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS outbox (
+def _schema(table: str) -> str:
+    """The queue ``table``, its ledger and its failed entries (``outbox`` keeps the original names:
+    ``outbox``, ``ledger``; another table, e.g. the database's ``webhook_outbox``, prefixes them)."""
+    ledger = _ledger_table(table)
+    return f"""
+CREATE TABLE IF NOT EXISTS {table} (
     write_id TEXT PRIMARY KEY,
     key      TEXT NOT NULL,
     payload  BLOB NOT NULL,
@@ -55,13 +59,25 @@ CREATE TABLE IF NOT EXISTS outbox (
     attempts INT  NOT NULL DEFAULT 0,
     next_try REAL NOT NULL
 );
-CREATE INDEX IF NOT EXISTS outbox_next_try ON outbox(next_try);
-CREATE TABLE IF NOT EXISTS ledger (
+CREATE INDEX IF NOT EXISTS {table}_next_try ON {table}(next_try);
+CREATE TABLE IF NOT EXISTS {ledger} (
     write_id TEXT PRIMARY KEY,
     key      TEXT NOT NULL,
     created  REAL NOT NULL
 ) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS {table}_failed (
+    write_id TEXT PRIMARY KEY,
+    key      TEXT NOT NULL,
+    payload  BLOB NOT NULL,
+    attempts INT  NOT NULL,
+    error    TEXT NOT NULL,
+    failed   REAL NOT NULL
+);
 """
+
+
+def _ledger_table(table: str) -> str:
+    return "ledger" if table == "outbox" else f"{table}_ledger"
 
 
 def _open_db(path: str | Path) -> sqlite3.Connection:
@@ -135,21 +151,34 @@ class Outbox:
     Scheduling uses ``clock`` (monotonic by default), which does not survive a reboot; so on open
     every stored entry is made due at once. That costs one burst resend of the backlog after a
     restart (``pump(limit=...)`` can spread it) and buys never waiting on a stale timestamp.
+
+    ``table`` names the queue (default ``outbox``), so several outboxes can share one SQLite file
+    (the database's webhook deliveries live in its own file, beside its data, and are enqueued in
+    the same transaction as the change they announce). ``max_attempts`` (default: retry forever)
+    gives an entry up after that many failed sends: it moves to ``<table>_failed`` with the last
+    error, where :meth:`failed` counts it.
     """
 
     def __init__(self, path: str | Path, send: SendFn, *, clock: Callable[[], float] = time.monotonic,
                  base_delay: float = 0.2, max_delay: float = 10.0, jitter_seed: int = 0,
-                 jitter: float = 0.1) -> None:
+                 jitter: float = 0.1, table: str = "outbox", max_attempts: int | None = None) -> None:
+        if not table.isidentifier() or not table.isascii():
+            raise ValueError(f"table: must be a plain identifier, got {table!r}")
+        if max_attempts is not None and (isinstance(max_attempts, bool) or not isinstance(max_attempts, int)
+                                         or max_attempts < 1):
+            raise ValueError(f"max_attempts: must be a positive integer or None, got {max_attempts!r}")
         self.path = Path(path)
+        self.table, self.max_attempts = table, max_attempts
+        self._ledger = _ledger_table(table)
         self.policy = RetryPolicy(base_delay, max_delay, jitter)
         self._send, self._clock = send, clock
         self._rng = random.Random(jitter_seed)  # seed per node (e.g. the UAV id), or the swarm is in step
         self._lock = threading.Lock()
-        self._counts = {"put": 0, "sent": 0, "resent": 0, "acked": 0, "send_errors": 0}
+        self._counts = {"put": 0, "sent": 0, "resent": 0, "acked": 0, "send_errors": 0, "gave_up": 0}
         self._conn: sqlite3.Connection | None = _open_db(self.path)
-        self._conn.executescript(_SCHEMA)
+        self._conn.executescript(_schema(table))
         with _tx(self._conn) as c:
-            c.execute("UPDATE outbox SET next_try = ?", (self._clock(),))
+            c.execute(f"UPDATE {table} SET next_try = ?", (self._clock(),))
 
     # ---------------------------------------------------------------- producer side
     def put(self, key: str, payload: bytes, write_id: str | None = None) -> str:
@@ -167,10 +196,10 @@ class Outbox:
             conn = self._db()
             with _tx(conn) as c:
                 cur = c.execute(
-                    "INSERT OR IGNORE INTO outbox (write_id, key, payload, created, attempts, next_try) "
+                    f"INSERT OR IGNORE INTO {self.table} (write_id, key, payload, created, attempts, next_try) "
                     "VALUES (?, ?, ?, ?, 0, ?)",  # created: wall clock, for humans; next_try: on clock
                     (wid, key, bytes(payload), time.time(), self._clock()))
-                c.execute("INSERT OR IGNORE INTO ledger (write_id, key, created) VALUES (?, ?, ?)",
+                c.execute(f"INSERT OR IGNORE INTO {self._ledger} (write_id, key, created) VALUES (?, ?, ?)",
                           (wid, key, time.time()))
             self._counts["put"] += cur.rowcount
         return wid
@@ -188,10 +217,10 @@ class Outbox:
             conn = self._db()
             before = conn.total_changes
             with _tx(conn) as c:
-                c.executemany("INSERT OR IGNORE INTO outbox (write_id, key, payload, created, attempts, next_try) "
-                              "VALUES (?, ?, ?, ?, 0, ?)", rows)
+                c.executemany(f"INSERT OR IGNORE INTO {self.table} "
+                              "(write_id, key, payload, created, attempts, next_try) VALUES (?, ?, ?, ?, 0, ?)", rows)
                 added = conn.total_changes - before
-                c.executemany("INSERT OR IGNORE INTO ledger (write_id, key, created) VALUES (?, ?, ?)",
+                c.executemany(f"INSERT OR IGNORE INTO {self._ledger} (write_id, key, created) VALUES (?, ?, ?)",
                               [(w, k, t) for w, k, _, t, _ in rows])
             self._counts["put"] += added
         return added
@@ -201,7 +230,7 @@ class Outbox:
         now = self._clock() if now is None else now
         with self._lock:
             rows = self._db().execute(
-                "SELECT write_id, key, payload FROM outbox WHERE next_try <= ? ORDER BY rowid LIMIT ?",
+                f"SELECT write_id, key, payload FROM {self.table} WHERE next_try <= ? ORDER BY rowid LIMIT ?",
                 (now, -1 if limit is None else int(limit))).fetchall()
         return [(w, k, bytes(p)) for w, k, p in rows]
 
@@ -217,12 +246,13 @@ class Outbox:
             conn = self._db()
             with _tx(conn) as c:
                 rows = c.execute(
-                    "SELECT write_id, key, payload, attempts FROM outbox WHERE next_try <= ? "
+                    f"SELECT write_id, key, payload, attempts FROM {self.table} WHERE next_try <= ? "
                     "ORDER BY rowid LIMIT ?", (now, -1 if limit is None else int(limit))).fetchall()
                 c.executemany(
-                    "UPDATE outbox SET attempts = attempts + 1, next_try = ? WHERE write_id = ?",
+                    f"UPDATE {self.table} SET attempts = attempts + 1, next_try = ? WHERE write_id = ?",
                     [(now + self.policy.delay(a, self._rng.random()), w) for w, _, _, a in rows])
         ok = errors = resent = 0
+        given_up: list[tuple[str, str, bytes, int, str, float]] = []
         for wid, key, payload, attempts in rows:
             try:
                 self._send(wid, key, bytes(payload))
@@ -230,13 +260,23 @@ class Outbox:
                 errors += 1
                 log.warning("outbox send failed for %s on %s (attempt %d): %s: %s",
                             wid, key, attempts + 1, type(exc).__name__, exc)
+                if self.max_attempts is not None and attempts + 1 >= self.max_attempts:
+                    given_up.append((wid, key, bytes(payload), attempts + 1,
+                                     f"{type(exc).__name__}: {exc}"[:1000], time.time()))
                 continue
             ok += 1
             resent += attempts > 0
         with self._lock:
+            if given_up:  # moved in one transaction: an entry is either queued or failed, never both or neither
+                with _tx(self._db()) as c:
+                    c.executemany(f"INSERT OR REPLACE INTO {self.table}_failed "
+                                  "(write_id, key, payload, attempts, error, failed) VALUES (?, ?, ?, ?, ?, ?)",
+                                  given_up)
+                    c.executemany(f"DELETE FROM {self.table} WHERE write_id = ?", [(g[0],) for g in given_up])
             self._counts["sent"] += ok
             self._counts["resent"] += resent
             self._counts["send_errors"] += errors
+            self._counts["gave_up"] += len(given_up)
         return ok
 
     def ack(self, write_ids: Iterable[str]) -> int:
@@ -248,7 +288,7 @@ class Outbox:
             conn = self._db()
             before = conn.total_changes
             with _tx(conn) as c:
-                c.executemany("DELETE FROM outbox WHERE write_id = ?", [(w,) for w in ids])
+                c.executemany(f"DELETE FROM {self.table} WHERE write_id = ?", [(w,) for w in ids])
             removed = conn.total_changes - before
             self._counts["acked"] += removed
         return removed
@@ -257,24 +297,31 @@ class Outbox:
     def pending(self) -> int:
         """Entries not yet acked."""
         with self._lock:
-            return int(self._db().execute("SELECT COUNT(*) FROM outbox").fetchone()[0])
+            return int(self._db().execute(f"SELECT COUNT(*) FROM {self.table}").fetchone()[0])
+
+    def failed(self) -> int:
+        """Entries given up after ``max_attempts`` failed sends (kept, with their last error)."""
+        with self._lock:
+            return int(self._db().execute(f"SELECT COUNT(*) FROM {self.table}_failed").fetchone()[0])
 
     def next_due(self) -> float | None:
         """The earliest scheduled try (on ``clock``), or None when empty: how long a timer may sleep."""
         with self._lock:
-            t = self._db().execute("SELECT MIN(next_try) FROM outbox").fetchone()[0]
+            t = self._db().execute(f"SELECT MIN(next_try) FROM {self.table}").fetchone()[0]
         return None if t is None else float(t)
 
     def ledger(self) -> list[tuple[str, str]]:
         """``(write_id, key)`` of every write this outbox file ever accepted, in the order they came."""
         with self._lock:
-            return self._db().execute("SELECT write_id, key FROM ledger ORDER BY created, write_id").fetchall()
+            return self._db().execute(f"SELECT write_id, key FROM {self._ledger} ORDER BY created, write_id").fetchall()
 
     def stats(self) -> dict[str, int]:
-        """Counters since this object was opened (put, sent, resent, acked, send_errors) and pending."""
+        """Counters since this object was opened (put, sent, resent, acked, send_errors, gave_up), pending
+        and failed."""
         with self._lock:
             out = dict(self._counts)
         out["pending"] = self.pending()
+        out["failed"] = self.failed()
         return out
 
     # ---------------------------------------------------------------- lifecycle

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from collections.abc import Callable
 from typing import Any
@@ -28,13 +29,15 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import text
 from sqlalchemy.exc import OperationalError, SQLAlchemyError
 from sqlalchemy.orm import sessionmaker
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.db import events as events_mod
-from services.db import routes_data, routes_models, web
+from services.db import routes_data, routes_models, routes_webhooks, web
 from services.db.auth import ROLES, AuthConfig
 from services.db.cache import ResponseCache
 from services.db.geo import Georef
 from services.db.metrics import CONTENT_TYPE, Metrics
+from services.db.webhooks import Notifier
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +51,8 @@ Roles, each including the ones before it: {', '.join(f'`{r}`' for r in ROLES)}.
 
 - `reader` (rescue teams): survivors, sightings, coverage, damage, alerts, UAVs. Never face encodings.
 - `responder`: also acknowledges and resolves alerts.
-- `admin`: also uploads / downloads models and may read a survivor's face encoding
-  (`GET /survivors/{{id}}?include_encoding=true`).
+- `admin`: also uploads / downloads models, registers alert webhooks (`/webhooks`) and may read a survivor's
+  face encoding (`GET /survivors/{{id}}?include_encoding=true`).
 
 **Priority**: each survivor carries a rescue priority in [0, 1] (higher = more urgent), recomputed by the
 ingestion side (`services.db.priority`) as a weighted sum of four terms in [0, 1]: distress shown by the
@@ -134,6 +137,34 @@ class _AsciiJSON(JSONResponse):
         return json.dumps(content, ensure_ascii=True, separators=(",", ":")).encode("ascii")
 
 
+async def _not_allowed(request: Request, exc: Exception) -> Response:
+    """Starlette's 405 names the methods of the first route that matched the path only; a path served by
+    two routes (``GET`` and ``POST /webhooks``) must list both in ``Allow``: taken from the OpenAPI paths."""
+    from fastapi.exception_handlers import http_exception_handler
+
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 405:
+        for pattern, methods in _path_methods(request.app):
+            if pattern.fullmatch(request.url.path):
+                exc.headers = {**(exc.headers or {}), "Allow": ", ".join(methods)}
+                break
+    return await http_exception_handler(request, exc)
+
+
+def _path_methods(app: FastAPI) -> list[tuple[re.Pattern, list[str]]]:
+    """Each documented path with more than one method, as a regex, and its methods (HEAD with GET)."""
+    cached = getattr(app.state, "path_methods", None)
+    if cached is None:
+        cached = []
+        for path, ops in app.openapi()["paths"].items():
+            methods = {m.upper() for m in ops} & {"GET", "POST", "PUT", "DELETE", "PATCH"}
+            if len(methods) > 1:
+                regex = re.compile(re.sub(r"\\{[^}]+\\}", "[^/]+", re.escape(path)))
+                cached.append((regex, sorted(methods | ({"HEAD"} if "GET" in methods else set()))))
+        app.state.path_methods = cached
+    return cached
+
+
 async def _invalid_request(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     return _AsciiJSON({"detail": jsonable_encoder(exc.errors())}, 422)
@@ -182,7 +213,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
                stats: Callable[[], dict] | None = None,
                ready: Callable[[], tuple[bool, str]] | None = None,
                cors_origins: tuple[str, ...] = (), cache_s: float = 0.5, georef: Georef | None = None,
-               events: events_mod.EventHub | None = None) -> FastAPI:
+               events: events_mod.EventHub | None = None, webhooks: Notifier | None = None) -> FastAPI:
     """The REST API over ``sessions`` for ``mission`` (the default of every ``?mission=``).
 
     ``stats`` feeds extra ``dreus_db_<key>`` gauges into ``/metrics``; ``ready`` is asked by ``/readyz``
@@ -190,7 +221,9 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     ``cache_s``: list responses may be served this old from memory (``cache.py``; 0: never);
     ``georef``: where the grid lies on Earth, for the WGS84 exports (``geo.py``; default: null island);
     ``events``: the hub ``/events`` streams from (``events.py``), which the ingestion publishes to (default:
-    a hub of the app's own, fed by its alert transitions only).
+    a hub of the app's own, fed by its alert transitions only);
+    ``webhooks``: queues alert transitions for the registered webhooks (``webhooks.py``; None: registering
+    one is a 409, as on a database without a dispatcher).
     """
     if not isinstance(auth, AuthConfig):
         raise TypeError("auth must be an AuthConfig (the API never starts without tokens)")
@@ -205,21 +238,25 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.state.georef = georef if georef is not None else Georef()
     app.state.events = events if events is not None else events_mod.EventHub()
     app.state.auth = auth
+    app.state.webhooks = webhooks
     app.state.stats = stats
     app.state.ready = ready
     app.state.metrics = Metrics()
     app.state.cache_stats = {}
     app.add_exception_handler(OperationalError, _operational_error)
     app.add_exception_handler(RequestValidationError, _invalid_request)
+    app.add_exception_handler(StarletteHTTPException, _not_allowed)
     app.include_router(routes_data.router)
     app.include_router(routes_models.router)
+    app.include_router(routes_webhooks.router)
     app.include_router(events_mod.router)
     _health_routes(app)
     web.add_pages(app)
     if cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins), allow_methods=["GET", "POST", "PUT"],
+        app.add_middleware(CORSMiddleware, allow_origins=list(cors_origins),
+                           allow_methods=["GET", "POST", "PUT", "DELETE"],
                            allow_headers=["Authorization", "Content-Type"],
                            expose_headers=["X-Total-Count", "X-Content-SHA256"])
     app.add_middleware(ResponseCache, auth=auth, ttl_s=cache_s, stats=app.state.cache_stats)

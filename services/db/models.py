@@ -14,7 +14,11 @@ One database may hold several missions; every row names its mission. The tables 
 - ``models``: versioned blobs (face, emotion, DRL models) the ground station shares with the swarm;
 - ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice;
 - ``dead_letters``: writes that valid on the bus still could not be applied (a constraint the
-  sender could not know), kept with the reason and the payload instead of being lost or retried forever.
+  sender could not know), kept with the reason and the payload instead of being lost or retried forever;
+- ``webhooks``: URLs an admin registered to be told of alert transitions, with their signing secret;
+- ``webhook_outbox`` (+ ``_ledger``, ``_failed``): the durable queue of webhook deliveries, in the exact
+  layout of ``services.common.outbox.Outbox`` (which sends them), enqueued in the same transaction as
+  the alert transition they announce (see ``webhooks.py``).
 """
 
 from __future__ import annotations
@@ -202,3 +206,56 @@ class DeadLetter(Base):
     reason: Mapped[str] = mapped_column(String(1000))
     payload: Mapped[bytes] = mapped_column(LargeBinary)
     received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Webhook(Base):
+    """A URL told of every new, acknowledged and resolved alert (``webhooks.py``). The secret signs each
+    delivery (HMAC-SHA256), so it is kept as it is: shown once at registration, never in a response after."""
+
+    __tablename__ = "webhooks"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    url: Mapped[str] = mapped_column(String(2048))
+    secret: Mapped[str] = mapped_column(String(128))
+    description: Mapped[str] = mapped_column(String(200), default="")
+    created_by: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    last_delivered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    last_error: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    last_error_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class WebhookOutbox(Base):
+    """Deliveries not yet acknowledged by their receiver: ``Outbox``'s queue table, named ``webhook_outbox``."""
+
+    __tablename__ = "webhook_outbox"
+    write_id: Mapped[str] = mapped_column(String(128), primary_key=True)  # "<hook>-<alert>-<event>"
+    key: Mapped[str] = mapped_column(String(64))  # "hook/<id>"
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    created: Mapped[float] = mapped_column(Float)  # wall clock
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_try: Mapped[float] = mapped_column(Float)  # on the monotonic clock (every entry is due again on open)
+
+    __table_args__ = (Index("webhook_outbox_next_try", "next_try"),)
+
+
+class WebhookLedger(Base):
+    """Every delivery ever enqueued (id and hook, no payload): delivered = ledger - pending - failed."""
+
+    __tablename__ = "webhook_outbox_ledger"
+    write_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    key: Mapped[str] = mapped_column(String(64))
+    created: Mapped[float] = mapped_column(Float)
+
+    __table_args__ = (Index("webhook_outbox_ledger_key", "key"), {"sqlite_with_rowid": False})
+
+
+class WebhookFailed(Base):
+    """Deliveries given up after the last retry, with the last error."""
+
+    __tablename__ = "webhook_outbox_failed"
+    write_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    key: Mapped[str] = mapped_column(String(64))
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    attempts: Mapped[int] = mapped_column(Integer)
+    error: Mapped[str] = mapped_column(String(1000))
+    failed: Mapped[float] = mapped_column(Float)

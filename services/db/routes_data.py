@@ -376,6 +376,9 @@ def _transition(session: Session, mission: str, alert_id: int, principal: Princi
             continue
         session.execute(update(Survivor).where(Survivor.id == alert.survivor_id)
                         .values(status=survivor_status).execution_options(synchronize_session=False))
+        notifier = request.app.state.webhooks
+        if notifier is not None:  # the deliveries commit with the transition, or neither does
+            notifier.enqueue(session, mission, [session.get(Alert, alert_id, populate_existing=True)])
         session.commit()
         request.app.state.events.publish("alert", {"id": alert_id, "mission": mission, "state": target,
                                                    "by": principal.name})

@@ -35,6 +35,7 @@ from services.db.geo import Georef
 from services.db.http_guard import ConnectionLimits
 from services.db.identify import MatchConfig
 from services.db.ingest import _STATUS, Ingestor, MissionInfo, Write
+from services.db.webhooks import Dispatcher, Notifier, WebhookConfig, sqlite_path
 
 ACK_CHUNK = 1000  # write ids per Ack message
 
@@ -57,6 +58,7 @@ class DbServiceConfig:
     cache_ms: int = setting(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
     georef: Georef = field(default_factory=Georef)  # where the grid lies on Earth (the WGS84 exports)
+    webhooks: WebhookConfig = field(default_factory=WebhookConfig)  # alert deliveries: timeout and retries
 
     def __post_init__(self) -> None:
         check(self)
@@ -86,6 +88,7 @@ class DbService:
         self._changed: set[str] = set()  # kinds changed since they were last announced
         self._uav_states: dict[int, codec.UavState] = {}  # the latest state of each UAV not yet announced
         self._announced_at = 0.0
+        self.webhooks: Dispatcher | None = None  # sends the alert webhooks' deliveries (main() starts it)
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -250,6 +253,8 @@ class DbService:
         out: dict[str, float | int] = dict(self.ingest.stats()) if self.ingest else {}
         out.update(queue_depth=self.queue.qsize(), refused_queue_full=self.refused)
         out.update({f"http_refused_{k}": v for k, v in self.http_refused.items()})
+        if self.webhooks is not None:
+            out.update(self.webhooks.stats())
         if self.bus is not None:
             out.update({f"bus_{k}": v for k, v in self.bus.counts.items() if isinstance(v, int)})
         return out
@@ -292,13 +297,21 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
     service.events = hub = EventHub()
     sock = bind(cfg.host, cfg.port)
     bus = Bus(bus_cfg, "db", 0) if cfg.bus else None
+    path = sqlite_path(cfg.db)
+    notifier = Notifier(cfg.georef) if path is not None else None  # the webhook outbox is SQLite's
+    dispatcher: Dispatcher | None = None
     try:
         if bus is not None:
             bus.open()
         service.start(bus, bus_cfg.mission)
+        if notifier is not None:  # deliveries pending from before a crash are due at once
+            dispatcher = Dispatcher(path, service.sessions, notifier, cfg.webhooks).start()
+            service.webhooks = dispatcher
+            if service.ingest is not None:
+                service.ingest.survivors.notifier = notifier
         app = create_app(service.sessions, service.mission, auth, stats=service.stats, ready=service.ready,
                          cors_origins=tuple(cfg.cors), cache_s=cfg.cache_ms / 1000, georef=cfg.georef,
-                         events=hub)
+                         events=hub, webhooks=notifier)
         port = sock.getsockname()[1]
         print(json.dumps({"db": service.engine.url.render_as_string(hide_password=True),
                           "http": f"http://{cfg.host}:{port}", "mission": service.mission}), flush=True)
@@ -314,6 +327,8 @@ def main(bus_cfg: BusConfig, cfg: DbServiceConfig) -> int:
             server.run(sockets=[sock])
     finally:
         service.stop()
+        if dispatcher is not None:
+            dispatcher.stop()
         if bus is not None:
             event(service.log, "db stopping", **service.stats())
             bus.close()
@@ -365,9 +380,14 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     place("origin_lon", metavar="DEG")
     place("cell_m", "--geo-cell-m", metavar="M")
     place("rotation_deg", "--rotation", metavar="DEG")
+    hook = functools.partial(add_field_option, s, WebhookConfig)
+    hook("timeout_s", "--webhook-timeout-s", metavar="S", help="alert webhooks:")
+    hook("retry_s", "--webhook-retry-s", metavar="S")
+    hook("max_retry_s", "--webhook-max-retry-s", metavar="S")
+    hook("attempts", "--webhook-attempts", metavar="N")
     s.set_defaults(func=lambda a: main(BusConfig.from_args(a), config_from_args(
         DbServiceConfig, a, cors=tuple(a.cors), bus=not a.no_bus, connections=config_from_args(ConnectionLimits, a),
-        georef=config_from_args(Georef, a))))
+        georef=config_from_args(Georef, a), webhooks=config_from_args(WebhookConfig, a))))
     mg = dsub.add_parser("migrate", help="create or upgrade the database schema to the latest revision")
     add_field_option(mg, DbServiceConfig, "db", metavar="URL", help="SQLAlchemy URL of the database to migrate")
     mg.set_defaults(func=cmd_migrate)

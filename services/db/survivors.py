@@ -90,6 +90,7 @@ class Survivors:
         self.known, self.roster = Known.empty(), Roster()
         self.severe = np.zeros((0, 2))  # ground cells of buildings assessed severe
         self.next_id, self.now_s = 1, 0.0
+        self.notifier = None  # a webhooks.Notifier: new alerts are queued for the webhooks in their transaction
 
     def __len__(self) -> int:
         return len(self.known)
@@ -255,8 +256,15 @@ class Survivors:
         score = dict(zip(ids, self.roster.priority[due].tolist(), strict=True))
         raise_ids = [i for i in ids if i not in busy]
         if raise_ids:
-            s.execute(insert(m.Alert), [{"mission": self.mission, "survivor_id": i, "priority": score[i]}
-                                        for i in raise_ids])
+            rows = [{"mission": self.mission, "survivor_id": i, "priority": score[i]} for i in raise_ids]
+            if self.notifier is None:
+                s.execute(insert(m.Alert), rows)
+            else:
+                cols = [getattr(m.Alert, f) for f in ("id", "survivor_id", "state", "priority", "raised_at",
+                                                      "acknowledged_by", "acknowledged_at", "resolved_by",
+                                                      "resolved_at", "note")]
+                made = s.execute(insert(m.Alert).returning(*cols, sort_by_parameter_order=True), rows)
+                self.notifier.enqueue(s, self.mission, [dict(r._mapping) for r in made])
             s.execute(update(m.Survivor).where(m.Survivor.id.in_(raise_ids), m.Survivor.status == "located")
                       .values(status="alerted"))
             self.counts["alerts_raised"] += len(raise_ids)
