@@ -37,6 +37,7 @@ SB3_VENV = ROOT / "bench" / ".sb3-venv"
 SB3_PINS = ("torch==2.13.0", "stable-baselines3")
 THREADS = 2
 PAPER_RUN = {"episodes": 1000, "steps": 300, "uavs": 150}
+PEER_TARGET = 15.0  # issue 15: at least 15x SB3's agent-steps/s, learning included, same run
 log = Console(stderr=True, log_path=False)
 
 
@@ -171,6 +172,30 @@ def peer(obs: int, steps: int) -> dict:
                      "--threads", str(THREADS), "--steps", str(steps)], 1800)
 
 
+def obs_size(scenario: str, uavs: int | None) -> int:
+    """The length of one UAV's observation (the network's input) on this preset."""
+    from services.env.config import load_scenario
+    from services.env.observe import ObsLayout
+
+    return ObsLayout.of(load_scenario(scenario, **({"uavs": uavs} if uavs else {}))).size
+
+
+def bracket(peers: list[dict], ours: float) -> dict:
+    """The peer's two runs (before and after ours) as one entry: its rate is their mean, the ratio
+    ours / that mean, and ``ratio_range`` ours against each run alone (how much the load moved)."""
+    done = [p["result"] for p in peers if "result" in p]
+    if len(done) < len(peers):
+        return next(p for p in peers if "result" not in p)
+    rates = [r["agent_steps_per_s"] for r in done]
+    mean = statistics.fmean(rates)
+    return {**{k: v for k, v in peers[-1].items() if k != "result"},
+            "result": {**done[-1], "agent_steps_per_s": mean}, "runs": rates,
+            "ratio": ours / mean, "ratio_range": [ours / max(rates), ours / min(rates)],
+            "ratio_note": "ours (150 agents, real env, learning) / SB3 (1 agent, stub env, learning) "
+                          "agent-steps/s, same MLP, B and train_freq; SB3 run before and after ours, "
+                          "its rate the mean of the two"}
+
+
 def plot(report: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -217,8 +242,10 @@ def summary(report: dict) -> Table:
                   f"{h['full_replay']['train_gflops']:.1f} GFLOP/s in train_step; what a long run sees")
     sb3 = report["peer"].get("result")
     if sb3:
+        lo, hi = report["peer"].get("ratio_range", [report["peer"]["ratio"]] * 2)
         table.add_row("SB3 DQN, 1 agent, stub env", f"{sb3['agent_steps_per_s']:,.0f}",
-                      f"ratio ours/SB3 = {report['peer']['ratio']:.1f}")
+                      f"ratio ours/SB3 = {report['peer']['ratio']:.1f} ({lo:.1f}-{hi:.1f} against "
+                      "its runs before and after ours)")
     else:
         table.add_row("SB3 DQN", "-", report["peer"].get("error", report["peer"].get("skipped", ""))[:60])
     table.add_row("GFLOP/s in train_step", f"{h['train_gflops']:.1f}",
@@ -249,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
     report: dict = {"date": datetime.now(UTC).isoformat(timespec="seconds"), "quick": a.quick,
                     "machine": {**machine(), "torch": torch.__version__, "loadavg_1m": os.getloadavg()[0],
                                 "note": "loadavg at start; other work on these cores slows every figure"}}
+    with_peer = not (a.quick or a.no_peer)
+    # the peer runs before and after ours: load on these cores drifts within minutes, and the ratio
+    # against the mean of the two brackets drifts less than against one run
+    peers = [peer(obs_size(scenario, uavs), a.peer_steps)] if with_peer else []
     log.log(f"headline: {scenario} preset, {uavs or 'preset'} UAVs, 1 warm-up + {episodes} episodes")
     h = report["headline"] = train(scenario, uavs, episodes)
     log.log("peak: baddbmm on the training shape and a square matmul")
@@ -262,16 +293,13 @@ def main(argv: list[str] | None = None) -> int:
                             "formula": "1000 ep * 300 steps * 150 agents / headline agent-steps/s",
                             "note": "a projection from the headline rate, not a measured run; it leaves "
                                     "out checkpoints and aggregation rounds"}
-    if a.quick or a.no_peer:
+    if not with_peer:
         report["peer"] = {"skipped": "--quick" if a.quick else "--no-peer"}
     else:
-        report["peer"] = peer(h["config"]["layer_sizes"][0], a.peer_steps)
-        if "result" in report["peer"]:
-            report["peer"]["ratio"] = h["agent_steps_per_s"] / report["peer"]["result"]["agent_steps_per_s"]
-            report["peer"]["ratio_note"] = ("ours (150 agents, real env, learning) / SB3 (1 agent, stub env, "
-                                            "learning) agent-steps/s, same MLP, B and train_freq, same run")
-        else:
-            log.log(f"[yellow]peer not measured: {report['peer'].get('error', '')[:200]}")
+        peers.append(peer(h["config"]["layer_sizes"][0], a.peer_steps))
+        report["peer"] = bracket(peers, h["agent_steps_per_s"])
+        if "error" in report["peer"]:
+            log.log(f"[yellow]peer not measured: {report['peer']['error'][:200]}")
     ratio = report["peer"].get("ratio")
     report["targets"] = {
         "agent_steps_per_s >= 25,000": h["agent_steps_per_s"] >= 25_000,
@@ -280,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         "replay < 4 GB": h["replay"]["bytes"] < 4e9,
         "projected paper run < 1 h": seconds < 3600,
         "faster than SB3 (ratio >= 1)": None if ratio is None else ratio >= 1.0,
+        f"at least {PEER_TARGET:.0f}x SB3's agent-steps/s": None if ratio is None else ratio >= PEER_TARGET,
     }
     report["targets_note"] = ("targets from the issue; in --quick mode they are judged on the small preset "
                               "and mean little")
