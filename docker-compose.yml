@@ -1,27 +1,32 @@
 # DREUS: the swarm as containers, one process per service, all talking over the Zenoh router.
 #
-#   docker compose up --build --abort-on-container-exit --exit-code-from env
+#   make compose-up        # builds the image, starts the stack, waits on the healthchecks, prints the REST URL
+#   make compose-down      # stops it and removes its containers, network and volume
 #
-# runs one mission (the env service exits when its episodes are done; the flags stop the rest then).
-# DREUS_MISSION (default m1) names the mission: `DREUS_MISSION=m2 docker compose up ...`.
+# or by hand (the db refuses to start without API tokens; `dreus db token` makes one):
 #
-# No Docker engine runs on the project's build machines: there this file is validated, not run
-# (`make compose-check`: compose-go's `config --quiet` and check-jsonschema's compose-spec schema;
-# tests/test_compose.py also checks every command against the real `dreus` argument parser).
-# The swarm database (db) serves its REST API on http://localhost:8080 (OpenAPI at /docs); it needs
-# API tokens and refuses to start without them (`dreus db token` makes one):
+#   DREUS_DB_TOKENS="ops:admin:$(dreus db token),team:reader:$(dreus db token)" docker compose up --build
 #
-#   DREUS_DB_TOKENS="ops:admin:$(dreus db token),team:reader:$(dreus db token)" docker compose up ...
+# One mission: the env service exits when its episodes are done (add `--abort-on-container-exit
+# --exit-code-from env` to stop the rest then). DREUS_MISSION (default m1) names the mission.
+# The swarm database (db) serves its REST API on http://localhost:8080 (OpenAPI at /docs).
 #
-# Perception: the env renders every UAV's camera; perception (the queue manager) hands the frames to
-# the stage workers and sends the sightings to the db through its outbox. `detector` may be scaled
-# (`docker compose up --scale detector=2`): its `--replica auto` gives each replica its own number (from its host name).
+# The image (deploy/Dockerfile) is built FROM ${DREUS_BASE:-python:3.11-slim}; a machine that reaches no
+# image registry makes a local base with `make docker-base` and sets DREUS_BASE=dreus-base:bookworm
+# (make compose-up does both by itself). pip's CA bundle, where the machine needs one, is passed to the
+# build as a secret, never stored in the image: the file PIP_CERT names (default: the system bundle).
+# DREUS_TORCH_INDEX=https://download.pytorch.org/whl/cpu builds the CPU-only torch (a much smaller image).
 #
-# UAVs: the small preset flies 10 UAVs, split over two processes, uav-a (ids 0-4) and uav-b (ids
-# 5-9). Every UAV process needs its own id range, so they are separate services, not replicas of one
-# (do not `--scale` them: two replicas would fly the same ids). To fly more UAVs, copy a uav
-# service as uav-c with `--ids 10-14` (and its healthcheck's `uav 10-14`), add `--uavs 15` to the env
-# and to every uav command, and add uav-c to env's depends_on.
+# UAVs: one `uav` service, replicas of one command: each replica leases a free block of
+# ${DREUS_UAV_BLOCK:-5} UAV ids over the bus (`dreus uav --ids auto`, services/uav/lease.py), so every UAV
+# of the preset is flown once whatever the number of replicas; a replica that finds no free block stands by
+# as a spare and takes over the block of one that dies. The small preset's 10 UAVs: 2 replicas of 5 (the
+# default), or `DREUS_UAV_BLOCK=3 docker compose up --scale uav=4` (blocks 0-2, 3-5, 6-8, 9).
+# Perception: the env renders every UAV's camera; perception (the queue manager) hands the frames to the
+# stage workers and sends the sightings to the db through its outbox. `detector` may be scaled too
+# (`--scale detector=2`): its `--replica auto` gives each replica its own number (from its host name).
+# On a 2-core machine the detector keeps up with a few % of the frames (the queue manager drops the rest,
+# newest kept): the cameras, the learners and the detector share the cores.
 
 name: dreus
 
@@ -42,6 +47,20 @@ x-probe: &probe |-
   with Bus(BusConfig.from_env(wait_s=0), "probe", role) as bus:
       sys.exit(0 if role == "router" or need <= bus.alive(role) else 1)
 
+# A UAV replica's healthcheck: its --ready-file says which ids it flies (healthy once their liveliness
+# tokens are on the bus) or `spare` (healthy: standing by for a block that frees up).
+x-uav-probe: &uav-probe |-
+  import sys
+  from pathlib import Path
+  from services.common.bus import Bus, BusConfig
+  from services.uav.service import parse_ids
+  ready = Path("/tmp/uav.ready")
+  text = ready.read_text().strip() if ready.exists() else ""
+  if text in ("", "spare"):
+      sys.exit(0 if text else 1)
+  with Bus(BusConfig.from_env(wait_s=0), "probe", "uav") as bus:
+      sys.exit(0 if {str(i) for i in parse_ids(text)} <= bus.alive("uav") else 1)
+
 # The database's healthcheck: its /readyz answers 200 (on the bus, writer running, database reachable).
 x-readyz: &readyz |-
   import sys, urllib.request
@@ -53,19 +72,12 @@ x-dreus: &dreus
   build:
     context: .
     dockerfile: deploy/Dockerfile
+    args:
+      BASE: ${DREUS_BASE:-python:3.11-slim}
+      TORCH_INDEX: ${DREUS_TORCH_INDEX:-}
+    secrets: [pip_cert]
   init: true
   stop_grace_period: 20s
-
-# A UAV process: waits for the router and the aggregator (whose global model it starts rounds from).
-x-uav: &uav
-  <<: *dreus
-  environment: *client-env
-  restart: on-failure
-  depends_on:
-    router:
-      condition: service_healthy
-    aggregator:
-      condition: service_healthy
 
 services:
   router:
@@ -98,23 +110,23 @@ services:
       retries: 6
       start_period: 30s
 
-  uav-a:
-    <<: *uav
-    command: ["uav", "--ids", "0-4", "--scenario", "small", "--k", "6",
-              "--checkpoint", "deploy/models/small-fedavg.pt"]
+  # UAV processes: every replica leases a free block of UAV ids (see the top of this file); waits for the
+  # router and the aggregator (whose global model it starts rounds from).
+  uav:
+    <<: *dreus
+    command: ["uav", "--ids", "auto", "--block", "${DREUS_UAV_BLOCK:-5}", "--scenario", "small", "--k", "6",
+              "--checkpoint", "deploy/models/small-fedavg.pt", "--ready-file", "/tmp/uav.ready"]
+    environment: *client-env
+    deploy:
+      replicas: 2
+    restart: on-failure
+    depends_on:
+      router:
+        condition: service_healthy
+      aggregator:
+        condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", *probe, "uav", "0-4"]
-      interval: 10s
-      timeout: 10s
-      retries: 6
-      start_period: 60s
-
-  uav-b:
-    <<: *uav
-    command: ["uav", "--ids", "5-9", "--scenario", "small", "--k", "6",
-              "--checkpoint", "deploy/models/small-fedavg.pt"]
-    healthcheck:
-      test: ["CMD", "python", "-c", *probe, "uav", "5-9"]
+      test: ["CMD", "python", "-c", *uav-probe]
       interval: 10s
       timeout: 10s
       retries: 6
@@ -219,10 +231,13 @@ services:
         condition: service_healthy
       aggregator:
         condition: service_healthy
-      uav-a:
+      uav:
         condition: service_healthy
-      uav-b:
-        condition: service_healthy
+
+# pip's CA bundle for the image build (a build secret: mounted in the pip step only, never in a layer).
+secrets:
+  pip_cert:
+    file: ${PIP_CERT:-/etc/ssl/certs/ca-certificates.crt}
 
 volumes:
   # Runs volume: the aggregator's state (/data/aggregator.pt), the database file and the outboxes.

@@ -1,9 +1,8 @@
-"""docker-compose.yml: validated with no Docker engine, and checked against the real `dreus` command.
+"""docker-compose.yml and deploy/Dockerfile, checked with no Docker engine (tests/test_containers.py runs them).
 
-No Docker engine runs on the build machines, so the file is never run here. What is checked instead:
 compose-go's own binary (`config --quiet`, the Compose v2 loader) and the compose-spec JSON schema
-accept it (and compose-go rejects a broken copy, so the check can fail); every service's `command`
-parses with the real `dreus` argument parser; the UAV processes cover the small preset's ids once.
+accept the file (and compose-go rejects a broken copy, so the check can fail); every service's `command`
+parses with the real `dreus` argument parser; the UAV replicas' blocks cover the small preset's ids once.
 """
 
 from __future__ import annotations
@@ -61,9 +60,15 @@ def spec() -> dict:
     return yaml.safe_load(COMPOSE.read_text())  # PyYAML resolves the anchors and `<<` merge keys
 
 
+def _defaults(argv: list) -> list[str]:
+    """A command with every ``${VAR:-default}`` at its default (what Compose runs when VAR is unset)."""
+    return [re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", str(a)) for a in argv]
+
+
 @pytest.fixture(scope="module")
 def services(spec) -> dict:
-    return spec["services"]
+    """The services, their commands at the defaults of the variables they use."""
+    return {name: {**svc, "command": _defaults(svc["command"])} for name, svc in spec["services"].items()}
 
 
 def uav_services(services: dict) -> dict:
@@ -114,7 +119,7 @@ def test_compose_go_resolves_the_same_services_and_environment(services):
     resolved = yaml.safe_load(result.stdout)["services"]  # JSON is YAML
     assert set(resolved) == set(services)
     for name, svc in resolved.items():
-        assert svc["command"] == services[name]["command"]
+        assert svc["command"] == services[name]["command"]  # the variables' defaults, as Compose resolves them
         if svc["command"][0] in CLIENTS:
             assert svc["environment"]["DREUS_ROUTER"] == "tcp/router:7447", name
             assert svc["environment"]["DREUS_MISSION"], name
@@ -124,7 +129,8 @@ def test_compose_go_resolves_the_same_services_and_environment(services):
 def test_the_swarm_services_exist(services):
     assert {"router", "aggregator", "env"} <= set(services)
     assert {svc["command"][0] for svc in services.values()} == {"router", *CLIENTS}
-    assert len(uav_services(services)) >= 2
+    (uav,) = uav_services(services).values()  # one service, scaled: its replicas lease their ids
+    assert uav["deploy"]["replicas"] >= 2
     assert all("entrypoint" not in svc for svc in services.values())  # the image's ENTRYPOINT is `dreus`
 
 
@@ -156,18 +162,22 @@ def test_every_client_reaches_the_router_service(services):
         assert svc["depends_on"][router_name]["condition"] == "service_healthy", name
 
 
-def test_uav_id_ranges_cover_the_small_preset_once(services):
-    uavs = uav_services(services)
-    expected = load_scenario("small").uavs
-    seen: list[int] = []
-    for name, svc in uavs.items():
-        argv = svc["command"]
-        assert flag(argv, "--scenario") == "small", name
-        ids = parse_ids(flag(argv, "--ids"))
-        assert parse(argv).ids == flag(argv, "--ids")
-        assert svc["healthcheck"]["test"][-2:] == ["uav", flag(argv, "--ids")], name  # probes its own ids
-        seen.extend(ids)
-    assert sorted(seen) == list(range(expected)), f"ids {sorted(seen)} (overlap or gap) for {expected} UAVs"
+def test_uav_replicas_lease_blocks_that_cover_the_small_preset_once(services):
+    """Replicas of one `uav --ids auto --block B` command: the default replicas' blocks are the preset's
+    ids, each once (a replica beyond that stands by as a spare; tests/test_uav_lease.py flies them)."""
+    from services.uav.lease import blocks_of
+
+    ((name, svc),) = uav_services(services).items()
+    argv = svc["command"]
+    assert flag(argv, "--ids") == "auto" and flag(argv, "--scenario") == "small"
+    args = parse(argv)
+    assert args.block == int(flag(argv, "--block")) and args.ready_file == flag(argv, "--ready-file")
+    blocks = blocks_of(load_scenario("small").uavs, args.block)
+    assert len(blocks) == svc["deploy"]["replicas"], f"{len(blocks)} blocks for {svc['deploy']['replicas']} replicas"
+    assert sorted(i for b in blocks for i in b) == list(range(load_scenario("small").uavs))
+    probe = svc["healthcheck"]["test"][3]
+    assert flag(argv, "--ready-file") in probe and '"spare"' in probe  # reads what the replica wrote
+    assert svc["restart"] == "on-failure"  # a killed replica comes back and leases a free block
     (env,) = (s for s in services.values() if s["command"][0] == "env")
     assert flag(env["command"], "--scenario") == "small" and "--uavs" not in env["command"]
 
@@ -251,23 +261,30 @@ def test_the_image_gets_what_the_runtime_imports():
 
 
 def _kind(args: list[str]) -> tuple[str, ...]:
-    """What a process is: its dreus subcommand words, and the stage or UAV ids it serves."""
+    """What a process is: its dreus subcommand words, and the stage it serves (UAV processes: ``uav``)."""
     words = tuple(a for a in args[:2] if not a.startswith("-"))
-    detail = tuple(flag(args, f) for f in ("--stage", "--ids") if f in args)
+    detail = tuple(flag(args, f) for f in ("--stage",) if f in args)
     return words + detail
 
 
 def test_compose_runs_the_same_processes_as_dreus_up_s_plan(services):
     """One plan: `dreus up` (and `dreus chaos`) start what `launch.plan` lists; the compose file must
-    run the same processes (the router aside: compose runs one, `dreus up` starts its own first)."""
+    run the same processes (the router aside: compose runs one, `dreus up` starts its own first), its UAV
+    replicas leasing the same blocks as the plan's fixed ranges."""
     from services.launch import CLI, Mission, plan
+    from services.uav.lease import blocks_of
 
     n = len(CLI)
-    mission = Mission(scenario="small", per_process=5, aggregator="fedavg", perception="real", out=Path("/data"))
+    (uav,) = uav_services(services).values()
+    block = int(flag(uav["command"], "--block"))
+    mission = Mission(scenario="small", per_process=block, aggregator="fedavg", perception="real", out=Path("/data"))
     planned = plan(mission, load_scenario("small").uavs, "tcp/router:7447", "tcp/router:7447")
     ours = sorted(_kind(s.argv[n:]) for s in planned)
-    theirs = sorted(_kind(svc["command"]) for svc in services.values() if svc["command"][0] != "router")
+    theirs = sorted(_kind(svc["command"]) for svc in services.values() if svc["command"][0] != "router"
+                    for _ in range(svc.get("deploy", {}).get("replicas", 1)))
     assert theirs == ours
+    ranges = sorted(parse_ids(flag(s.argv[n:], "--ids")) for s in planned if s.argv[n] == "uav")
+    assert ranges == blocks_of(load_scenario("small").uavs, block)
     env_ours = next(s.argv[n:] for s in planned if s.name == "env")
     (env_theirs,) = (svc["command"] for svc in services.values() if svc["command"][0] == "env")
     for wiring in ("--camera", "--outbox"):  # the env feeds perception and the database in both
