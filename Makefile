@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed-stamp
 OUT     ?= runs/quickstart
 
-.PHONY: install run test bench lint compose-check clean mutation
+.PHONY: install run test test-containers bench lint compose-check docker-base compose-up compose-down clean mutation
 
 install: $(STAMP)
 
@@ -25,8 +25,13 @@ run: install
 	$(BIN)/dreus up --scenario small --episodes 2 --checkpoint deploy/models/small-fedavg.pt --out $(OUT)/up
 
 test: install
-	$(BIN)/python -m pytest -q -rs -n 2 --durations=10 -m "not chaos"
+	$(BIN)/python -m pytest -q -rs -n 2 --durations=10 -m "not chaos and not containers"
 	$(BIN)/python -m pytest -q -rs --durations=5 -m chaos  # alone on the machine: restart times are measured
+
+## test-containers: the swarm built and run by a real Docker engine (tests/test_containers.py; .ci/run runs it
+## after the rest, with deploy/docker/engine.sh first); skips with the reason where no engine answers
+test-containers: install
+	$(BIN)/python -m pytest -q -rs --durations=5 -m containers
 
 bench: install
 	$(BIN)/python -m bench.env_bench --out bench/results/env.json
@@ -59,6 +64,21 @@ compose-check: install
 	DREUS_DB_TOKENS="$${DREUS_DB_TOKENS:-check:admin:compose-check-placeholder}" \
 		"$$bin" -f docker-compose.yml config --quiet && echo "ok -- compose-go config"
 	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker-compose.yml
+
+## docker-base: a local stand-in for python:3.11-slim where no image registry is reachable (Debian bookworm
+## from debootstrap, docker import); compose-up makes it by itself when python:3.11-slim cannot be pulled
+docker-base:
+	bash deploy/docker/base.sh dreus-base:bookworm
+
+## compose-up: the whole swarm in containers (docker compose up -d --build, waits on the healthchecks),
+## then the REST URL and where the API tokens are; compose-down stops it and removes containers, network, volume
+COMPOSE_ENV ?= runs/compose/compose.env
+compose-up: install
+	COMPOSE_ENV=$(COMPOSE_ENV) bash deploy/docker/compose-up.sh
+
+compose-down:
+	@test -s $(COMPOSE_ENV) || { echo "compose-down: no $(COMPOSE_ENV) (make compose-up makes it)" >&2; exit 1; }
+	docker compose --env-file $(COMPOSE_ENV) down -v --remove-orphans
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
