@@ -217,3 +217,37 @@ def test_the_write_invariants_catch_a_lost_a_foreign_a_doubled_and_a_refused_wri
     s = result["sightings"]
     assert (s["produced"], s["committed"], s["dead_letters"], s["lost"]) == (4, 2, 1, 1)  # d lost, c refused
     assert s["duplicates"] == 2 and pending == 1  # x from nowhere, b stored twice; d still in the outbox
+
+
+def test_each_kind_of_write_is_counted_apart_and_odd_keys_are_ignored(tmp_path):
+    """Cells and damage next to sightings: a sighting stored twice is a sighting duplicate only, a
+    clean kind has no duplicates, a key with exactly two slashes names its kind, and a key too short
+    to name one (in a ledger written by hand or by an older version) is skipped, not a crash."""
+    from services.chaos.invariants import writes
+
+    _db(tmp_path / "env-outbox.sqlite", {"ledger": ("write_id TEXT, key TEXT", [
+        ("s1", "dreus/m1/sightings/env/0"), ("c1", "dreus/m1/cells"), ("d1", "dreus/m1/damage/env/0"),
+        ("odd", "nokind")])})
+    _db(tmp_path / "dreus.sqlite", {
+        "applied_writes": ("write_id TEXT, kind TEXT", [("s1", "sighting"), ("c1", "cells"), ("d1", "damage")]),
+        "sightings": ("write_id TEXT", [("s1",), ("s1",)])})
+    result, pending = writes(tmp_path)
+    assert result["sightings"] == {"produced": 1, "committed": 1, "dead_letters": 0, "lost": 0, "duplicates": 1}
+    assert result["cells"] == {"produced": 1, "committed": 1, "dead_letters": 0, "lost": 0, "duplicates": 0}
+    assert result["damage"] == {"produced": 1, "committed": 1, "dead_letters": 0, "lost": 0, "duplicates": 0}
+    assert pending == 0  # this outbox file has no queue table: nothing pending
+
+
+def test_rounds_reads_every_aggregated_round_from_the_aggregators_log(tmp_path):
+    from services.chaos.invariants import rounds
+
+    assert rounds(tmp_path / "absent.log") == []
+    log = tmp_path / "aggregator.log"
+    log.write_text("\n".join([
+        json.dumps({"t": 10.5, "msg": "round aggregated", "round": 1}),
+        json.dumps({"t": 11.0, "msg": "round opened", "round": 2}),  # not an aggregated round
+        "plain text from a library",
+        json.dumps({"t": 12.25, "msg": "round aggregated", "round": 2, "inputs": 3}),
+        json.dumps({"msg": "round aggregated"}),  # no time or round: counted at 0
+    ]) + "\n")
+    assert rounds(log) == [(10.5, 1), (12.25, 2), (0.0, 0)]

@@ -173,3 +173,28 @@ def test_the_bootstrap_target_takes_its_max_over_allowed_moves_only():
         free = _rigged(world, DQNConfig(double=double, shield=False), favourite=0).next_values(obs)
         assert (free > 900).all()  # unshielded, the blocked favourite sets the value
         assert (masked.abs() < 100).all()  # shielded, it is the best of the allowed moves (small)
+
+
+def test_the_band_forbids_exactly_what_its_rule_says_at_every_altitude():
+    """Band (3, 6) on a 10-level world, the rule written out per altitude: below 3 only up (or hover),
+    at 3 every move but down, 4 and 5 every move, at 6 every move but up, above 6 only down (or hover)."""
+    from services.common.actions import ACTION_NAMES
+    from services.env.observe import ObsLayout, band_moves
+
+    cfg = load_scenario("tiny")
+    layout, size_z = ObsLayout.of(cfg), 10
+    up, down = ACTION_NAMES.index("up"), ACTION_NAMES.index("down")
+    lateral = [a for a in range(len(ACTION_NAMES)) if a not in (up, down, HOVER)]
+    obs = np.zeros((size_z, layout.size), dtype=np.float32)
+    obs[:, layout.slices["position"].start + 2] = np.arange(size_z) / (size_z - 1)
+    for mask in (band_moves(obs, layout, size_z, (3, 6)), band_moves(torch.from_numpy(obs), layout, size_z,
+                                                                      (3, 6)).numpy()):
+        for z in range(size_z):
+            forbidden = set(np.flatnonzero(mask[z]))
+            if z < 3:
+                expected = {down, *lateral}
+            elif z > 6:
+                expected = {up, *lateral}
+            else:
+                expected = {down} if z == 3 else {up} if z == 6 else set()
+            assert forbidden == expected, (z, sorted(forbidden), sorted(expected))
