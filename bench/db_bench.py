@@ -17,8 +17,10 @@ a durable outbox, resent until acked). The bench polls the database's /metrics t
    against a second, REST-only process on the same file with the list cache off (every request a
    query: what the cache buys);
 5. consoles: a peak burst with no console connected, then the same burst with 50 rescue consoles on
-   ``/events``, each refetching what the console page refetches when told something changed (all
-   survivors as GeoJSON, the active alerts), at most every 400 ms: how much they slow ingestion.
+   ``/events``, each reading what the console page reads (the changed survivors pushed in the events,
+   every survivor as GeoJSON at first and on "full", the active alerts when told), at most every
+   400 ms, then the burst again with none: how much they slow ingestion (against the mean of the two
+   bursts without, since the load on these shared cores drifts).
 """
 
 from __future__ import annotations
@@ -98,9 +100,11 @@ class Metrics(threading.Thread):
 
 
 class Consoles:
-    """``n`` rescue consoles: each holds an ``/events`` stream and refetches like the page does: every
-    survivor (GeoJSON) at first and every 30 s, in between those seen since the newest it holds, and
-    the active alerts."""
+    """``n`` rescue consoles: each holds an ``/events`` stream and reads like the page does: every survivor
+    (GeoJSON) at first and when an announcement says ``full`` (every 30 s, all consoles at once), the
+    changed survivors from the announcement itself in between, and the active alerts when told. Responses
+    and pushed changes are received, not parsed (a browser parses on its own CPU; here the consoles share
+    the database's cores)."""
 
     ALERTS = "/alerts?state=open&state=acknowledged&limit=200&sort=-priority"
 
@@ -112,34 +116,33 @@ class Consoles:
         self.counts: Counter = Counter()
         self.threads = [threading.Thread(target=self._run, args=(c,), daemon=True) for c in self.clients]
 
-    def _survivors(self, client: httpx.Client, state: dict) -> int:
-        if state.get("since") is None or time.monotonic() - state["full_at"] > 30.0:
-            r = client.get("/survivors?format=geojson")  # downloaded, not parsed: a browser parses on its own CPU,
-            if r.status_code == 200:  # and here the consoles share the database's two cores
-                r = client.get("/survivors?sort=-last_seen&limit=1")  # the newest, to go on from
-            seen = [s["last_seen_s"] for s in r.json()["items"]] if r.status_code == 200 else []
-            state["full_at"] = time.monotonic()
-        else:
-            r = client.get(f"/survivors?since={state['since']}&sort=-last_seen&limit=500")
-            seen = [s["last_seen_s"] for s in r.json()["items"]] if r.status_code == 200 else []
-        state["since"] = max([*seen, state.get("since") or 0.0])
-        return r.status_code
-
     def _run(self, client: httpx.Client) -> None:
-        last, state = 0.0, {}
+        last, kind, full, alerts = 0.0, "", True, False
         try:
             with client.stream("GET", "/events") as r:
                 for line in r.iter_lines():
-                    if not line.startswith("event: "):
+                    if line.startswith("event: "):
+                        kind = line[7:]
+                        self.counts[kind] += 1
+                        if kind == "hello":
+                            self.hello.release()
                         continue
-                    kind = line[7:]
-                    self.counts[kind] += 1
-                    if kind == "hello":
-                        self.hello.release()
-                    elif kind in ("survivors", "alerts", "alert") and time.monotonic() - last >= 0.4:
+                    if not line.startswith("data: "):
+                        continue
+                    if kind == "survivors":
+                        full = full or line.startswith('data: {"full":true')  # the page reads all on "full"
+                        self.counts["pushed_bytes"] += len(line)
+                    alerts = alerts or kind in ("alerts", "alert")
+                    if (full or alerts) and time.monotonic() - last >= 0.4:  # the page coalesces over 400 ms
                         last = time.monotonic()
-                        for code in (self._survivors(client, state), client.get(self.ALERTS).status_code):
+                        if full:
+                            code = client.get("/survivors?format=geojson").status_code
+                            self.counts["full_reads"] += 1
                             self.counts["refetch_ok" if code == 200 else "refetch_bad"] += 1
+                        if alerts:
+                            code = client.get(self.ALERTS).status_code
+                            self.counts["refetch_ok" if code == 200 else "refetch_bad"] += 1
+                        full = alerts = False
         except (httpx.HTTPError, RuntimeError):  # closed by stop()
             pass
 

@@ -13,7 +13,7 @@ import httpx
 import pytest
 from browser import PageRefs, WebDriver, chromedriver, chromium, policy
 from db_fixtures import ADMIN_TOKEN, AUTH, READER_TOKEN, RESPONDER_TOKEN, bearer, populate, serve
-from sqlalchemy import insert
+from sqlalchemy import insert, select
 
 from services.common import codec
 from services.db.api import create_app
@@ -169,6 +169,7 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
     svc = DbService.__new__(DbService)  # only the announcing state, no database or bus
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
+    svc.ingest, svc._full_at = None, None
     states = [codec.UavState(uav_id=2, tick=5, x=1, y=2, z=1), codec.UavState(uav_id=2, tick=7, x=3, y=4, z=2),
               codec.UavState(uav_id=1, tick=6, x=0, y=0, z=1), codec.UavState(uav_id=2, tick=6, x=9, y=9, z=1)]
     batch = [SimpleNamespace(kind="state", msg=s) for s in states] + [SimpleNamespace(kind="cells", msg=None)]
@@ -184,9 +185,54 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
     assert sent == []
     svc._announce(now=11.0)
     assert [k for k, _ in sent] == ["survivors", "alerts"]
+    assert sent[0][1] == {"full": True}  # the first: every console reads every survivor
     sent.clear()
     svc._announce(now=13.0)
     assert sent == []  # nothing changed since
+    svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+    svc._announce(now=14.0)
+    assert sent[0] == ("survivors", {"full": False, "changed": {}})  # within 30 s: the changes, pushed
+    sent.clear()
+    svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+    svc._announce(now=41.0)
+    assert sent[0] == ("survivors", {"full": True})  # 30 s on: all again (priorities are re-scored)
+
+
+def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
+    from services.db.ingest import Ingestor, MissionInfo, Write
+
+    engine, sessions = open_db(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    ing = Ingestor(sessions, MissionInfo("m1", 64, 64))
+    svc = DbService.__new__(DbService)
+    hub = EventHub()
+    sent = []
+    hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
+    hub._subs = {object()}
+    svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
+        set(), {}, 0.0
+    svc.ingest, svc._full_at = ing, 0.0
+
+    def sighting(i: int, x: float, t: float) -> Write:
+        return Write("sighting", ("uav", "1"), codec.Sighting(schema=1, write_id=f"w{i}", uav_id=1, tick=int(t),
+                     time_s=t, x=x, y=x, confidence=0.9, emotion_scores=[0, 0, 1, 0, 0, 0, 0], track_id=0))
+
+    svc._note_changes([])  # a console listens: the ingester keeps what sightings touch
+    ing.apply([sighting(0, 5.0, 1.0), sighting(1, 40.0, 1.0)])
+    svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+    svc._announce(now=10.0)
+    pushed = sent[0][1]["changed"]
+    with sessions() as s:
+        rows = s.execute(select(Survivor.id, Survivor.x, Survivor.last_seen_s, Survivor.emotion, Survivor.sightings)
+                         .order_by(Survivor.id)).all()
+    assert pushed["id"] == [r.id for r in rows] and pushed["x"] == [r.x for r in rows]
+    assert pushed["emotion"] == [r.emotion for r in rows] == ["fear", "fear"]
+    assert pushed["last_seen_s"] == [1.0, 1.0] and pushed["sightings"] == [1, 1]
+    sent.clear()
+    ing.apply([sighting(2, 40.2, 2.0)])  # only the second is seen again: only it is pushed
+    svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+    svc._announce(now=11.0)
+    assert sent[0][1]["changed"]["id"] == [rows[1].id] and sent[0][1]["changed"]["sightings"] == [2]
+    engine.dispose()
 
 
 # ---------------------------------------------------------------- in a real browser (Debian's Chromium)

@@ -16,10 +16,16 @@ Rules that keep it safe:
   turns a 401 into a 200; anything else goes through the app as usual;
 - any successful ``POST`` / ``PUT`` (an alert acknowledged, a model uploaded) clears the cache, so a
   responder sees their own change at once.
+
+Single flight: while one request for a key is being answered by the app, identical requests (same path
+and query, a valid token) wait for its response instead of running the same query beside it. Fifty
+consoles told of a change at the same moment then cost one export of every survivor, not fifty (the
+thundering herd that made 50 consoles slow ingestion by 67 %, profiled in ``bench/db_bench.py``).
 """
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from collections.abc import Callable
@@ -40,8 +46,9 @@ class ResponseCache:
         self.max_entries, self.clock = max_entries, clock
         self._store: dict[tuple[str, bytes], tuple[float, list, bytes]] = {}
         self._lock = threading.Lock()
+        self._inflight: dict[tuple[str, bytes], asyncio.Future] = {}  # keys being answered now (on the loop)
         self.stats = stats if stats is not None else {}
-        self.stats.update(cache_hits=0, cache_misses=0)
+        self.stats.update(cache_hits=0, cache_misses=0, cache_joined=0)
 
     def clear(self) -> None:
         with self._lock:
@@ -71,16 +78,40 @@ class ResponseCache:
             entry = self._store.get(key)
         if entry is not None and now - entry[0] < self.ttl_s and self._token_ok(scope):
             self.stats["cache_hits"] += 1
-            scope["route"] = SimpleNamespace(path=scope["path"])  # the list paths are their own route templates
-            await send({"type": "http.response.start", "status": 200, "headers": entry[1]})
-            await send({"type": "http.response.body", "body": entry[2]})
+            await self._replay(scope, send, entry[1], entry[2])
             return
+        running = self._inflight.get(key)
+        if running is not None and self._token_ok(scope):  # the same request is being answered: share it
+            got = await asyncio.shield(running)
+            if got is not None:
+                self.stats["cache_joined"] += 1
+                await self._replay(scope, send, *got)
+                return
         self.stats["cache_misses"] += 1
-        await self._fill(key, now, scope, receive, send)
+        if running is not None:
+            await self._fill(key, now, scope, receive, send)
+            return
+        future: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._inflight[key] = future
+        got = None
+        try:
+            got = await self._fill(key, now, scope, receive, send)
+        finally:
+            del self._inflight[key]
+            future.set_result(got)  # None (not a 200, or it failed): the waiters ask the app themselves
 
-    async def _fill(self, key: tuple[str, bytes], now: float, scope: dict, receive: Callable, send: Callable) -> None:
+    @staticmethod
+    async def _replay(scope: dict, send: Callable, headers: list, body: bytes) -> None:
+        scope["route"] = SimpleNamespace(path=scope["path"])  # the list paths are their own route templates
+        await send({"type": "http.response.start", "status": 200, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+
+    async def _fill(self, key: tuple[str, bytes], now: float, scope: dict, receive: Callable,
+                    send: Callable) -> tuple[list, bytes] | None:
+        """Answer through the app, keeping a 200 (its headers and body, also returned) for ``ttl_s``."""
         start: dict = {}
         chunks: list[bytes] = []
+        kept: list[tuple[list, bytes]] = []
 
         async def capture(message: dict) -> None:
             if message["type"] == "http.response.start":
@@ -88,13 +119,15 @@ class ResponseCache:
             elif message["type"] == "http.response.body":
                 chunks.append(message.get("body", b""))
                 if not message.get("more_body") and start.get("status") == 200:
+                    kept.append((list(start.get("headers", [])), b"".join(chunks)))
                     with self._lock:
                         if len(self._store) >= self.max_entries:
                             self._store.clear()
-                        self._store[key] = (now, list(start.get("headers", [])), b"".join(chunks))
+                        self._store[key] = (now, *kept[0])
             await send(message)
 
         await self.app(scope, receive, capture)
+        return kept[0] if kept else None
 
     async def _write_through(self, scope: dict, receive: Callable, send: Callable) -> None:
         async def watch(message: dict) -> None:

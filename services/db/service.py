@@ -38,6 +38,8 @@ from services.db.ingest import _STATUS, Ingestor, MissionInfo, Write
 from services.db.webhooks import Dispatcher, Notifier, WebhookConfig, sqlite_path
 
 ACK_CHUNK = 1000  # write ids per Ack message
+FULL_EVERY_S = 30.0  # a survivors announcement tells every console to re-read all survivors this often
+PUSH_MAX = 20_000  # survivors changed since the last announcement pushed at most; more: "full"
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,7 @@ class DbService:
         self._changed: set[str] = set()  # kinds changed since they were last announced
         self._uav_states: dict[int, codec.UavState] = {}  # the latest state of each UAV not yet announced
         self._announced_at = 0.0
+        self._full_at: float | None = None  # when a survivors announcement last said "full"
         self.webhooks: Dispatcher | None = None  # sends the alert webhooks' deliveries (main() starts it)
 
     def start(self, bus: Bus | None, mission: str) -> None:
@@ -175,7 +178,11 @@ class DbService:
 
     def _note_changes(self, batch: list[Write]) -> None:
         """Remember what an applied batch changed, for the next announcement."""
-        if self.events is None or not self.events.subscribers:
+        listening = self.events is not None and self.events.subscribers > 0
+        if self.ingest is not None and self.ingest.survivors.track_changes != listening:
+            self.ingest.survivors.track_changes = listening  # a console reads everything when it connects
+            self.ingest.survivors.touched.clear()
+        if not listening:
             return
         kinds = {w.kind for w in batch}
         if "sighting" in kinds:
@@ -200,13 +207,27 @@ class DbService:
             return
         for kind in ("survivors", "alerts", "coverage", "damage"):
             if kind in self._changed:
-                hub.publish(kind)
+                hub.publish(kind, self._survivors_news(now) if kind == "survivors" else None)
         if self._uav_states:
             hub.publish("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
                                            "status": _STATUS.get(st.status, "unknown")}
                                           for st in sorted(self._uav_states.values(), key=lambda s: s.uav_id)]})
         self._changed.clear()
         self._uav_states.clear()
+
+    def _survivors_news(self, now: float) -> dict:
+        """The survivors announcement: the survivors that sightings changed since the last one, pushed
+        (``changed``: columns id, x, y, priority, emotion, last_seen_s, sightings, from memory, serialized
+        once for every console), or ``full``: re-read every survivor, every ``FULL_EVERY_S`` (priorities
+        are re-scored without sightings; statuses change with alerts) and when too many changed."""
+        surv = self.ingest.survivors if self.ingest is not None else None
+        rows = surv.take_changes() if surv is not None else None
+        full = (self._full_at is None or now - self._full_at >= FULL_EVERY_S
+                or (rows is not None and rows.size > PUSH_MAX))
+        if full:
+            self._full_at = now
+            return {"full": True}
+        return {"full": False, "changed": surv.changes(rows) if rows is not None and rows.size else {}}
 
     def _take(self) -> list[Write]:
         try:

@@ -91,6 +91,8 @@ class Survivors:
         self.severe = np.zeros((0, 2))  # ground cells of buildings assessed severe
         self.next_id, self.now_s = 1, 0.0
         self.notifier = None  # a webhooks.Notifier: new alerts are queued for the webhooks in their transaction
+        self.track_changes = False  # True while consoles listen: rows touched by sightings are kept for them
+        self.touched: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self.known)
@@ -169,6 +171,8 @@ class Survivors:
         self.now_s = max(self.now_s, float(t.max()))
         touched = np.unique(rows)
         self._score(touched)
+        if self.track_changes:
+            self.touched.append(touched)
         new_rows, old_rows = touched[touched >= old_n], touched[touched < old_n]
         conn = s.connection()
         enc_new = touched[~ro.enc_saved[touched] & ~np.isnan(k.encoding[touched, 0])]
@@ -231,6 +235,20 @@ class Survivors:
                 row.update(mission=self.mission, status="located", created_at=m.utcnow())
             out.append(row)
         return out
+
+    def take_changes(self) -> np.ndarray:
+        """The rows touched by sightings since the last call (while ``track_changes``), each once."""
+        parts, self.touched = self.touched, []
+        rows = np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        return rows[rows < len(self.known)]  # a reload after a failed batch may have shrunk the arrays
+
+    def changes(self, rows: np.ndarray) -> dict[str, list]:
+        """The console's view of ``rows`` (from memory, no query), column by column: compact to push."""
+        k, ro = self.known, self.roster
+        return {"id": k.ids[rows].tolist(), "x": np.round(k.pos[rows, 0], 3).tolist(),
+                "y": np.round(k.pos[rows, 1], 3).tolist(), "priority": np.round(ro.priority[rows], 4).tolist(),
+                "emotion": prio.dominant(ro.emotion[rows]).tolist(),
+                "last_seen_s": np.round(k.last_seen[rows], 3).tolist(), "sightings": ro.sightings[rows].tolist()}
 
     # ------------------------------------------------------------------ priority and alerts
     def _score(self, rows: np.ndarray) -> np.ndarray:

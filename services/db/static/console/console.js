@@ -10,7 +10,7 @@
   const S = {
     token: null, me: null, survivors: [], alerts: [], uavs: [], damage: [], coverage: null,
     trails: new Map(), selected: null, stream: null, now: 0, pending: new Set(), timer: null,
-    lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0,
+    lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0, hinted: false,
   };
   const FULL_EVERY_MS = 30000; // all survivors re-read this often (priorities are re-scored without a sighting)
   const TRAIL = 40; // positions kept per UAV
@@ -146,7 +146,11 @@
     switch (kind) {
       case "hello": setLive(true); break;
       case "uavs": mergeUavs(data.uavs || []); draw(); break;
-      case "survivors": schedule("survivors"); break;
+      case "survivors": // the changed survivors come with the event; "full": re-read them all
+        if (typeof data.full === "boolean") S.hinted = true;
+        if (data.full || !S.hinted) schedule("survivors");
+        else if (data.changed && S.since !== null) mergeSurvivors(data.changed);
+        break;
       case "alerts": case "alert": schedule("alerts"); break;
       case "coverage": schedule("coverage"); break;
       case "damage": schedule("damage"); break;
@@ -172,22 +176,41 @@
   }
 
   // ---------- loading ----------
-  // every survivor (the GeoJSON export) at first and every 30 s; in between only those seen since the
-  // newest one held: fifty consoles on 5,000 survivors must not each download them all every second
-  async function loadSurvivors() {
-    if (S.since === null || Date.now() - S.fullAt > FULL_EVERY_MS) {
-      const fc = await api("survivors?format=geojson");
-      S.byId = new Map(fc.features.map((f) => [f.properties.id, f.properties]));
-      S.fullAt = Date.now();
-    } else {
-      const page = await api(`survivors?since=${S.since}&sort=-last_seen&limit=500`);
-      if (page.total > page.items.length) { S.since = null; return loadSurvivors(); } // too many: read all
-      for (const s of page.items) S.byId.set(s.id, s);
-    }
+  // the survivors a batch changed are pushed in the "survivors" event (columns, from the writer's memory:
+  // no query per console); every survivor (the GeoJSON export) is read at first, on "full" (every 30 s,
+  // all consoles at once: the server answers them with one query) and after a resync. A server that
+  // pushes no changes: every 30 s, and in between those seen since the newest one held.
+  function mergeSurvivors(ch) {
+    const fields = Object.keys(ch).filter((k) => k !== "id");
+    (ch.id || []).forEach((id, i) => {
+      const s = S.byId.get(id) || { id, status: "located", first_seen_s: ch.last_seen_s[i], reacquaintances: 0 };
+      for (const f of fields) s[f] = ch[f][i];
+      S.byId.set(id, s);
+    });
+    sortSurvivors();
+  }
+
+  function sortSurvivors() {
     S.survivors = Array.from(S.byId.values()).sort((a, b) => b.priority - a.priority || a.id - b.id);
     S.now = S.survivors.reduce((m, s) => Math.max(m, s.last_seen_s), S.now);
     S.since = S.survivors.length ? S.now : 0;
     renderSurvivors();
+    draw();
+  }
+
+  async function loadSurvivors() {
+    const since = S.since;
+    const full = S.since === null || S.hinted || Date.now() - S.fullAt > FULL_EVERY_MS;
+    if (full) {
+      const fc = await api("survivors?format=geojson");
+      S.byId = new Map(fc.features.map((f) => [f.properties.id, f.properties]));
+      S.fullAt = Date.now();
+    } else {
+      const page = await api(`survivors?since=${since}&sort=-last_seen&limit=500`);
+      if (page.total > page.items.length) { S.since = null; return loadSurvivors(); } // too many: read all
+      for (const s of page.items) S.byId.set(s.id, s);
+    }
+    sortSurvivors();
     if (S.selected !== null) loadDetail(S.selected).catch(() => {});
   }
 
