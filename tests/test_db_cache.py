@@ -59,3 +59,32 @@ def test_a_successful_write_clears_the_cache(sessions):
         states = {a["id"]: a["state"] for a in c.get(f"{url}/alerts", params={"limit": 500}).json()["items"]}
         assert states[alert.id] == "acknowledged"  # the responder sees their own change at once
         assert c.post(f"{url}/alerts/999999/ack").status_code == 404  # a failed write clears nothing
+
+
+def test_identical_requests_in_flight_are_answered_by_one_query(tmp_path):
+    """Fifty consoles told of a change at once: the export runs once, the others wait for its answer."""
+    import threading
+
+    engine, big = open_db(f"sqlite:///{tmp_path / 'big.sqlite'}")
+    populate(big, "m1", 4000, 0, seed=5)  # an export that takes a while to make
+    try:
+        with serve(create_app(big, "m1", AUTH, cache_s=60.0)) as url:
+            start, bodies = threading.Barrier(20), []
+
+            def fetch() -> None:
+                with httpx.Client(headers=bearer(READER_TOKEN), timeout=60) as c:
+                    start.wait()
+                    bodies.append(c.get(f"{url}/survivors", params={"format": "geojson"}).content)
+
+            threads = [threading.Thread(target=fetch) for _ in range(20)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(60)
+            stats = {ln.split()[0]: float(ln.split()[1]) for ln in httpx.get(f"{url}/metrics").text.splitlines()
+                     if ln.startswith("dreus_db_cache_")}
+    finally:
+        engine.dispose()
+    assert len(bodies) == 20 and len(set(bodies)) == 1 and bodies[0].count(b'"Feature"') == 4000
+    assert stats["dreus_db_cache_misses"] == 1  # one query; the rest joined it or hit what it left
+    assert stats["dreus_db_cache_joined"] >= 1 and stats["dreus_db_cache_joined"] + stats["dreus_db_cache_hits"] == 19
