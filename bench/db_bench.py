@@ -316,9 +316,10 @@ def summary(report: dict) -> Table:
     t.add_row("sustained: sent / applied per s", f"{ing['sustained']['rate']} / {ing['sustained']['applied_per_s']}")
     t.add_row("sustained: last applied after the last send", f"{ing['sustained']['ack_lag_s']} s")
     t.add_row("peak: applied per s", f"{ing['peak']['applied_per_s']}")
-    t.add_row("burst with 0 / 50 consoles: applied per s",
+    t.add_row("burst with 0 / 50 / 0 consoles: applied per s",
               f"{ing['peak_0_consoles']['applied_per_s']} / {ing['peak_50_consoles']['applied_per_s']}"
-              f" ({ing['consoles_slowdown_pct']} % slower)")
+              f" / {ing['peak_0_consoles_after']['applied_per_s']} ({ing['consoles_slowdown_pct']} % slower"
+              " than the mean without)")
     idn = report["identification"]
     t.add_row("identification: purity / survivors per person", f"{idn['purity']} / {idn['survivors_per_person']}")
     for k, v in report["rest"].items():
@@ -392,7 +393,8 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in report["rest"].items():
                 log.log(f"REST {k}: {v}")
             burst = 1000 if a.quick else 20_000  # the same burst, without and then with 50 consoles on /events
-            for name, n, ident in (("peak_0_consoles", 0, "3"), ("peak_50_consoles", 50, "4")):
+            for name, n, ident in (("peak_0_consoles", 0, "3"), ("peak_50_consoles", 50, "4"),
+                                   ("peak_0_consoles_after", 0, "5")):
                 consoles = Consoles(url, n)
                 consoles.start()
                 try:
@@ -408,8 +410,12 @@ def main(argv: list[str] | None = None) -> int:
                 ph["polled_per_s"] = ph.pop("applied_per_s")
                 ph.update(applied_rate(tmp / "db.sqlite", set(truth(tmp, ident))), consoles=n)
                 report["ingest"][name] = ph
-            alone, crowded = (report["ingest"][k] for k in ("peak_0_consoles", "peak_50_consoles"))
-            r0, r50 = alone["applied_per_s"], crowded["applied_per_s"]
+            before, crowded, after = (report["ingest"][k] for k in ("peak_0_consoles", "peak_50_consoles",
+                                                                    "peak_0_consoles_after"))
+            r0 = (before["applied_per_s"] + after["applied_per_s"]) / 2 if before["applied_per_s"] and \
+                after["applied_per_s"] else None  # the mean of the bursts before and after: the load drifts
+            r50 = crowded["applied_per_s"]
+            report["ingest"]["consoles_0_mean_per_s"] = None if r0 is None else round(r0, 1)
             report["ingest"]["consoles_slowdown_pct"] = (
                 round(100 * (1 - r50 / r0), 1) if r0 and r50 and "failed" not in crowded else None)
             metrics.stop.set()

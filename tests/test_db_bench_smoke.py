@@ -23,10 +23,12 @@ def test_db_bench_quick(tmp_path: Path) -> None:
     sus, peak = report["ingest"]["sustained"], report["ingest"]["peak"]
     assert sus["sent"] == sus["acked"] == sus["applied"] == 3000 and sus["pending"] == 0
     assert peak["applied"] == 1000 and (peak["applied_per_s"] is None or peak["applied_per_s"] > 0)  # None: 1 commit
-    alone, crowded = report["ingest"]["peak_0_consoles"], report["ingest"]["peak_50_consoles"]
-    assert alone["applied"] == crowded["applied"] == 1000 and alone["console_events"] == {}
-    seen = crowded["console_events"]  # 50 consoles were connected, were told, and refetched without an error
-    assert seen["hello"] == 50 and seen["survivors"] >= 50 and seen["refetch_ok"] >= 100 and "refetch_bad" not in seen
+    alone, crowded, after = (report["ingest"][k] for k in ("peak_0_consoles", "peak_50_consoles",
+                                                           "peak_0_consoles_after"))
+    assert alone["applied"] == crowded["applied"] == after["applied"] == 1000 and alone["console_events"] == {}
+    seen = crowded["console_events"]  # 50 consoles were connected, were told, and read without an error
+    assert seen["hello"] == 50 and seen["survivors"] >= 50 and seen["full_reads"] >= 50
+    assert seen["refetch_ok"] >= 50 and "refetch_bad" not in seen and seen["pushed_bytes"] > 0
     ident = report["identification"]
     assert ident["sightings"] == 4000 and ident["people_seen"] == 200 and ident["purity"] > 0.9
     assert all(ok is None for ok in report["targets"].values())  # --quick: not judged
