@@ -53,13 +53,16 @@ x-uav-probe: &uav-probe |-
   import sys
   from pathlib import Path
   from services.common.bus import Bus, BusConfig
-  from services.uav.service import parse_ids
   ready = Path("/tmp/uav.ready")
   text = ready.read_text().strip() if ready.exists() else ""
   if text in ("", "spare"):
       sys.exit(0 if text else 1)
+  need = set()
+  for part in text.split(","):
+      lo, _, hi = part.partition("-")
+      need.update(str(i) for i in range(int(lo), int(hi or lo) + 1))
   with Bus(BusConfig.from_env(wait_s=0), "probe", "uav") as bus:
-      sys.exit(0 if {str(i) for i in parse_ids(text)} <= bus.alive("uav") else 1)
+      sys.exit(0 if need <= bus.alive("uav") else 1)
 
 # The database's healthcheck: its /readyz answers 200 (on the bus, writer running, database reachable).
 x-readyz: &readyz |-
