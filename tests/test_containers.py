@@ -3,11 +3,12 @@
 `make test-containers` (.ci/run runs it after the other suites, deploy/docker/engine.sh first); skipped,
 with the reason, only where no engine answers. One mission on the small preset with the real perception
 chain (env --camera, no simulated sightings), shortened to a few episodes by an override file:
-- every service comes up healthy; the UAV replicas lease disjoint blocks that cover the preset once;
+- every service comes up healthy with `--scale uav=4`: two replicas lease the two blocks of 5 UAV ids (every
+  UAV of the preset flown once), two stand by as spares;
 - the REST API on the host's port answers /survivors with survivors that perception found in camera frames;
 - mid-mission, the process of one UAV container and of the database container is SIGKILLed (a crash: Docker
   treats `docker kill` as a manual stop and its restart policy ignores it); the restart policy brings both
-  back, the restarted replica leases a free block, and the mission completes;
+  back, a spare (or the restarted replica) leases the freed block, and the mission completes;
 - the ledgers on the volume hold `dreus chaos`'s invariants: 0 writes lost, none applied twice, outboxes empty;
 - `docker compose down -v` leaves no container, network or volume of the project behind.
 Figures (build, start, mission, kills) are printed and written to runs/containers/figures.json.
@@ -37,6 +38,7 @@ pytestmark = [pytest.mark.containers, pytest.mark.timeout(2400)]
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = "dreus-ci"
 EPISODES = int(os.environ.get("DREUS_CI_EPISODES", "4"))
+REPLICAS = 4  # UAV replicas: 2 fly the small preset's 2 blocks of 5, 2 are spares
 FIGURES = ROOT / "runs" / "containers" / "figures.json"
 
 
@@ -67,8 +69,8 @@ def base_image() -> tuple[str, float | None]:
             run("docker", "pull", "-q", "python:3.11-slim", check=False, timeout=300).returncode == 0:
         return "python:3.11-slim", None
     start = time.monotonic()
-    run("bash", "deploy/docker/base.sh", "dreus-base:bookworm", timeout=900)
-    return "dreus-base:bookworm", time.monotonic() - start
+    made = run("bash", "deploy/docker/base.sh", "dreus-base:bookworm", timeout=900).stdout
+    return "dreus-base:bookworm", None if " exists " in made else time.monotonic() - start
 
 
 class Stack:
@@ -120,6 +122,21 @@ def crash(name: str) -> None:
     run("docker", "exec", name, "sh", "-c", "kill -KILL -1", check=False)
 
 
+def flown(stack: Stack) -> list[str]:
+    """What each UAV replica's ready file says: the ids it flies, or ``spare`` ('' while it has none)."""
+    return [run("docker", "exec", stack.container("uav", i), "cat", "/tmp/uav.ready", check=False).stdout.strip()
+            for i in range(1, REPLICAS + 1)]
+
+
+def every_uav_once(stack: Stack) -> bool:
+    """Two replicas fly the blocks 0-4 and 5-9, the others stand by; the bus shows 10 UAVs and 2 leases."""
+    states = flown(stack)
+    if sorted(states) != ["0-4", "5-9"] + ["spare"] * (REPLICAS - 2):
+        return False
+    with Bus(BusConfig(connect=("tcp/127.0.0.1:7447",), mission="m1", wait_s=30), "probe", "ci") as bus:
+        return bus.alive("uav") == {str(i) for i in range(10)} and len(bus.alive(ROLE)) == 2
+
+
 def episodes_done(stack: Stack) -> list[dict]:
     logs = stack("logs", "--no-log-prefix", "env", check=False).stdout
     return [json.loads(ln) for ln in logs.splitlines() if ln.startswith('{"episode"')]
@@ -128,10 +145,12 @@ def episodes_done(stack: Stack) -> list[dict]:
 def test_the_swarm_in_containers(tmp_path):
     engine_or_skip()
     figures: dict[str, object] = {"episodes": EPISODES}
-    base, figures["base_s"] = base_image()
+    base, base_s = base_image()
+    figures["base_s"] = base_s and round(base_s, 1)  # None: the base was here already
     figures["base"] = base
     stack = Stack(tmp_path, base)
     stack("down", "-v", "--remove-orphans", check=False)  # what a killed earlier run may have left
+    figures["uav_replicas"] = REPLICAS
     try:
         start = time.monotonic()
         stack("build", timeout=1800)
@@ -139,14 +158,11 @@ def test_the_swarm_in_containers(tmp_path):
         size = run("docker", "image", "inspect", "-f", "{{.Size}}", "dreus:local").stdout.strip()
         figures["image_gb"] = round(int(size) / 1e9, 2)
         start = time.monotonic()
-        stack("up", "-d", "--wait", "--wait-timeout", "600", timeout=700)
+        stack("up", "-d", "--wait", "--wait-timeout", "600", "--scale", f"uav={REPLICAS}", timeout=700)
         figures["up_s"] = round(time.monotonic() - start, 1)
         mission_start = time.monotonic()
 
-        # every UAV of the preset flown once: 2 leases of 5, the ten UAV tokens
-        with Bus(BusConfig(connect=("tcp/127.0.0.1:7447",), mission="m1", wait_s=30), "probe", "ci") as bus:
-            assert wait_for(lambda: bus.alive("uav") == {str(i) for i in range(10)}, timeout=60), bus.alive("uav")
-            assert len(bus.alive(ROLE)) == 2, bus.alive(ROLE)
+        assert wait_for(lambda: every_uav_once(stack), timeout=60), flown(stack)
 
         # survivors on the host's port, found by the perception chain in camera frames
         def survivors() -> list:
@@ -159,7 +175,10 @@ def test_the_swarm_in_containers(tmp_path):
         # mid-mission (an episode done, more to come): crash a UAV replica and the database
         assert wait_for(lambda: len(episodes_done(stack)) >= 1, timeout=900)
         assert len(episodes_done(stack)) < EPISODES, "the mission ended before the crashes"
-        uav, db = stack.container("uav", 1), stack.container("db")
+        figures["before_crash"] = flown(stack)
+        victim = next(i for i, s in enumerate(figures["before_crash"], 1) if s != "spare")
+        figures["crashed"] = [f"uav-{victim}", "db"]
+        uav, db = stack.container("uav", victim), stack.container("db")
         crash(uav)
         crash(db)
         start = time.monotonic()
@@ -167,9 +186,8 @@ def test_the_swarm_in_containers(tmp_path):
             assert wait_for(lambda n=name: state(n)[1] >= 1 and state(n)[::2] == ("running", "healthy"),
                             timeout=300), f"{name} not back: {state(name)}"
         figures["back_healthy_s"] = round(time.monotonic() - start, 1)
-        with Bus(BusConfig(connect=("tcp/127.0.0.1:7447",), mission="m1", wait_s=30), "probe", "ci") as bus:
-            assert wait_for(lambda: bus.alive("uav") == {str(i) for i in range(10)}, timeout=60), bus.alive("uav")
-            assert len(bus.alive(ROLE)) == 2, bus.alive(ROLE)  # the restarted replica leased the freed block
+        assert wait_for(lambda: every_uav_once(stack), timeout=60), flown(stack)  # the freed block is flown again
+        figures["after_crash"] = flown(stack)
 
         # the mission completes
         code = run("docker", "wait", stack.container("env"), timeout=1800).stdout.strip()
