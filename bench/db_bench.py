@@ -19,8 +19,8 @@ a durable outbox, resent until acked). The bench polls the database's /metrics t
 5. consoles: a peak burst with no console connected, then the same burst with 50 rescue consoles on
    ``/events``, each reading what the console page reads (the changed survivors pushed in the events,
    every survivor as GeoJSON at first and on "full", the active alerts when told), at most every
-   400 ms, then the burst again with none: how much they slow ingestion (against the mean of the two
-   bursts without, since the load on these shared cores drifts).
+   400 ms; alternately without and with them (0, 50, 0, 50, 0, 50, 0): how much they slow ingestion,
+   each 50-console burst against the mean of the bursts beside it (the load on shared cores drifts).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import json
 import os
 import shutil
 import sqlite3
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -117,7 +118,7 @@ class Consoles:
         self.threads = [threading.Thread(target=self._run, args=(c,), daemon=True) for c in self.clients]
 
     def _run(self, client: httpx.Client) -> None:
-        last, kind, full, alerts = 0.0, "", True, False
+        last, kind, full, alerts = 0.0, "", False, False  # the first announcement says full: all read then
         try:
             with client.stream("GET", "/events") as r:
                 for line in r.iter_lines():
@@ -316,10 +317,10 @@ def summary(report: dict) -> Table:
     t.add_row("sustained: sent / applied per s", f"{ing['sustained']['rate']} / {ing['sustained']['applied_per_s']}")
     t.add_row("sustained: last applied after the last send", f"{ing['sustained']['ack_lag_s']} s")
     t.add_row("peak: applied per s", f"{ing['peak']['applied_per_s']}")
-    t.add_row("burst with 0 / 50 / 0 consoles: applied per s",
-              f"{ing['peak_0_consoles']['applied_per_s']} / {ing['peak_50_consoles']['applied_per_s']}"
-              f" / {ing['peak_0_consoles_after']['applied_per_s']} ({ing['consoles_slowdown_pct']} % slower"
-              " than the mean without)")
+    t.add_row("bursts with 0 / 50 consoles: applied per s (medians)",
+              f"{ing['consoles_0_median_per_s']} / {ing['consoles_50_median_per_s']}"
+              f" ({ing['consoles_slowdown_pct']} % slower, the median of {ing['consoles_slowdown_paired_pct']}"
+              " against the bursts beside each)")
     idn = report["identification"]
     t.add_row("identification: purity / survivors per person", f"{idn['purity']} / {idn['survivors_per_person']}")
     for k, v in report["rest"].items():
@@ -328,6 +329,23 @@ def summary(report: dict) -> Table:
     for k, ok in report["targets"].items():
         t.add_row(k, "-" if ok is None else ("met" if ok else "NOT met"))
     return t
+
+
+def consoles_effect(bursts: list[dict]) -> dict:
+    """The 50-console slowdown from alternating bursts (0, 50, 0, 50, ..., 0 consoles): each 50-console
+    burst against the mean of the bursts without on either side (the load on these shared cores drifts
+    within minutes), the median of those; and the medians of each kind."""
+    rate = [b["applied_per_s"] if "failed" not in b else None for b in bursts]
+    paired = []
+    for j in range(1, len(bursts) - 1, 2):
+        lo, hi, mid = rate[j - 1], rate[j + 1], rate[j]
+        paired.append(None if None in (lo, hi, mid) else round(100 * (1 - mid / ((lo + hi) / 2)), 1))
+    zero = [r for r, b in zip(rate, bursts, strict=True) if b["consoles"] == 0 and r]
+    fifty = [r for r, b in zip(rate, bursts, strict=True) if b["consoles"] == 50 and r]
+    return {"consoles_0_median_per_s": round(statistics.median(zero), 1) if zero else None,
+            "consoles_50_median_per_s": round(statistics.median(fifty), 1) if fifty else None,
+            "consoles_slowdown_paired_pct": paired,
+            "consoles_slowdown_pct": None if not paired or None in paired else statistics.median(paired)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -392,9 +410,12 @@ def main(argv: list[str] | None = None) -> int:
                 raw.stop()
             for k, v in report["rest"].items():
                 log.log(f"REST {k}: {v}")
-            burst = 1000 if a.quick else 20_000  # the same burst, without and then with 50 consoles on /events
-            for name, n, ident in (("peak_0_consoles", 0, "3"), ("peak_50_consoles", 50, "4"),
-                                   ("peak_0_consoles_after", 0, "5")):
+            burst = 1000 if a.quick else 20_000  # the same burst, alternately without and with 50 consoles
+            rounds = 1 if a.quick else 3
+            plan = [*(n for _ in range(rounds) for n in (0, 50)), 0]  # 0, 50, 0, 50, ..., 0
+            bursts = []
+            for j, n in enumerate(plan):
+                name, ident = f"console_burst_{j}", str(3 + j)
                 consoles = Consoles(url, n)
                 consoles.start()
                 try:
@@ -409,15 +430,11 @@ def main(argv: list[str] | None = None) -> int:
                 world_t += burst / 1000.0
                 ph["polled_per_s"] = ph.pop("applied_per_s")
                 ph.update(applied_rate(tmp / "db.sqlite", set(truth(tmp, ident))), consoles=n)
-                report["ingest"][name] = ph
-            before, crowded, after = (report["ingest"][k] for k in ("peak_0_consoles", "peak_50_consoles",
-                                                                    "peak_0_consoles_after"))
-            r0 = (before["applied_per_s"] + after["applied_per_s"]) / 2 if before["applied_per_s"] and \
-                after["applied_per_s"] else None  # the mean of the bursts before and after: the load drifts
-            r50 = crowded["applied_per_s"]
-            report["ingest"]["consoles_0_mean_per_s"] = None if r0 is None else round(r0, 1)
-            report["ingest"]["consoles_slowdown_pct"] = (
-                round(100 * (1 - r50 / r0), 1) if r0 and r50 and "failed" not in crowded else None)
+                bursts.append(ph)
+            ing = report["ingest"]
+            ing["console_bursts"] = bursts
+            ing["peak_0_consoles"], ing["peak_50_consoles"], ing["peak_0_consoles_after"] = bursts[:3]
+            ing.update(consoles_effect(bursts))
             metrics.stop.set()
             report["series"] = metrics.rows
         finally:
