@@ -57,7 +57,8 @@ def _last(msg: Message) -> Message:
 # One fully populated, valid message of every payload type (every field set to a non-default value).
 SAMPLES: dict[str, Callable[[], Message]] = {
     "dreus.v1.Tick": lambda: world_pb2.Tick(
-        schema=1, mission="m1", tick=2**40 + 7, episode=3, world_time_s=12.5, deadline_ms=250, mission_over=True),
+        schema=1, mission="m1", tick=2**40 + 7, episode=3, world_time_s=12.5, deadline_ms=250, mission_over=True,
+        debris=[1, 2, 1, 5, 6, 2]),
     "dreus.v1.Observation": lambda: _last(codec.obs_to_msg(9, 2, 4, np.linspace(-1, 1, 27, dtype=np.float32))),
     "dreus.v1.Action": lambda: world_pb2.Action(schema=1, tick=9, uav_id=4, action=10),
     "dreus.v1.UavState": lambda: world_pb2.UavState(
@@ -343,6 +344,7 @@ INVALID = {
     "obs dim 0": (_with("dreus.v1.Observation", dim=0, values=b""), "dim is 0"),
     "action range": (_with("dreus.v1.Action", action=11), "action 11 out of range"),
     "tick mission": (_with("dreus.v1.Tick", mission=""), "mission is empty"),
+    "tick debris": (_with("dreus.v1.Tick", debris=[1, 2]), "not x, y, z triples"),
     "state status": (_with("dreus.v1.UavState", status=0), "status unspecified"),
     "camera jpeg": (_with("dreus.v1.CameraFrame", jpeg=b"\x89PNG...."), "not a JPEG"),
     "camera size": (_with("dreus.v1.CameraFrame", width=0), "frame size"),

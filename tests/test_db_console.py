@@ -169,7 +169,7 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
     svc = DbService.__new__(DbService)  # only the announcing state, no database or bus
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
-    svc.ingest, svc._full_at = None, None
+    svc.ingest, svc._full_at, svc._debris, svc._debris_told = None, None, None, -1
     states = [codec.UavState(uav_id=2, tick=5, x=1, y=2, z=1), codec.UavState(uav_id=2, tick=7, x=3, y=4, z=2),
               codec.UavState(uav_id=1, tick=6, x=0, y=0, z=1), codec.UavState(uav_id=2, tick=6, x=9, y=9, z=1)]
     batch = [SimpleNamespace(kind="state", msg=s) for s in states] + [SimpleNamespace(kind="cells", msg=None)]
@@ -198,6 +198,25 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
     assert sent[0] == ("survivors", {"full": True})  # 30 s on: all again (priorities are re-scored)
 
 
+def test_debris_from_the_ticks_is_announced_once_per_tick_inside_the_grid():
+    hub = EventHub()
+    sent = []
+    hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
+    hub._subs = {object()}
+    svc = DbService.__new__(DbService)
+    svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
+        set(), {}, 0.0
+    svc.ingest, svc._full_at, svc._debris_told = None, None, -1
+    svc.world = SimpleNamespace(size_x=12, size_y=12, size_z=4)
+    svc._debris = (7, svc._debris_cells([1, 2, 1, 11, 11, 3, 12, 0, 1, 0, 0, 4, 5, 5]))  # off-grid ones and a stray
+    assert svc._debris[1] == [[1, 2, 1], [11, 11, 3]]
+    svc._announce(now=10.0)
+    assert sent == [("debris", {"tick": 7, "debris": [[1, 2, 1], [11, 11, 3]]})]
+    sent.clear()
+    svc._announce(now=12.0)
+    assert sent == []  # the same tick's debris: told once
+
+
 def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
     from services.db.ingest import Ingestor, MissionInfo, Write
 
@@ -210,7 +229,7 @@ def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
     hub._subs = {object()}
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
-    svc.ingest, svc._full_at = ing, 0.0
+    svc.ingest, svc._full_at, svc._debris, svc._debris_told = ing, 0.0, None, -1
 
     def sighting(i: int, x: float, t: float) -> Write:
         return Write("sighting", ("uav", "1"), codec.Sighting(schema=1, write_id=f"w{i}", uav_id=1, tick=int(t),

@@ -287,3 +287,24 @@ def test_slow_clients_are_shed_and_healthz_keeps_answering(router, tmp_path):
             s.close()
         stop(db)
     assert db.returncode == 0
+
+
+def test_the_perception_managers_queue_depths_reach_the_databases_metrics(router, tmp_path):
+    """What the console's health shows: the perception queue and drops, as the manager reports them on the bus."""
+    db, url = start_db(router, "m7", tmp_path / "db.sqlite", tmp_path / "db.log")
+    try:
+        assert "dreus_db_perception_queue_depth" not in metrics(url)  # no report yet: nothing made up
+        stats = codec.PerceptionStats(schema=1, frames_in=120, sightings=30, bad_frames=2, stages=[
+            codec.PerceptionStats.Stage(stage="detect", depth=7, replicas=2, dropped=3),
+            codec.PerceptionStats.Stage(stage="face", depth=1, replicas=1, dropped=0)])
+        with client(router, "m7") as bus:
+            assert subscribed(bus.session, bus.keys.perception_stats)
+            bus.publish(bus.keys.perception_stats, stats)
+            assert wait_for(lambda: "dreus_db_perception_queue_depth" in metrics(url), 10)
+        m = metrics(url)
+        assert (m["dreus_db_perception_queue_depth"], m["dreus_db_perception_dropped"]) == (8, 3)
+        assert (m["dreus_db_perception_detect_depth"], m["dreus_db_perception_face_replicas"]) == (7, 1)
+        assert m["dreus_db_perception_frames_in"] == 120 and m["dreus_db_perception_age_s"] < 10
+    finally:
+        stop(db)
+    assert db.returncode == 0

@@ -218,6 +218,8 @@ def _tick(m: Any) -> str | None:
         return "mission is empty"
     if not (math.isfinite(m.world_time_s) and m.world_time_s >= 0):
         return f"world_time_s {m.world_time_s} is not a finite time"
+    if len(m.debris) % 3:
+        return f"debris has {len(m.debris)} numbers, not x, y, z triples"
     return None
 
 

@@ -1,16 +1,19 @@
 """Pushed updates: one server-sent-events stream, ``GET /events``, filtered by the token's role.
 
-What is pushed is *what changed*, small and cheap to fan out, not the data itself: a console refetches
-the lists it shows when told (``/survivors``, ``/alerts`` ... are micro-cached, so fifty consoles
-refetching after one batch cost the database one query each, not fifty), and UAV positions come
-with their event since they change every tick. Events (``event:`` name, JSON ``data:``):
+What is pushed is *what changed*: the changed survivors, UAV positions and debris come with their
+events (serialized once for every stream); for the rest a console refetches the list it shows when
+told (``/survivors``, ``/alerts`` ... are micro-cached with single flight, so fifty consoles refetching
+after one announcement cost the database one query, not fifty). Events (``event:`` name, JSON ``data:``):
 
 - ``hello`` ``{name, role}`` first, on every connection;
-- ``survivors`` ``{}``: sightings were applied or priorities re-scored;
+- ``survivors`` ``{full: true}`` (re-read every survivor: the first announcement, then every 30 s) or
+  ``{full: false, changed: {id: [...], x, y, priority, emotion, last_seen_s, sightings}}``: the survivors
+  that sightings changed since the last announcement, column by column, from the writer's memory;
 - ``alerts`` ``{}``: alerts may have been raised; ``alert`` ``{id, state, by}``: one was acknowledged or
   resolved through the REST API;
 - ``coverage`` ``{}``, ``damage`` ``{}``: cells covered, buildings assessed;
 - ``uavs`` ``{uavs: [{uav_id, tick, x, y, z, status}]}``: the batch's latest state of each UAV;
+- ``debris`` ``{tick, debris: [[x, y, z], ...]}``: where the moving debris is (from the env's Ticks);
 - ``model`` ``{name, version}``: a model was uploaded, **admins only** (the role filter);
 - ``resync`` ``{}``: this stream fell behind and events were dropped: refetch everything.
 

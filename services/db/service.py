@@ -40,6 +40,7 @@ from services.db.webhooks import Dispatcher, Notifier, WebhookConfig, sqlite_pat
 ACK_CHUNK = 1000  # write ids per Ack message
 FULL_EVERY_S = 30.0  # a survivors announcement tells every console to re-read all survivors this often
 PUSH_MAX = 20_000  # survivors changed since the last announcement pushed at most; more: "full"
+DEBRIS_MAX = 10_000  # debris cubes told to the consoles at most
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,9 @@ class DbService:
         self._announced_at = 0.0
         self._full_at: float | None = None  # when a survivors announcement last said "full"
         self.webhooks: Dispatcher | None = None  # sends the alert webhooks' deliveries (main() starts it)
+        self._perception: tuple[float, codec.PerceptionStats] | None = None  # (when, the manager's last stats)
+        self._debris: tuple[int, list[list[int]]] | None = None  # (tick, cells) from the latest Tick
+        self._debris_told = -1  # the tick of the debris last announced
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -114,6 +118,7 @@ class DbService:
         bus.subscribe(k.uav("*", "state"), codec.UavState,
                       lambda key, msg: self._offer(Write("state", ("uav", str(msg.uav_id)), msg)))
         bus.subscribe(k.tick, codec.Tick, self._on_tick)
+        bus.subscribe(k.perception_stats, codec.PerceptionStats, self._on_perception)
         bus.queryable(k.db_map, lambda key: self.ingest.reward_map())
         bus.queryable(k.db_survivors, lambda key: self.ingest.known_survivors())
 
@@ -146,6 +151,36 @@ class DbService:
             return
         self.ingest.clock.advance(msg.tick, msg.episode, msg.world_time_s)
         self.world_time_s = max(self.world_time_s, msg.world_time_s)
+        if msg.debris and (self._debris is None or msg.tick >= self._debris[0]):
+            self._debris = (msg.tick, self._debris_cells(msg.debris))
+
+    def _debris_cells(self, flat) -> list[list[int]]:
+        """A Tick's debris as ``[x, y, z]`` cells, those inside the grid only, at most ``DEBRIS_MAX``."""
+        w, d = self.world, list(flat)
+        cells = [d[i:i + 3] for i in range(0, len(d) - 2, 3)]
+        return [c for c in cells if c[0] < w.size_x and c[1] < w.size_y and c[2] < w.size_z][:DEBRIS_MAX]
+
+    def _on_perception(self, key: str, msg: codec.PerceptionStats) -> None:
+        """The perception manager's latest stats (queue depths, drops), for /metrics and the console."""
+        self._perception = (time.monotonic(), msg)
+
+    def perception_stats(self) -> dict[str, float | int]:
+        """``perception_*`` gauges from the manager's last report (none before one came): frames in,
+        sightings, bad frames, queue depth and drops summed over the stages and per stage, and the
+        report's age in seconds."""
+        if self._perception is None:
+            return {}
+        at, st = self._perception
+        out: dict[str, float | int] = {"perception_age_s": round(time.monotonic() - at, 3),
+                                       "perception_frames_in": st.frames_in, "perception_sightings": st.sightings,
+                                       "perception_bad_frames": st.bad_frames,
+                                       "perception_queue_depth": sum(g.depth for g in st.stages),
+                                       "perception_dropped": sum(g.dropped for g in st.stages)}
+        for g in st.stages:
+            if g.stage.isidentifier():
+                out.update({f"perception_{g.stage}_depth": g.depth, f"perception_{g.stage}_dropped": g.dropped,
+                            f"perception_{g.stage}_replicas": g.replicas})
+        return out
 
     def _write_loop(self) -> None:
         last_refresh = time.monotonic()
@@ -198,7 +233,9 @@ class DbService:
         refetch once a second, not once a batch, and the list cache answers all but the first."""
         hub = self.events
         now = time.monotonic() if now is None else now
-        if hub is None or not (self._changed or self._uav_states) or now - self._announced_at < self.cfg.announce_s:
+        debris = self._debris if self._debris is not None and self._debris[0] != self._debris_told else None
+        if hub is None or not (self._changed or self._uav_states or debris) or \
+                now - self._announced_at < self.cfg.announce_s:
             return
         self._announced_at = now
         if not hub.subscribers:  # nobody to tell
@@ -208,6 +245,9 @@ class DbService:
         for kind in ("survivors", "alerts", "coverage", "damage"):
             if kind in self._changed:
                 hub.publish(kind, self._survivors_news(now) if kind == "survivors" else None)
+        if debris is not None:
+            self._debris_told = debris[0]
+            hub.publish("debris", {"tick": debris[0], "debris": debris[1]})
         if self._uav_states:
             hub.publish("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
                                            "status": _STATUS.get(st.status, "unknown")}
@@ -276,6 +316,7 @@ class DbService:
         out.update({f"http_refused_{k}": v for k, v in self.http_refused.items()})
         if self.webhooks is not None:
             out.update(self.webhooks.stats())
+        out.update(self.perception_stats())
         if self.bus is not None:
             out.update({f"bus_{k}": v for k, v in self.bus.counts.items() if isinstance(v, int)})
         return out

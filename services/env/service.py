@@ -165,7 +165,8 @@ class EnvService:
         keys, cfg = self.bus.keys, self.cfg
         self.bus.publish(keys.tick, codec.Tick(mission=self.bus.cfg.mission, tick=self.tick + 1,
                                                episode=episode, deadline_ms=cfg.deadline_ms,
-                                               world_time_s=(self.tick + 1) * self.world_cfg.step_s))
+                                               world_time_s=(self.tick + 1) * self.world_cfg.step_s,
+                                               debris=np.asarray(self.world.debris_positions).ravel().tolist()))
         expected = self._send_obs(obs, episode)
         tick = self.tick
         if expected:

@@ -10,7 +10,7 @@
   const S = {
     token: null, me: null, survivors: [], alerts: [], uavs: [], damage: [], coverage: null,
     trails: new Map(), selected: null, stream: null, now: 0, pending: new Set(), timer: null,
-    lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0, hinted: false,
+    lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0, hinted: false, debris: [],
   };
   const FULL_EVERY_MS = 30000; // all survivors re-read this often (priorities are re-scored without a sighting)
   const TRAIL = 40; // positions kept per UAV
@@ -146,6 +146,7 @@
     switch (kind) {
       case "hello": setLive(true); break;
       case "uavs": mergeUavs(data.uavs || []); draw(); break;
+      case "debris": S.debris = Array.isArray(data.debris) ? data.debris : []; draw(); break;
       case "survivors": // the changed survivors come with the event; "full": re-read them all
         if (typeof data.full === "boolean") S.hinted = true;
         if (data.full || !S.hinted) schedule("survivors");
@@ -270,6 +271,15 @@
       $("h-rate").textContent = "-";
     }
     if (acked !== null) S.lastMetrics = [t, acked];
+    // the perception manager's last report, as the database heard it on the bus (none: simulated sightings)
+    const depth = metric(text, "dreus_db_perception_queue_depth");
+    const age = metric(text, "dreus_db_perception_age_s");
+    const stages = [...text.matchAll(/^dreus_db_perception_([a-z_]+)_depth ([0-9.]+)$/gm)]
+      .filter((m) => m[1] !== "queue").map((m) => `${m[1]} ${Number(m[2])}`);
+    $("h-perception").textContent = depth === null ? "no reports (simulated or no perception)"
+      : `${depth}${stages.length ? " (" + stages.join(", ") + ")" : ""}${age > 5 ? `, ${age.toFixed(0)} s ago` : ""}`;
+    const dropped = metric(text, "dreus_db_perception_dropped");
+    $("h-perception-drops").textContent = dropped === null ? "-" : String(dropped);
   }
 
   const LOADERS = { survivors: loadSurvivors, alerts: loadAlerts, coverage: loadCoverage, damage: loadDamage,
@@ -443,6 +453,16 @@
       ctx.fillRect(b.x * cell + cell * 0.1, c.height - (b.y + 1) * cell + cell * 0.1, cell * 0.8, cell * 0.8);
       ctx.strokeRect(b.x * cell + cell * 0.1, c.height - (b.y + 1) * cell + cell * 0.1, cell * 0.8, cell * 0.8);
     }
+    ctx.strokeStyle = "#c9a227"; // debris: a cross in the cell, thicker the higher it floats
+    for (const [x, y, z] of S.debris) {
+      ctx.lineWidth = Math.max(1, cell / 12) * (1 + z / 4);
+      ctx.beginPath();
+      ctx.moveTo(X(x) - cell * 0.3, Y(y) - cell * 0.3);
+      ctx.lineTo(X(x) + cell * 0.3, Y(y) + cell * 0.3);
+      ctx.moveTo(X(x) + cell * 0.3, Y(y) - cell * 0.3);
+      ctx.lineTo(X(x) - cell * 0.3, Y(y) + cell * 0.3);
+      ctx.stroke();
+    }
     ctx.lineWidth = Math.max(1, cell / 8);
     for (const [, trail] of S.trails) {
       if (trail.length < 2) continue;
@@ -480,6 +500,7 @@
     $("h-survivors").textContent = String(S.survivors.length);
     c.dataset.survivors = String(S.survivors.length); // what the browser test reads
     c.dataset.uavs = String(S.uavs.length);
+    c.dataset.debris = String(S.debris.length);
   }
 
   function pick(ev) {

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Tick(_message.Message):
-    __slots__ = ("schema", "mission", "tick", "episode", "world_time_s", "deadline_ms", "mission_over")
+    __slots__ = ("schema", "mission", "tick", "episode", "world_time_s", "deadline_ms", "mission_over", "debris")
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     MISSION_FIELD_NUMBER: _ClassVar[int]
     TICK_FIELD_NUMBER: _ClassVar[int]
@@ -16,6 +16,7 @@ class Tick(_message.Message):
     WORLD_TIME_S_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
     MISSION_OVER_FIELD_NUMBER: _ClassVar[int]
+    DEBRIS_FIELD_NUMBER: _ClassVar[int]
     schema: int
     mission: str
     tick: int
@@ -23,7 +24,8 @@ class Tick(_message.Message):
     world_time_s: float
     deadline_ms: int
     mission_over: bool
-    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., world_time_s: _Optional[float] = ..., deadline_ms: _Optional[int] = ..., mission_over: _Optional[bool] = ...) -> None: ...
+    debris: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, schema: _Optional[int] = ..., mission: _Optional[str] = ..., tick: _Optional[int] = ..., episode: _Optional[int] = ..., world_time_s: _Optional[float] = ..., deadline_ms: _Optional[int] = ..., mission_over: _Optional[bool] = ..., debris: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class Observation(_message.Message):
     __slots__ = ("schema", "tick", "episode", "uav_id", "dim", "values", "last")
