@@ -198,3 +198,18 @@ def test_the_band_forbids_exactly_what_its_rule_says_at_every_altitude():
             else:
                 expected = {down} if z == 3 else {up} if z == 6 else set()
             assert forbidden == expected, (z, sorted(forbidden), sorted(expected))
+
+
+def test_forbidden_moves_is_the_union_of_the_shield_and_the_band():
+    from services.env.observe import band_moves, blocked_moves, forbidden_moves
+
+    cfg = load_scenario("small", uavs=40, buildings=40, debris=30)
+    world = World(cfg, seed=3)
+    obs, _ = world.reset(seed=3)
+    shield, band = blocked_moves(obs, world.layout), band_moves(obs, world.layout, cfg.size_z, (2, 3))
+    assert shield.any() and band.any() and (shield & ~band).any() and (band & ~shield).any()
+    both = forbidden_moves(obs, world.layout, cfg.size_z, shield=True, band=(2, 3))
+    np.testing.assert_array_equal(both, shield | band)
+    np.testing.assert_array_equal(forbidden_moves(obs, world.layout, cfg.size_z, shield=False, band=(2, 3)), band)
+    np.testing.assert_array_equal(forbidden_moves(obs, world.layout, cfg.size_z), shield)
+    assert forbidden_moves(obs, world.layout, cfg.size_z, shield=False) is None

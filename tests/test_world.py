@@ -293,6 +293,29 @@ def test_observation_window_reports_the_reward_map():
     assert win[0, 0] == -1.0  # outside the grid
 
 
+def test_observation_window_is_centred_on_the_uav_along_each_axis():
+    """Off the diagonal (x 4, y 1), so that the two axes cannot be swapped: the row below y 0 is
+    outside the grid (-1) for every dx, the rest of the window is inside it."""
+    w = empty_world(reward_window=2)
+    w.place_uavs(np.array([[4, 1, 1]]))
+    obs, _, _, _, _ = w.step(np.array([HOVER]))
+    win = ObsLayout.of(w.cfg).unflatten(obs)["window"][0].reshape(5, 5)  # (dx, dy)
+    assert (win[:, 0] == -1.0).all()
+    assert (win[:, 1:] >= 0.0).all()
+    assert win[2, 2] == 0.0
+
+
+def test_unflatten_reads_a_batch_of_batches_as_it_reads_each_row():
+    w = make_world("small")
+    obs, _ = w.reset(0)
+    layout = ObsLayout.of(w.cfg)
+    batch = np.stack([obs, obs[::-1]])  # [2, A, D], as the learner's sampled batches are
+    parts = layout.unflatten(batch)
+    for key, value in layout.unflatten(obs[::-1]).items():
+        assert parts[key].shape == (2, *value.shape)
+        np.testing.assert_array_equal(parts[key][1], value)
+
+
 @pytest.mark.parametrize("bad, message", [
     (np.zeros(2, dtype=int), "shape"), (np.array([11]), "out of range"), (np.array([-1]), "out of range"),
     (np.array([np.nan]), "NaN"), (np.array([0.5]), "non-integer"), (np.array(["up"]), "dtype"),
