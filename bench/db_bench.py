@@ -29,6 +29,7 @@ import argparse
 import csv
 import json
 import os
+import resource
 import shutil
 import sqlite3
 import statistics
@@ -331,6 +332,12 @@ def summary(report: dict) -> Table:
     return t
 
 
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used so far, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def consoles_effect(bursts: list[dict]) -> dict:
     """The 50-console slowdown from alternating bursts (0, 50, 0, 50, ..., 0 consoles): each 50-console
     burst against the mean of the bursts without on either side (the load on these shared cores drifts
@@ -340,11 +347,17 @@ def consoles_effect(bursts: list[dict]) -> dict:
     for j in range(1, len(bursts) - 1, 2):
         lo, hi, mid = rate[j - 1], rate[j + 1], rate[j]
         paired.append(None if None in (lo, hi, mid) else round(100 * (1 - mid / ((lo + hi) / 2)), 1))
+    cpu = [b.get("db_cpu_s") for b in bursts]
+    cpu_paired = [None if None in (cpu[j - 1], cpu[j + 1], cpu[j]) else
+                  round(100 * (cpu[j] / ((cpu[j - 1] + cpu[j + 1]) / 2) - 1), 1) for j in range(1, len(bursts) - 1, 2)]
     zero = [r for r, b in zip(rate, bursts, strict=True) if b["consoles"] == 0 and r]
     fifty = [r for r, b in zip(rate, bursts, strict=True) if b["consoles"] == 50 and r]
     return {"consoles_0_median_per_s": round(statistics.median(zero), 1) if zero else None,
             "consoles_50_median_per_s": round(statistics.median(fifty), 1) if fifty else None,
             "consoles_slowdown_paired_pct": paired,
+            "consoles_db_cpu_extra_paired_pct": cpu_paired,  # the database's CPU for the same burst, 50 vs 0
+            "consoles_db_cpu_extra_pct": None if not cpu_paired or None in cpu_paired
+            else statistics.median(cpu_paired),
             "consoles_slowdown_pct": None if not paired or None in paired else statistics.median(paired)}
 
 
@@ -418,9 +431,13 @@ def main(argv: list[str] | None = None) -> int:
                 name, ident = f"console_burst_{j}", str(3 + j)
                 consoles = Consoles(url, n)
                 consoles.start()
+                cpu0 = (cpu_s(db.proc.pid), resource.getrusage(resource.RUSAGE_SELF))
                 try:
                     ph = phase(name, metrics, t0, lambda i=ident, w=world_t: feed(endpoint, tmp, i, burst, 0.0,
                                                                                people, w))
+                    me = resource.getrusage(resource.RUSAGE_SELF)
+                    ph.update(db_cpu_s=round(cpu_s(db.proc.pid) - cpu0[0], 2),  # the database's own work
+                              consoles_cpu_s=round(me.ru_utime + me.ru_stime - cpu0[1].ru_utime - cpu0[1].ru_stime, 2))
                 except RuntimeError as exc:  # the feed gave up waiting for its acks: the consoles swamped the db
                     ph = {"failed": str(exc)[-300:], "applied_per_s": None}
                     log.log(f"{name}: {ph}")

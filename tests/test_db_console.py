@@ -164,12 +164,12 @@ def test_a_stream_that_falls_behind_is_told_to_resync():
 def test_the_writer_announces_what_changed_at_most_once_a_second():
     hub = EventHub()
     sent = []
-    hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
+    hub.publish_many = lambda events, role="reader": sent.extend(events)
     hub._subs = {object()}  # someone is listening
     svc = DbService.__new__(DbService)  # only the announcing state, no database or bus
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
-    svc.ingest, svc._full_at, svc._debris, svc._debris_told = None, None, None, -1
+    svc.ingest, svc._full_at, svc._debris, svc._debris_told, svc._alerts_raised = None, None, None, -1, 0
     states = [codec.UavState(uav_id=2, tick=5, x=1, y=2, z=1), codec.UavState(uav_id=2, tick=7, x=3, y=4, z=2),
               codec.UavState(uav_id=1, tick=6, x=0, y=0, z=1), codec.UavState(uav_id=2, tick=6, x=9, y=9, z=1)]
     batch = [SimpleNamespace(kind="state", msg=s) for s in states] + [SimpleNamespace(kind="cells", msg=None)]
@@ -184,7 +184,7 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
         svc._announce(now=10.5)
     assert sent == []
     svc._announce(now=11.0)
-    assert [k for k, _ in sent] == ["survivors", "alerts"]
+    assert [k for k, _ in sent] == ["survivors"]  # no alert was raised: the consoles need not refetch alerts
     assert sent[0][1] == {"full": True}  # the first: every console reads every survivor
     sent.clear()
     svc._announce(now=13.0)
@@ -201,12 +201,12 @@ def test_the_writer_announces_what_changed_at_most_once_a_second():
 def test_debris_from_the_ticks_is_announced_once_per_tick_inside_the_grid():
     hub = EventHub()
     sent = []
-    hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
+    hub.publish_many = lambda events, role="reader": sent.extend(events)
     hub._subs = {object()}
     svc = DbService.__new__(DbService)
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
-    svc.ingest, svc._full_at, svc._debris_told = None, None, -1
+    svc.ingest, svc._full_at, svc._debris_told, svc._alerts_raised = None, None, -1, 0
     svc.world = SimpleNamespace(size_x=12, size_y=12, size_z=4)
     svc._debris = (7, svc._debris_cells([1, 2, 1, 11, 11, 3, 12, 0, 1, 0, 0, 4, 5, 5]))  # off-grid ones and a stray
     assert svc._debris[1] == [[1, 2, 1], [11, 11, 3]]
@@ -225,11 +225,11 @@ def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
     svc = DbService.__new__(DbService)
     hub = EventHub()
     sent = []
-    hub.publish = lambda kind, data=None, role="reader": sent.append((kind, data))
+    hub.publish_many = lambda events, role="reader": sent.extend(events)
     hub._subs = {object()}
     svc.events, svc.cfg, svc._changed, svc._uav_states, svc._announced_at = hub, SimpleNamespace(announce_s=1.0), \
         set(), {}, 0.0
-    svc.ingest, svc._full_at, svc._debris, svc._debris_told = ing, 0.0, None, -1
+    svc.ingest, svc._full_at, svc._debris, svc._debris_told, svc._alerts_raised = ing, 0.0, None, -1, 0
 
     def sighting(i: int, x: float, t: float) -> Write:
         return Write("sighting", ("uav", "1"), codec.Sighting(schema=1, write_id=f"w{i}", uav_id=1, tick=int(t),
@@ -251,6 +251,12 @@ def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
     svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
     svc._announce(now=11.0)
     assert sent[0][1]["changed"]["id"] == [rows[1].id] and sent[0][1]["changed"]["sightings"] == [2]
+    assert [k for k, _ in sent] == ["survivors"]  # no alert raised: no alerts refetch
+    sent.clear()
+    ing.apply([sighting(3, 5.0, 75.0)])  # the first, afraid and still for 74 s: an alert is raised
+    svc._note_changes([SimpleNamespace(kind="sighting", msg=None)])
+    svc._announce(now=12.0)
+    assert [k for k, _ in sent] == ["survivors", "alerts"]
     engine.dispose()
 
 

@@ -65,6 +65,11 @@ class _Subscriber:
             self.dropped += 1
         self.queue.put_nowait(item)
 
+    def offer_many(self, items: list[tuple[int, str, str]]) -> None:
+        """On the loop's thread: queue ``items`` in order (see :meth:`offer`)."""
+        for item in items:
+            self.offer(item)
+
 
 class EventHub:
     """Fan-out of change events to the open ``/events`` streams; :meth:`publish` may be called from any thread."""
@@ -100,15 +105,23 @@ class EventHub:
 
     def publish(self, kind: str, data: dict | None = None, role: str = "reader") -> None:
         """Send ``kind`` with ``data`` to every stream whose token has at least ``role``."""
+        self.publish_many([(kind, data)], role)
+
+    def publish_many(self, events: list[tuple[str, dict | None]], role: str = "reader") -> None:
+        """Send several events (in order) to every stream whose token has at least ``role``: each is
+        serialized once, and each stream is handed them all at once (one wake-up of the loop a stream,
+        not one an event)."""
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}")
-        item = (next(self._ids), kind, json.dumps(data or {}, separators=(",", ":")))
+        if not events:
+            return
+        items = [(next(self._ids), kind, json.dumps(data or {}, separators=(",", ":"))) for kind, data in events]
         with self._lock:
             subs = [s for s in self._subs if s.principal.can(role)]
-        self.counts["published"] += 1
+        self.counts["published"] += len(items)
         for sub in subs:
             try:
-                sub.loop.call_soon_threadsafe(sub.offer, item)
+                sub.loop.call_soon_threadsafe(sub.offer_many, items)
             except RuntimeError:  # that stream's loop is closed: it is going away
                 self.unsubscribe(sub)
 
@@ -153,10 +166,18 @@ async def events(request: Request, principal: Reader) -> StreamingResponse:
                     continue
                 if item is None:
                     return
-                if sub.dropped:
-                    sub.dropped = 0
-                    yield _frame(None, "resync", "{}")
-                yield _frame(*item)
+                chunk = []
+                while item is not None:  # what is queued goes out in one write
+                    if sub.dropped:
+                        sub.dropped = 0
+                        chunk.append(_frame(None, "resync", "{}"))
+                    chunk.append(_frame(*item))
+                    if sub.queue.empty():
+                        break
+                    item = sub.queue.get_nowait()
+                yield b"".join(chunk)
+                if item is None:  # the hub closed behind these
+                    return
         finally:
             hub.unsubscribe(sub)
 

@@ -96,6 +96,7 @@ class DbService:
         self._perception: tuple[float, codec.PerceptionStats] | None = None  # (when, the manager's last stats)
         self._debris: tuple[int, list[list[int]]] | None = None  # (tick, cells) from the latest Tick
         self._debris_told = -1  # the tick of the debris last announced
+        self._alerts_raised = 0  # the ingester's alerts_raised when last looked at
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -221,7 +222,11 @@ class DbService:
             return
         kinds = {w.kind for w in batch}
         if "sighting" in kinds:
-            self._changed |= {"survivors", "alerts"}
+            self._changed.add("survivors")
+        raised = self.ingest.counts["alerts_raised"] if self.ingest is not None else 0
+        if raised != self._alerts_raised:  # told only when alerts were raised: each tells fifty consoles to refetch
+            self._alerts_raised = raised
+            self._changed.add("alerts")
         self._changed |= {name for kind, name in (("cells", "coverage"), ("damage", "damage")) if kind in kinds}
         for w in batch:
             st = w.msg
@@ -242,16 +247,17 @@ class DbService:
             self._changed.clear()
             self._uav_states.clear()
             return
-        for kind in ("survivors", "alerts", "coverage", "damage"):
-            if kind in self._changed:
-                hub.publish(kind, self._survivors_news(now) if kind == "survivors" else None)
+        events: list[tuple[str, dict | None]] = [
+            (kind, self._survivors_news(now) if kind == "survivors" else None)
+            for kind in ("survivors", "alerts", "coverage", "damage") if kind in self._changed]
         if debris is not None:
             self._debris_told = debris[0]
-            hub.publish("debris", {"tick": debris[0], "debris": debris[1]})
+            events.append(("debris", {"tick": debris[0], "debris": debris[1]}))
         if self._uav_states:
-            hub.publish("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
-                                           "status": _STATUS.get(st.status, "unknown")}
-                                          for st in sorted(self._uav_states.values(), key=lambda s: s.uav_id)]})
+            events.append(("uavs", {"uavs": [{"uav_id": st.uav_id, "tick": st.tick, "x": st.x, "y": st.y, "z": st.z,
+                                              "status": _STATUS.get(st.status, "unknown")}
+                                             for st in sorted(self._uav_states.values(), key=lambda s: s.uav_id)]}))
+        hub.publish_many(events)  # one hand-over to each stream for the whole announcement
         self._changed.clear()
         self._uav_states.clear()
 
