@@ -48,8 +48,12 @@ mutation: install
 	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
 	$(BIN)/python tests/mutation_report.py
 
+## lint: ruff; deptry (every import declared in pyproject.toml, every declaration used); the locks current with
+## pyproject.toml and the venv (tests/test_packaging.py)
 lint: install
 	$(BIN)/ruff check services tests bench
+	$(BIN)/deptry .
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests/test_packaging.py
 
 ## compose-check: validate docker-compose.yml with no Docker engine: compose-go's own binary (its Python
 ## wrapper always exits 0, so the binary inside the installed package is called) and the compose-spec schema
