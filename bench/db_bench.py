@@ -117,12 +117,17 @@ class Consoles:
         self.hello = threading.Semaphore(0)
         self.counts: Counter = Counter()
         self.threads = [threading.Thread(target=self._run, args=(c,), daemon=True) for c in self.clients]
+        self.streams: list[httpx.Response] = []
+        self.stopping = threading.Event()
 
     def _run(self, client: httpx.Client) -> None:
         last, kind, full, alerts = 0.0, "", False, False  # the first announcement says full: all read then
         try:
             with client.stream("GET", "/events") as r:
+                self.streams.append(r)
                 for line in r.iter_lines():
+                    if self.stopping.is_set():  # leave the stream: its connection closes with it
+                        break
                     if line.startswith("event: "):
                         kind = line[7:]
                         self.counts[kind] += 1
@@ -157,10 +162,14 @@ class Consoles:
                 raise RuntimeError(f"only {self.counts['hello']} of {self.n} consoles connected")
 
     def stop(self) -> dict:
+        """Close every stream (a connection left open would count against the database's 64 per client)."""
+        self.stopping.set()
+        for r in list(self.streams):
+            r.close()
+        for t in self.threads:
+            t.join(20)
         for c in self.clients:
             c.close()
-        for t in self.threads:
-            t.join(10)
         return dict(self.counts)
 
 
