@@ -198,8 +198,10 @@ class Dispatcher:
         while not self._stop.is_set():
             try:
                 self.notifier.wake.clear()
-                self.outbox.pump(limit=100)
-                nxt = self.outbox.next_due()
+                nxt = self.outbox.next_due()  # a read: it never waits on (or holds up) the ingestion's writes
+                if nxt is not None and nxt <= time.monotonic():
+                    self.outbox.pump(limit=100)  # claims in a write transaction: only when something is due
+                    nxt = self.outbox.next_due()
             except Exception as exc:  # noqa: BLE001 - the database busy or gone: try again later
                 log.warning("webhook pump failed: %s: %s", type(exc).__name__, exc)
                 nxt = None
