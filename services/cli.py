@@ -167,7 +167,9 @@ SERVICES = {"env": ("services.env.service", "run the world as a service on the b
             "perception": ("services.perception.service",
                            "the perception chain on the bus: the queue manager and stage workers"),
             "perceive": ("services.perception.perceive",
-                         "run the perception chain on an image or video: annotated copy + JSON")}
+                         "run the perception chain on an image or video: annotated copy + JSON"),
+            "validate": ("services.physics.cli",
+                         "validate the trained swarm outside the grid (physics: MuJoCo quadrotors)")}
 
 
 def _train_parser(tr: argparse.ArgumentParser) -> None:

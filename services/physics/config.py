@@ -1,0 +1,78 @@
+"""Configuration of a physics validation: the air, the sensors, the simulator's rates, the run.
+
+Both are frozen dataclasses whose fields carry their range and doc (``setting``); ``dreus validate
+physics`` makes its options from them (``add_field_option``), so a default lives in one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from services.common.config import ConfigError, check, setting
+
+DEFAULT_CHECKPOINT = "deploy/models/small-fedavg.pt"
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """What the quadrotors fly in and how they are simulated and controlled."""
+
+    wind_mps: float = setting(0.0, 0.0, 30.0, doc="steady wind in m/s; gusts (Dryden, MIL-F-8785C low "
+                              "altitude) scale with it, so 0 is calm air")
+    wind_dir_deg: float = setting(30.0, 0.0, 360.0, doc="direction the wind blows towards, degrees from +x")
+    gust_scale: float = setting(1.0, 0.0, 5.0, doc="factor on the Dryden gust intensities (0: steady wind only)")
+    gps_sigma_m: float = setting(0.0, 0.0, 50.0, doc="std of the GPS position error on each axis, in m")
+    gps_tau_s: float = setting(30.0, 0.1, 3600.0, doc="correlation time of the GPS error (first-order "
+                               "Gauss-Markov: a slowly wandering bias, as real GPS errors are)")
+    gps_rate_hz: float = setting(10.0, 1.0, 100.0, doc="GPS fixes per second (held between fixes)")
+    physics_dt: float = setting(0.005, 1e-4, 0.01, doc="MuJoCo time step in s")
+    control_hz: float = setting(100.0, 10.0, 1000.0, doc="rate of the position and attitude loops")
+    pass_speed: float = setting(0.0, 0.0, 1.0, doc="share of a move's mean speed at which the reference passes "
+                                "the target centre (0: stop at every centre)")
+    arrive_m: float = setting(1.0, 0.01, 100.0, doc="a move is complete once the UAV is this close to its "
+                              "target cube's centre")
+
+    def __post_init__(self) -> None:
+        check(self)
+        ratio = 1.0 / (self.control_hz * self.physics_dt)
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(f"control_hz: {self.control_hz} Hz is not a whole number of {self.physics_dt} s "
+                              "physics steps")
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step."""
+        return int(round(1.0 / (self.control_hz * self.physics_dt)))
+
+    @property
+    def control_dt(self) -> float:
+        return self.substeps * self.physics_dt
+
+    def replace(self, **changes: object) -> PhysicsConfig:
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class ValidateConfig:
+    """One ``dreus validate physics`` run: which swarm, which world, how many episodes."""
+
+    checkpoint: str = setting(DEFAULT_CHECKPOINT, doc="the trained swarm (model.pt) to fly")
+    scenario: str = setting("small", doc="preset name (tiny, small, paper) or YAML path; the checkpoint's")
+    episodes: int = setting(3, 1, 10_000, doc="episodes, seeds seed, seed + 1, ...")
+    seed: int = setting(0, 0, 2**32 - 1, doc="first episode's seed (the grid run uses the same)")
+    steps: int = setting(0, 0, 10_000_000, doc="steps per episode; 0 = the scenario's max_steps")
+    step_s: float = setting(0.0, 0.0, 60.0, doc="the grid's step duration in s; 0 = the scenario's (2 s on small)")
+    gif_uavs: int = setting(4, 0, 1000, doc="UAVs drawn in the animation of the first episode (0: none)")
+    gif_frames: int = setting(60, 2, 10_000, doc="frames of that animation")
+    quick: bool = setting(False, doc="a seconds-long smoke run: 1 episode of 8 steps, a short animation")
+    out: str = setting("", doc="output folder (default runs/physics-SCENARIO-wWIND-gGPS-sSEED)")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+    def effective(self) -> ValidateConfig:
+        """The run ``--quick`` stands for: one episode of 8 steps and a 6-frame animation."""
+        if not self.quick:
+            return self
+        return dataclasses.replace(self, episodes=1, steps=8, gif_frames=6, gif_uavs=min(self.gif_uavs, 3))
