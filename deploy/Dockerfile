@@ -76,5 +76,8 @@ USER dreus
 # The router's Zenoh endpoint (only the router service listens) and the database's REST API.
 EXPOSE 7447 8080
 
+# Lets the container test find (and, when the disk is short, remove) the images this file made, and no other.
+LABEL org.dreus.image="1"
+
 ENTRYPOINT ["dreus"]
 CMD ["--help"]

@@ -110,6 +110,22 @@ class Stack:
         return out
 
 
+def build(stack: Stack) -> None:
+    """`docker compose build`. A cold pip layer needs ~10 GB beside the previous image (7.3 GB): where the disk
+    runs out, the images of this Dockerfile (label org.dreus.image) and the build cache go, and it builds once
+    more. After a build, the image the tag moved from is dropped (dangling, this Dockerfile's only)."""
+    result = stack("build", timeout=1800, check=False)
+    if result.returncode != 0 and "no space left on device" in (result.stdout + result.stderr).lower():
+        old = set(run("docker", "image", "ls", "-q", "--filter", "label=org.dreus.image=1").stdout.split())
+        if old:
+            run("docker", "image", "rm", "-f", *sorted(old), check=False)
+        run("docker", "builder", "prune", "-af", check=False, timeout=600)
+        result = stack("build", timeout=1800, check=False)
+    if result.returncode != 0:
+        pytest.fail(f"docker compose build: exit {result.returncode}: {(result.stderr or result.stdout)[-3000:]}")
+    run("docker", "image", "prune", "-f", "--filter", "label=org.dreus.image=1", check=False)
+
+
 def state(name: str) -> tuple[str, int, str]:
     """(status, restarts, health) of a container."""
     fmt = "{{.State.Status}} {{.RestartCount}} {{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}"
@@ -153,7 +169,7 @@ def test_the_swarm_in_containers(tmp_path):
     figures["uav_replicas"] = REPLICAS
     try:
         start = time.monotonic()
-        stack("build", timeout=1800)
+        build(stack)
         figures["build_s"] = round(time.monotonic() - start, 1)
         size = run("docker", "image", "inspect", "-f", "{{.Size}}", "dreus:local").stdout.strip()
         figures["image_gb"] = round(int(size) / 1e9, 2)
@@ -200,6 +216,9 @@ def test_the_swarm_in_containers(tmp_path):
 
         # the ledgers, read from the volume once every writer has stopped (perception first: it drains)
         stack("stop", "perception", timeout=120)
+        logs = stack("logs", "--no-log-prefix", "perception", check=False).stdout.splitlines()
+        last = [json.loads(ln) for ln in logs if ln.startswith('{"perception"')][-1:]
+        figures["perception"] = last[0]["perception"] if last else None  # frames done and dropped per stage
         stack("stop", timeout=300)
         data = tmp_path / "data"
         data.mkdir()
