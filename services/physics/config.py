@@ -22,7 +22,9 @@ class PhysicsConfig:
                               "altitude) scale with it, so 0 is calm air")
     wind_dir_deg: float = setting(30.0, 0.0, 360.0, doc="direction the wind blows towards, degrees from +x")
     gust_scale: float = setting(1.0, 0.0, 5.0, doc="factor on the Dryden gust intensities (0: steady wind only)")
-    gps_sigma_m: float = setting(0.0, 0.0, 50.0, doc="std of the GPS position error on each axis, in m")
+    gps_sigma_m: float = setting(0.0, 0.0, 50.0, doc="std of the GPS position error on each horizontal axis, in m")
+    baro_sigma_m: float = setting(0.0, 0.0, 50.0, doc="std of the barometric height error, in m (the height a "
+                                  "flight controller holds comes from its barometer, not from GPS)")
     gps_tau_s: float = setting(30.0, 0.1, 3600.0, doc="correlation time of the GPS error (first-order "
                                "Gauss-Markov: a slowly wandering bias, as real GPS errors are)")
     gps_rate_hz: float = setting(10.0, 1.0, 100.0, doc="GPS fixes per second (held between fixes)")

@@ -8,8 +8,9 @@
   gust state: at 10 m+ apart and gust scales of 50-150 m they would be partly correlated; independent
   gusts are the harsher assumption for collisions. The steady wind is W20 for the intensities.
 * ``Gps``: the position a controller believes is the true one plus an error per axis that is a
-  first-order Gauss-Markov process (std ``sigma``, correlation time ``tau``: a wandering bias, not
-  white noise, which a controller would average away), sampled at the receiver's rate and held.
+  first-order Gauss-Markov process (std ``sigma`` on x and y, the barometer's ``height_sigma`` on z;
+  correlation time ``tau``: a wandering bias, not white noise, which a controller would average
+  away), sampled at the receiver's rate and held.
   Velocity and attitude are taken as the estimator would give them from Doppler and the IMU: true.
 * ``rotor_drag``: the PX4 Gazebo motor model's drag, -c w v_perp per rotor, with w the rotor's speed
   and v_perp the airspeed across its disc: the force wind actually pushes a quadrotor with.
@@ -61,14 +62,16 @@ class Wind:
 class Gps:
     """GPS position error: first-order Gauss-Markov per axis, held between fixes, seeded."""
 
-    def __init__(self, n: int, sigma: float, tau: float, rate_hz: float, rng: np.random.Generator) -> None:
-        self.sigma, self.tau, self.period, self.rng = float(sigma), float(tau), 1.0 / rate_hz, rng
-        self.error = self.sigma * rng.standard_normal((n, 3)) if sigma > 0 else np.zeros((n, 3))
+    def __init__(self, n: int, sigma: float, tau: float, rate_hz: float, rng: np.random.Generator,
+                 height_sigma: float = 0.0) -> None:
+        self.sigma = np.array([sigma, sigma, height_sigma], dtype=float)
+        self.tau, self.period, self.rng = float(tau), 1.0 / rate_hz, rng
+        self.error = self.sigma * rng.standard_normal((n, 3))
         self.next_fix = 0.0
 
     def measure(self, t: float, true_pos: np.ndarray) -> np.ndarray:
         """The believed (A, 3) positions at sim time ``t`` (a new fix when one is due)."""
-        if self.sigma > 0 and t >= self.next_fix:
+        if self.sigma.any() and t >= self.next_fix:
             phi = np.exp(-self.period / self.tau)
             noise = self.rng.standard_normal(self.error.shape)
             self.error = phi * self.error + self.sigma * np.sqrt(1 - phi**2) * noise

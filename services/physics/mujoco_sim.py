@@ -55,7 +55,8 @@ class MujocoSim:
         self.geom_kind, self.geom_owner = kind, owner
         streams = np.random.SeedSequence([seed, 21]).spawn(2)
         self.wind = Wind(A, cfg.wind_mps, cfg.wind_dir_deg, cfg.gust_scale, np.random.default_rng(streams[0]))
-        self.gps = Gps(A, cfg.gps_sigma_m, cfg.gps_tau_s, cfg.gps_rate_hz, np.random.default_rng(streams[1]))
+        self.gps = Gps(A, cfg.gps_sigma_m, cfg.gps_tau_s, cfg.gps_rate_hz, np.random.default_rng(streams[1]),
+                       cfg.baro_sigma_m)
         self.ctrl = Cascade(self.platform, A)
         hover = self.platform.mass_kg * 9.81 / 4
         self.data.ctrl[:] = hover
