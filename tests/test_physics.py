@@ -1,0 +1,174 @@
+"""Physics validation (services/physics): the controller flies, wind and GPS cost, the run is seeded, the
+command refuses bad arguments, and ``dreus validate physics --quick`` runs end to end."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from services.physics.config import PhysicsConfig
+from services.physics.control import Cascade, Quintic, ViaQuintic
+from services.physics.disturbance import dryden_low_altitude
+from services.physics.quadrotor import IRIS
+from services.physics.seam import Layout, cube_centres, cubes_of
+
+pytest.importorskip("mujoco")
+
+
+def _layout(uavs=((1, 1, 2),), debris=(), building=None) -> Layout:
+    hm = np.zeros((8, 8), dtype=int)
+    sev = np.full((8, 8), 3)
+    if building is not None:
+        hm[building] = 4
+        sev[building] = 1
+    return Layout(10.0, (8, 8, 6), hm, sev, np.array(uavs), np.array(debris, dtype=int).reshape(-1, 3))
+
+
+def _fly(phys: PhysicsConfig, moves, seed=0, step_s=3.0, layout=None):
+    from services.physics.mujoco_sim import MujocoSim
+
+    layout = layout or _layout()
+    sim = MujocoSim(phys)
+    sim.reset(layout, seed)
+    cells, logs = layout.uav_cells.copy(), []
+    for d in moves:
+        cells = cells + np.array(d)
+        sim.command(cube_centres(cells, layout.cell_m), np.zeros((len(cells), 3)))
+        logs.append(sim.advance(step_s))
+    return sim, cells, logs
+
+
+def test_quintic_meets_its_boundary_conditions():
+    rng = np.random.default_rng(0)
+    p0, v0, a0, p1, v1 = (rng.normal(size=(4, 3)) for _ in range(5))
+    q = Quintic(p0, v0, a0, p1, v1, 2.0)
+    for got, want in zip(q.at(0.0), (p0, v0, a0), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    p, v, a = q.at(2.0 - 1e-9)
+    np.testing.assert_allclose(p, p1, atol=1e-6)
+    np.testing.assert_allclose(v, v1, atol=1e-6)
+    np.testing.assert_allclose(a, 0.0, atol=1e-5)
+    nan = np.full((4, 3), np.nan)  # no via point: the same path as the one-piece quintic
+    two = ViaQuintic(p0, v0, a0, p1, v1, 2.0, nan, nan)
+    for t in (0.3, 1.0, 1.7):
+        np.testing.assert_allclose(two.at(t)[0], q.at(t)[0], atol=1e-9)
+
+
+def test_mixer_gives_the_asked_thrust_and_torque_when_it_can_and_stays_in_range_when_not():
+    ctrl = Cascade(IRIS, 2)
+    want_c, want_t = np.array([15.0, 60.0]), np.array([[0.3, -0.2, 0.02], [5.0, 5.0, 1.0]])
+    f = ctrl.mix(want_c, want_t)
+    back = f @ IRIS.mixer().T
+    np.testing.assert_allclose(back[0], [15.0, 0.3, -0.2, 0.02], atol=1e-9)  # feasible: exact
+    assert (f >= 0).all() and (f <= IRIS.max_thrust + 1e-9).all()  # infeasible: clipped into range
+
+
+def test_platform_is_the_cited_iris():
+    d = IRIS.describe()
+    assert d["mass_kg"] == pytest.approx(1.545)
+    assert d["max_thrust_per_rotor_n"] == pytest.approx(5.84e-6 * 1100**2, rel=1e-3)
+    assert 1.8 < d["thrust_to_weight"] < 1.9
+    assert "iris.sdf" in d["source"]
+
+
+def test_controller_reaches_a_waypoint_in_calm_air():
+    sim, cells, logs = _fly(PhysicsConfig(), [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, 0, 0)])
+    pos, quat, vel = sim.poses()
+    assert np.linalg.norm(pos[0] - cube_centres(cells, 10.0)[0]) < 0.3
+    assert np.linalg.norm(vel[0]) < 0.5 and abs(quat[0, 0]) > 0.99  # at rest, level
+    assert all(np.isfinite(log.arrival_s[0]) and log.arrival_s[0] <= 3.0 for log in logs)
+    assert (cubes_of(pos, 10.0) == cells).all()
+    assert sum(int(v.sum()) for log in logs for v in log.contacts.values()) == 0
+
+
+def test_wind_increases_tracking_error():
+    moves = [(1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0)]
+    _, _, calm = _fly(PhysicsConfig(), moves)
+    _, _, windy = _fly(PhysicsConfig(wind_mps=10.0), moves)
+    p95 = [np.percentile(np.concatenate([log.tracking_m.ravel() for log in run]), 95) for run in (calm, windy)]
+    assert p95[1] > 1.5 * p95[0]
+    hover = IRIS.mass_kg * 9.81 * 3.0 * len(moves)  # calm air: weight x time, plus accelerating and braking
+    assert hover < sum(log.thrust_ns[0] for log in calm) < 1.25 * hover
+
+
+def test_gps_error_moves_the_true_position_off_the_target():
+    moves = [(0, 0, 0)] * 4
+    _, _, ideal = _fly(PhysicsConfig(), moves)
+    _, _, noisy = _fly(PhysicsConfig(gps_sigma_m=3.0), moves)
+    assert max(log.end_error_m[0] for log in ideal) < 0.2
+    assert np.mean([log.end_error_m[0] for log in noisy]) > 1.0
+
+
+def test_same_seed_same_flight_and_another_seed_another():
+    phys = PhysicsConfig(wind_mps=8.0, gps_sigma_m=1.0)
+    runs = [_fly(phys, [(1, 0, 0), (0, 1, 0)], seed=s)[0].poses()[0] for s in (3, 3, 4)]
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.allclose(runs[0], runs[2])
+
+
+def test_flying_into_a_building_is_a_continuous_collision():
+    layout = _layout(uavs=((1, 1, 2),), building=(2, 1))
+    _, _, logs = _fly(PhysicsConfig(), [(1, 0, 0)], layout=layout)
+    assert logs[0].contacts["building"][0] >= 1
+
+
+def test_dryden_intensities_follow_mil_f_8785c():
+    s_uv, s_w, l_uv, l_w = dryden_low_altitude(np.array([30.0]), 10.0)
+    h = 30.0 / 0.3048
+    assert s_w[0] == pytest.approx(1.0)
+    assert s_uv[0] == pytest.approx(1.0 / (0.177 + 0.000823 * h) ** 0.4)
+    assert l_w[0] == pytest.approx(30.0)
+    assert l_uv[0] > l_w[0]
+
+
+def test_a_diagonal_past_a_building_corner_bends_away_from_it():
+    from services.env.config import load_scenario
+    from services.env.observe import BUILDING
+    from services.env.world import World
+    from services.physics.validate import corner_vias
+
+    world = World(load_scenario("tiny"))
+    world.reset(0)
+    free = np.argwhere(world.buildings.height_map == 0)
+    x, y = next((x, y) for x, y in free if 1 <= x < 10 and 1 <= y < 10
+                and (world.buildings.height_map[x:x + 2, y:y + 2] == 0).all())
+    before = np.array([[x, y, 1]])
+    side = world.geo.vol_index(np.array([[x + 1, y, 1]]))
+    world.code[side] |= BUILDING
+    via = corner_vias(world, before, np.array([[1, 1, 0]]))
+    mid = (cube_centres(before, 10.0) + cube_centres(before + [1, 1, 0], 10.0)) / 2
+    assert via[0, 0] < mid[0, 0] and via[0, 1] > mid[0, 1]  # towards the free side cube (x, y + 1)
+    assert np.isnan(corner_vias(world, before, np.array([[1, 0, 0]]))).all()  # straight: no via
+
+
+def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
+    from services.cli import main
+
+    out = tmp_path / "v"
+    assert main(["validate", "physics", "--quick", "--step-s", "3", "--out", str(out)]) == 0
+    r = json.loads((out / "results.json").read_text())
+    f = r["flown"]
+    assert r["steps"] == 8 and r["episodes"] == 1 and r["step_s"] == 3.0
+    assert f["moves"] + f["holds"] == 8 * r["uavs"]
+    assert f["moves_completed_pct"] >= 90.0  # calm air, a step of 3 s
+    assert f["collisions_continuous"] <= r["mean"]["grid_collisions"] + 2
+    assert {"grid_coverage_pct", "flown_coverage_pct", "grid_collisions"} <= set(r["mean"])
+    for name in ("episodes.csv", "moves.csv", "tracking.png", "flight.gif"):
+        assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--wind", "-1"], "wind_mps"),
+    (["--gps-sigma", "100"], "gps_sigma_m"),
+    (["--control-hz", "33"], "control_hz"),
+    (["--checkpoint", "no/such.pt"], "checkpoint"),
+    (["--episodes", "0"], "episodes"),
+])
+def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys):
+    from services.cli import main
+
+    assert main(["validate", "physics", "--quick", "--out", str(tmp_path), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
