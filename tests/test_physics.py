@@ -127,7 +127,7 @@ def test_a_diagonal_past_a_building_corner_bends_away_from_it():
     from services.env.config import load_scenario
     from services.env.observe import BUILDING
     from services.env.world import World
-    from services.physics.validate import corner_vias
+    from services.physics.validate import detour_vias
 
     world = World(load_scenario("tiny"))
     world.reset(0)
@@ -137,10 +137,25 @@ def test_a_diagonal_past_a_building_corner_bends_away_from_it():
     before = np.array([[x, y, 1]])
     side = world.geo.vol_index(np.array([[x + 1, y, 1]]))
     world.code[side] |= BUILDING
-    via = corner_vias(world, before, np.array([[1, 1, 0]]))
+    via = detour_vias(world, before, np.array([[1, 1, 0]]))
     mid = (cube_centres(before, 10.0) + cube_centres(before + [1, 1, 0], 10.0)) / 2
     assert via[0, 0] < mid[0, 0] and via[0, 1] > mid[0, 1]  # towards the free side cube (x, y + 1)
-    assert np.isnan(corner_vias(world, before, np.array([[1, 0, 0]]))).all()  # straight: no via
+    assert np.isnan(detour_vias(world, before, np.array([[1, 0, 0]]))).all()  # straight: no via
+
+
+def test_two_crossing_diagonals_both_keep_right():
+    from services.env.config import load_scenario
+    from services.env.world import World
+    from services.physics.validate import detour_vias
+
+    world = World(load_scenario("tiny"))
+    world.reset(0)
+    world.code[:] &= 0  # an empty sky: no obstacle beside the moves
+    before = np.array([[4, 4, 2], [5, 4, 2]])
+    delta = np.array([[1, 1, 0], [-1, 1, 0]])  # an X through the edge between (4, 4) and (5, 5)
+    via = detour_vias(world, before, delta)
+    assert np.isfinite(via).all() and np.linalg.norm(via[0] - via[1]) > 3.0
+    assert np.isnan(detour_vias(world, before[:1], delta[:1])).all()  # alone: straight
 
 
 def test_validate_physics_quick_reports_beside_the_grid(tmp_path):

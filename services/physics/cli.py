@@ -23,8 +23,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
         add_field_option(ph, ValidateConfig, name)
     add_field_option(ph, PhysicsConfig, "wind_mps", "--wind")
     add_field_option(ph, PhysicsConfig, "gps_sigma_m", "--gps-sigma")
-    for name in ("wind_dir_deg", "gust_scale", "baro_sigma_m", "gps_tau_s", "gps_rate_hz", "physics_dt", "control_hz",
-                 "pass_speed", "arrive_m"):
+    for name in ("wind_dir_deg", "gust_scale", "debris_motion", "baro_sigma_m", "gps_tau_s", "gps_rate_hz",
+                 "physics_dt", "control_hz", "pass_speed", "arrive_m"):
         add_field_option(ph, PhysicsConfig, name)
     ph.set_defaults(func=_run)
 

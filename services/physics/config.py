@@ -28,6 +28,9 @@ class PhysicsConfig:
     gps_tau_s: float = setting(30.0, 0.1, 3600.0, doc="correlation time of the GPS error (first-order "
                                "Gauss-Markov: a slowly wandering bias, as real GPS errors are)")
     gps_rate_hz: float = setting(10.0, 1.0, 100.0, doc="GPS fixes per second (held between fixes)")
+    debris_motion: str = setting("step_end", choices=("step_end", "linear"), doc="debris cubes jump to their next "
+                                 "cube at the end of the step, after the UAVs moved (the grid's order), or glide "
+                                 "there over the step (a cube a step: 5 m/s on small, ten times the mean drift)")
     physics_dt: float = setting(0.005, 1e-4, 0.01, doc="MuJoCo time step in s")
     control_hz: float = setting(100.0, 10.0, 1000.0, doc="rate of the position and attitude loops")
     pass_speed: float = setting(0.0, 0.0, 1.0, doc="share of a move's mean speed at which the reference passes "

@@ -2,11 +2,12 @@
 
 Each control tick (``control_hz``) reads the true state, makes the GPS fix the controller believes,
 runs the cascaded controller (``control``), applies the rotor thrusts and the rotor drag of the
-airspeed (``disturbance``), moves the debris (mocap bodies) along their straight paths, and lets
-MuJoCo take ``substeps`` physics steps in C. Collisions are contact onsets of a quadrotor's box with
-a building, a debris cube, the ground or another quadrotor, plus leaving the grid's volume.
-MuJoCo's own renderer needs an OpenGL context (EGL or OSMesa), which these headless machines do
-not have, so ``render`` draws with matplotlib (``picture``).
+airspeed (``disturbance``), moves the debris, and lets MuJoCo take ``substeps`` physics steps in C.
+Debris cubes (mocap bodies) jump to their next cube at the step's last tick, as in the grid (UAVs
+move, then debris), or glide there over the step (``debris_motion``). Collisions are contact onsets
+of a quadrotor's box with a building, a debris cube, the ground or another quadrotor, plus leaving
+the grid's volume. MuJoCo's own renderer needs an OpenGL context (EGL or OSMesa), which these
+headless machines do not have, so ``render`` draws with matplotlib (``picture``).
 """
 
 from __future__ import annotations
@@ -106,6 +107,7 @@ class MujocoSim:
         qvel = d.qvel.reshape(A, 6)
         lo, hi = self._bounds
         ref = None
+        linear = cfg.debris_motion == "linear"
         for k in range(ticks):
             pos, quat, vel, omega = qpos[:, :3], qpos[:, 3:], qvel[:, :3], qvel[:, 3:]
             R = rotation_matrices(quat)
@@ -118,8 +120,11 @@ class MujocoSim:
             d.xfrc_applied[self.bodies, :3] = rotor_drag(self.platform, vel - wind,
                                                          R, d.actuator_force.reshape(A, 4))
             self._debris_t += dt
-            f = min(1.0, self._debris_t / self._debris_s)
-            d.mocap_pos[:] = self._debris_from + f * (self._debris_to - self._debris_from)
+            if linear:
+                f = min(1.0, self._debris_t / self._debris_s)
+                d.mocap_pos[:] = self._debris_from + f * (self._debris_to - self._debris_from)
+            elif self._debris_t >= self._debris_s - 1e-9:  # the step's last tick: the grid's debris move
+                d.mocap_pos[:] = self._debris_to
             mj.mj_step(self.model, d, nstep=cfg.substeps)
             self.t += dt
             self._ref_t += dt

@@ -71,31 +71,39 @@ def sync_cells(world: World, actual: np.ndarray) -> np.ndarray:
     return new
 
 
-def corner_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: float = 0.25) -> np.ndarray:
-    """(A, 3) via points in m (NaN where none) for diagonal moves past an obstacle's corner.
+def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: float = 0.25) -> np.ndarray:
+    """(A, 3) via points in m (NaN where none) for the diagonal moves the grid allows but a straight flight
+    would not survive.
 
-    The grid lets a UAV move diagonally between two cubes that share only an edge; the straight line
-    between their centres grazes that edge, so if one of the two cubes beside the move is a building
-    or debris the quadrotor would clip its corner. The via point is the move's midpoint shifted
-    ``offset`` cubes towards the free side cube. Where both side cubes are blocked there is no way
-    through (no via: the flight shows the collision the grid did not count)."""
+    * Past an obstacle's corner: the grid lets a UAV move diagonally between two cubes that share only
+      an edge; the straight line between their centres grazes that edge, so if one of the two cubes
+      beside the move is a building or debris the quadrotor would clip its corner. The via point is
+      the move's midpoint shifted ``offset`` cubes towards the free side cube. Where both side cubes
+      are blocked there is no way through (no via: the flight shows the collision the grid missed).
+    * Crossing another UAV: two diagonal moves through the same edge (an X) meet at its midpoint at
+      the same time; the grid sees two different target cubes. Both keep right (``offset`` cubes to
+      the right of their heading, 3.5 m apart at 10 m cubes), as aircraft do."""
     c = world.cfg.cell_m
     via = np.full(before.shape, np.nan)
     diag = (np.abs(delta[:, :2]).sum(1) == 2) & (delta[:, 2] == 0)
     if not diag.any():
         return via
     idx = np.flatnonzero(diag)
+    mid = (cube_centres(before[idx], c) + cube_centres(before[idx] + delta[idx], c)) / 2
+    key = np.round(mid / c * 2).astype(np.int64) @ np.array([1 << 40, 1 << 20, 1])
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    cross = counts[inverse] > 1
+    heading = delta[idx].astype(float) / np.sqrt(2.0)
+    right = np.stack([heading[:, 1], -heading[:, 0], np.zeros(len(idx))], 1)
+    via[idx[cross]] = mid[cross] + offset * c * right[cross]
     side_x = before[idx] + delta[idx] * [1, 0, 0]
     side_y = before[idx] + delta[idx] * [0, 1, 0]
     solid = BOUNDARY | BUILDING | DEBRIS
     bx = (world.code[world.geo.vol_index(side_x)] & solid) > 0
     by = (world.code[world.geo.vol_index(side_y)] & solid) > 0
     one = bx ^ by
-    free_side = np.where(bx[:, None], side_y, side_x)[one]
-    blocked_side = np.where(bx[:, None], side_x, side_y)[one]
-    mid = (cube_centres(before[idx[one]], c) + cube_centres(before[idx[one]] + delta[idx[one]], c)) / 2
-    away = (free_side - blocked_side) / np.sqrt(2.0)
-    via[idx[one]] = mid + offset * c * away
+    away = (np.where(bx[:, None], side_y, side_x) - np.where(bx[:, None], side_x, side_y)) / np.sqrt(2.0)
+    via[idx[one]] = mid[one] + offset * c * away[one]
     return via
 
 
@@ -174,7 +182,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         delta = world.pos - before
         target = cube_centres(world.pos, c)
         sim.set_debris(world.debris_positions, step_s)
-        sim.command(target, phys.pass_speed * delta * c / step_s, corner_vias(world, before, delta))
+        sim.command(target, phys.pass_speed * delta * c / step_s, detour_vias(world, before, delta))
         log = sim.advance(step_s, per_step)
         flight.arrival.append(log.arrival_s)
         flight.kinds.append(move_kind(delta))
