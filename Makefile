@@ -39,6 +39,7 @@ bench: install
 	$(BIN)/python -m bench.bus_bench --out bench/results/bus.json
 	$(BIN)/python -m bench.db_bench --out bench/results/db.json
 	$(BIN)/python -m bench.perception_bench --out bench/results/perception.json
+	$(BIN)/python -m bench.physics_bench --out bench/results/physics.json
 
 ## mutation: mutmut over the critical modules (pyproject.toml's [tool.mutmut]), scores into docs/TESTING.md;
 ## hours on 2 cores, so not in CI. A subset: make mutation MUTANTS='services.db.priority*'
