@@ -263,3 +263,92 @@ def test_frozen_layers_keep_their_weights_and_gradients_change_nothing():
     learner.train_step(frozen=1)
     assert torch.equal(learner.params["w0"], before["w0"]) and torch.equal(learner.params["b0"], before["b0"])
     assert not torch.equal(learner.params["w1"], before["w1"])
+
+
+# ---------------------------------------------------------------- pinned by the mutation run
+def test_the_sorter_knows_the_air_from_the_ground_and_the_sky_at_every_level_and_reach():
+    """An obstacle dz levels from a UAV at level z (of 0..5, size_z 6) counts only in the air,
+    0 < z + dz <= 5, for every z and every dz the two layers reach: the rule, not just its ends."""
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=1.0)
+    none = torch.zeros(1, dtype=torch.bool)
+    for z in range(1, 6):
+        for dz in range(-2, 3):
+            if dz == 0:
+                continue
+            got = bool(sorter.significant(_obs(1, obstacle_at=(0, 0, dz), z=z), none))
+            assert got == (0 < z + dz <= 5), (z, dz)
+
+
+def test_each_agents_significance_is_its_own():
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=1.0)
+    obs = torch.cat([_obs(1, obstacle_at=(1, 0, 0)), _obs(1)])
+    assert sorter.significant(obs, torch.zeros(2, dtype=torch.bool)).tolist() == [True, False]
+
+
+def test_phi_bounds_and_the_step_from_phi_min():
+    with pytest.raises(ValueError, match="phi"):
+        SignificanceSorter(LAYOUT, size_z=6, phi=0.5, phi_max=1.5)
+    sorter = SignificanceSorter(LAYOUT, size_z=6, phi=0.25, phi_min=0.25, phi_max=0.75)
+    assert sorter.delta == pytest.approx(0.25)  # (phi_max - phi_min) / L
+    assert [sorter.raise_phi() for _ in range(3)] == [0.5, 0.75, 0.75]
+
+
+def test_a_regular_and_a_significant_step_each_advance_their_own_ring_only():
+    rep = Replay(1, 4, 3, LAYOUT.size)
+    for i, flag in enumerate([False, True, False, True, False]):
+        rep.add(torch.tensor([flag]), torch.full((1, LAYOUT.size), float(i)), torch.tensor([0]),
+                torch.tensor([float(i)]), torch.zeros(1, LAYOUT.size), torch.tensor([False]))
+    assert rep.reward[0, :3].tolist() == [0.0, 2.0, 4.0]  # regular ring: slots 0, 1, 2 in order
+    assert rep.reward[0, 4:6].tolist() == [1.0, 3.0]  # SRMB ring: from slot 4 (= regular capacity)
+    assert (rep.regular_size.item(), rep.srmb_size.item()) == (3, 2)
+
+
+def test_a_half_precision_store_keeps_half_precision():
+    rep = Replay(2, 10, 10, LAYOUT.size, dtype=torch.float16)
+    assert rep.pair.dtype == torch.float16
+    rep.add(torch.tensor([True, False]), torch.full((2, LAYOUT.size), 0.5), torch.zeros(2, dtype=torch.long),
+            torch.ones(2), torch.full((2, LAYOUT.size), -0.5), torch.zeros(2, dtype=torch.bool))
+    assert rep.obs[0, 10, 0].item() == 0.5 and rep.next_obs[1, 0, 0].item() == -0.5
+
+
+def test_an_agent_is_ready_with_exactly_b_experiences():
+    rep = Replay(1, 10, 10, LAYOUT.size)
+    for i in range(4):
+        assert rep.ready(4).item() is False, i
+        rep.add(torch.tensor([i % 2 == 0]), torch.zeros(1, LAYOUT.size), torch.tensor([0]), torch.zeros(1),
+                torch.zeros(1, LAYOUT.size), torch.tensor([False]))
+    assert rep.ready(4).item() is True
+
+
+def _sizes(regular: int, srmb: int, batch: int, sigma: float, seed: int = 0):
+    from services.uav.replay import sample_indices
+
+    return sample_indices(torch.tensor([regular]), torch.tensor([srmb]), batch, sigma,
+                          torch.Generator().manual_seed(seed))
+
+
+def test_each_buffer_serves_its_share_when_it_holds_exactly_that_many():
+    from_srmb, idx_regular, idx_srmb = _sizes(regular=3, srmb=1, batch=4, sigma=0.25)
+    assert from_srmb.sum().item() == 1  # round(4 * 0.25) = 1 slot, and the SRMB holds exactly 1
+    assert (idx_srmb[from_srmb] == 0).all() and (idx_regular[~from_srmb] < 3).all()
+    for seed in range(20):  # a buffer of one always gives its one slot, whatever the draw
+        from_srmb, idx_regular, _ = _sizes(regular=1, srmb=3, batch=4, sigma=0.75, seed=seed)
+        assert from_srmb.sum().item() == 3 and (idx_regular[~from_srmb] == 0).all()  # the regular buffer its 1
+    from_srmb, _, _ = _sizes(regular=2, srmb=2, batch=4, sigma=0.5)
+    assert from_srmb.sum().item() == 2
+
+
+def test_a_short_regular_buffer_hands_every_slot_to_the_srmb():
+    from_srmb, _, idx_srmb = _sizes(regular=3, srmb=1, batch=4, sigma=0.0)  # regular short of B = 4
+    assert from_srmb.all() and (idx_srmb == 0).all()
+
+
+def test_draws_spread_over_the_buffer_and_differ_between_agents():
+    from services.uav.replay import sample_indices
+
+    size = torch.tensor([80, 80])
+    _, idx_regular, idx_srmb = sample_indices(size, size, 64, 0.5, torch.Generator().manual_seed(0))
+    for idx in (idx_regular, idx_srmb):
+        assert idx.min() >= 0 and idx.max() < 80
+        assert len(idx[0].unique()) > 30  # 64 uniform draws of 80 slots
+        assert not torch.equal(idx[0], idx[1])  # each agent draws its own
