@@ -172,6 +172,21 @@ def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
     assert {"grid_coverage_pct", "flown_coverage_pct", "grid_collisions"} <= set(r["mean"])
     for name in ("episodes.csv", "moves.csv", "tracking.png", "flight.gif"):
         assert (out / name).stat().st_size > 0
+    from services.physics.report import write
+
+    text = write(tmp_path, "# preface").read_text()  # the report's tables over the runs below tmp_path
+    assert text.startswith("# preface") and "| v | 3 s | 0 m/s | 0 m |" in text
+    assert (tmp_path / "summary.csv").read_text().startswith("run,step_s")
+
+
+def test_physics_bench_quick_writes_its_ratios(tmp_path):
+    from bench.physics_bench import main
+
+    assert main(["--quick", "--out", str(tmp_path / "physics.json")]) == 0
+    r = json.loads((tmp_path / "physics.json").read_text())
+    assert r["headline"]["real_time_ratio"] > 0 and r["headline"]["real_time_ratio_per_cpu_s"] > 0
+    assert all(run["sim_s"] > 0 for run in r["runs"].values())
+    assert (tmp_path / "physics.png").stat().st_size > 0
 
 
 @pytest.mark.parametrize("args, needle", [
