@@ -220,6 +220,14 @@
     S.alerts = page.items;
     $("alert-count").textContent = `(${page.total})`;
     renderAlerts();
+    // a survivor's status follows its alert (pushed changes carry no status; the full read every 30 s does)
+    let moved = false;
+    for (const a of S.alerts) {
+      const s = S.byId.get(a.survivor_id);
+      const status = a.state === "open" ? "alerted" : "responding";
+      if (s && s.status !== status && s.status !== "resolved") { s.status = status; moved = true; }
+    }
+    if (moved) renderSurvivors();
   }
 
   async function loadCoverage() { S.coverage = await api("coverage"); }
@@ -453,7 +461,7 @@
       ctx.fillRect(b.x * cell + cell * 0.1, c.height - (b.y + 1) * cell + cell * 0.1, cell * 0.8, cell * 0.8);
       ctx.strokeRect(b.x * cell + cell * 0.1, c.height - (b.y + 1) * cell + cell * 0.1, cell * 0.8, cell * 0.8);
     }
-    ctx.strokeStyle = "#c9a227"; // debris: a cross in the cell, thicker the higher it floats
+    ctx.strokeStyle = "#aab4c0"; // debris: a grey cross in the cell, thicker the higher it floats
     for (const [x, y, z] of S.debris) {
       ctx.lineWidth = Math.max(1, cell / 12) * (1 + z / 4);
       ctx.beginPath();
