@@ -35,6 +35,7 @@ def row(name: str, r: dict) -> dict:
             "thrust_ns_per_uav": f["thrust_ns_per_uav_episode"],
             "hover_thrust_ns_per_uav": r["hover_thrust_ns_per_uav_episode"],
             "desynced_uav_steps": f["desynced_uav_steps"], "real_time_ratio": f["real_time_ratio"],
+            "detours": f.get("diagonal_detours", {}),
             "by_kind": f["collisions_by_kind"], "by_move": f["by_move"], "episodes": e}
 
 
@@ -60,11 +61,14 @@ def tables(rows: list[dict]) -> str:
             f"{r['thrust_ns_per_uav']:,.0f} ({r['hover_thrust_ns_per_uav']:,.0f}) N s |")
     kinds = list(rows[0]["by_kind"])
     lines += ["", "Continuous collisions by kind (all episodes together; contact onsets):", "",
-              "| run | " + " | ".join(kinds) + " | UAV-steps moved to another cube than the grid's |",
-              "|---|" + "---|" * (len(kinds) + 1)]
+              "| run | " + " | ".join(kinds) + " | UAV-steps moved to another cube than the grid's | diagonals past "
+              "a corner / crossing / squeezed between two obstacles |",
+              "|---|" + "---|" * (len(kinds) + 2)]
     for r in rows:
+        d = r["detours"]
         lines.append(f"| {r['run']} | " + " | ".join(str(r["by_kind"][k]) for k in kinds)
-                     + f" | {r['desynced_uav_steps']} |")
+                     + f" | {r['desynced_uav_steps']} | {d.get('corner', 0)} / {d.get('crossing', 0)} / "
+                     f"{d.get('squeeze', 0)} |")
     moves = [k for k in rows[0]["by_move"] if k != "hold"]
     lines += ["", "Moves completed within the step, by kind of move (n in brackets):", "",
               "| run | " + " | ".join(moves) + " |", "|---|" + "---|" * len(moves)]

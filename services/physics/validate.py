@@ -71,9 +71,10 @@ def sync_cells(world: World, actual: np.ndarray) -> np.ndarray:
     return new
 
 
-def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: float = 0.25) -> np.ndarray:
+def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: float = 0.25,
+                counts: dict | None = None) -> np.ndarray:
     """(A, 3) via points in m (NaN where none) for the diagonal moves the grid allows but a straight flight
-    would not survive.
+    would not survive; ``counts`` (if given) adds up the corners, crossings and squeezes met.
 
     * Past an obstacle's corner: the grid lets a UAV move diagonally between two cubes that share only
       an edge; the straight line between their centres grazes that edge, so if one of the two cubes
@@ -91,8 +92,8 @@ def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: flo
     idx = np.flatnonzero(diag)
     mid = (cube_centres(before[idx], c) + cube_centres(before[idx] + delta[idx], c)) / 2
     key = np.round(mid / c * 2).astype(np.int64) @ np.array([1 << 40, 1 << 20, 1])
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    cross = counts[inverse] > 1
+    _, inverse, same = np.unique(key, return_inverse=True, return_counts=True)
+    cross = same[inverse] > 1
     heading = delta[idx].astype(float) / np.sqrt(2.0)
     right = np.stack([heading[:, 1], -heading[:, 0], np.zeros(len(idx))], 1)
     via[idx[cross]] = mid[cross] + offset * c * right[cross]
@@ -104,6 +105,9 @@ def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: flo
     one = bx ^ by
     away = (np.where(bx[:, None], side_y, side_x) - np.where(bx[:, None], side_x, side_y)) / np.sqrt(2.0)
     via[idx[one]] = mid[one] + offset * c * away[one]
+    if counts is not None:
+        for name, n in (("corner", one.sum()), ("crossing", cross.sum()), ("squeeze", (bx & by).sum())):
+            counts[name] = counts.get(name, 0) + int(n)
     return via
 
 
@@ -118,6 +122,7 @@ class Flight:
     contacts: dict = field(default_factory=lambda: {k: 0 for k in KINDS})
     thrust_ns: list = field(default_factory=list)  # per episode: (A,) thrust integral
     desynced: int = 0  # UAV-steps that ended in another cube than the grid's
+    detours: dict = field(default_factory=dict)  # diagonal moves past a corner, crossing, squeezed between two
     sim_s: float = 0.0
     wall_s: float = 0.0
 
@@ -140,6 +145,7 @@ class Flight:
             "collisions_continuous": int(sum(self.contacts.values())),
             "collisions_by_kind": dict(self.contacts),
             "desynced_uav_steps": self.desynced,
+            "diagonal_detours": dict(self.detours),
             "thrust_ns_per_uav_episode": float(thrust.mean()),
             "sim_s": self.sim_s, "wall_s": self.wall_s, "real_time_ratio": self.sim_s / max(self.wall_s, 1e-9),
         }
@@ -182,7 +188,8 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         delta = world.pos - before
         target = cube_centres(world.pos, c)
         sim.set_debris(world.debris_positions, step_s)
-        sim.command(target, phys.pass_speed * delta * c / step_s, detour_vias(world, before, delta))
+        via = detour_vias(world, before, delta, counts=flight.detours)
+        sim.command(target, phys.pass_speed * delta * c / step_s, via)
         log = sim.advance(step_s, per_step)
         flight.arrival.append(log.arrival_s)
         flight.kinds.append(move_kind(delta))
