@@ -202,3 +202,22 @@ def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys)
     assert main(["validate", "physics", "--quick", "--out", str(tmp_path), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_sync_moves_a_uav_to_its_flown_cube_even_beside_a_struck_one():
+    from services.env.config import load_scenario
+    from services.env.world import World
+    from services.physics.validate import place, sync_cells
+
+    world = World(load_scenario("tiny"))
+    world.reset(0)
+    world.place_debris(np.repeat(world.pos[:1], len(world.debris_positions), 0))  # debris strikes UAV 0
+    free = next(c for c in np.argwhere(world.buildings.height_map == 0)
+                if not (world.pos[:, :2] == c).all(1).any())
+    actual = world.pos.copy()
+    actual[1] = [free[0], free[1], 3]  # UAV 1's quadrotor ended in another free cube
+    actual[2] = actual[0]  # UAV 2's ended in UAV 0's (debris) cube: stays where the grid has it
+    cells = sync_cells(world, actual)
+    assert (cells[1] == actual[1]).all() and (cells[2] == world.pos[2]).all()
+    place(world, cells)
+    assert (world.pos == cells).all()

@@ -24,7 +24,7 @@ import numpy as np
 
 from services.common.actions import DELTAS
 from services.env.config import WorldConfig
-from services.env.observe import BOUNDARY, BUILDING, DEBRIS
+from services.env.observe import BOUNDARY, BUILDING, DEBRIS, UAV
 from services.env.world import World
 from services.physics.config import PhysicsConfig
 from services.physics.mujoco_sim import KINDS
@@ -109,6 +109,18 @@ def detour_vias(world: World, before: np.ndarray, delta: np.ndarray, offset: flo
         for name, n in (("corner", one.sum()), ("crossing", cross.sum()), ("squeeze", (bx & by).sum())):
             counts[name] = counts.get(name, 0) + int(n)
     return via
+
+
+def place(world: World, cells: np.ndarray) -> None:
+    """Stand the UAVs in ``cells`` (from ``sync_cells``). ``World.place_uavs`` refuses a cube holding debris,
+    and a UAV the debris struck this step still stands in one: only the UAVs that move are checked
+    (by ``sync_cells``), the struck ones stay where the grid put them."""
+    try:
+        world.place_uavs(cells)
+    except ValueError:
+        world.code[world._uav_v] &= ~np.uint8(UAV)
+        world.pos, world._uav_v = cells.copy(), world.geo.vol_index(cells)
+        world.code[world._uav_v] |= UAV
 
 
 @dataclass
@@ -206,7 +218,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         moved = (cells != world.pos).any(1)
         if moved.any():
             flight.desynced += int(moved.sum())
-            world.place_uavs(cells)
+            place(world, cells)
             obs = world.observe()
         flight.sim_s += step_s
         if on_step is not None:
