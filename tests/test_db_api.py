@@ -150,6 +150,30 @@ def test_survivor_detail_and_mission_scoping(env):
     assert env.client.get("/survivors/99999999").status_code == 404
 
 
+def test_a_survivors_detail_says_what_its_priority_is_made_of(env):
+    """The four weighted terms, recomputed by hand from the seeded row, the mission's clock and its severe
+    buildings (the console's survivor panel shows them)."""
+    import numpy as np
+
+    from services.common.codec import EMOTIONS
+    from services.db.priority import DISTRESS, PriorityConfig
+
+    cfg, m1 = PriorityConfig(), env.m1
+    now = m1.mission["last_time_s"]
+    severe = [(b["x"], b["y"]) for b in m1.buildings if b["severity"] == "severe"]
+    for want in (m1.survivors[3], m1.survivors[17], next(s for s in m1.survivors if s["emotion_scores"] is None)):
+        t = env.client.get(f"/survivors/{want['id']}").json()["priority_terms"]
+        e = np.asarray(want["emotion_scores"] or [0.0] * 7)
+        distress = float(e @ [DISTRESS[k] for k in EMOTIONS] / e.sum()) if e.sum() else DISTRESS["neutral"]
+        d = min((np.hypot(want["x"] - x, want["y"] - y) for x, y in severe), default=np.inf)
+        still = want["last_seen_s"] - want["first_seen_s"] >= cfg.immobile_after_s and want["max_disp"] <= 1.0
+        assert t["distress"] == pytest.approx(cfg.w_emotion * distress, abs=1e-4)
+        assert t["unseen"] == pytest.approx(cfg.w_stale * (1 - np.exp(-(now - want["last_seen_s"]) / 300.0)), abs=1e-4)
+        assert t["immobile"] == (cfg.w_immobile if still else 0.0)
+        assert t["near_severe"] == pytest.approx(cfg.w_damage * np.exp(-d / 5.0), abs=1e-4)
+    assert "priority_terms" not in env.client.get("/survivors", params={"limit": 1}).json()["items"][0]
+
+
 def test_sightings_are_paged_oldest_first(env):
     counts: dict[int, int] = {}
     for s in env.m1.sightings:

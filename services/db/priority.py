@@ -129,6 +129,20 @@ def priority(emotion: np.ndarray, since_s: np.ndarray, is_immobile: np.ndarray, 
     return np.minimum(score, 1.0)
 
 
+def terms(emotion: np.ndarray | None, since_s: float, is_immobile: bool, dist_severe: float,
+          cfg: PriorityConfig) -> dict[str, float]:
+    """One survivor's priority as its four weighted terms (what :func:`priority` sums, before the cap at 1):
+    ``distress``, ``unseen`` (time since last seen), ``immobile`` and ``near_severe``, each rounded to 4
+    decimals. ``emotion``: the 7 scores or None (unknown: neutral)."""
+    e = np.full((1, 7), np.nan) if emotion is None else np.asarray(emotion, np.float64).reshape(1, -1)
+    since = max(0.0, float(np.nan_to_num(since_s)))
+    d = float(np.nan_to_num(dist_severe, nan=np.inf))
+    return {"distress": round(float(cfg.w_emotion * distress(e)[0]), 4),
+            "unseen": round(float(cfg.w_stale * -np.expm1(-since / cfg.stale_scale_s)), 4),
+            "immobile": round(float(cfg.w_immobile * bool(is_immobile)), 4),
+            "near_severe": round(float(cfg.w_damage * np.exp(-max(d, 0.0) / cfg.damage_scale_cells)), 4)}
+
+
 def smooth_emotion(old: np.ndarray | None, scores: np.ndarray, cfg: PriorityConfig) -> np.ndarray:
     """EMA of a survivor's emotion over reacquainted sightings: ``(1 - a) * old + a * scores``.
 

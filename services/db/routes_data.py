@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from services.common.codec import EMOTIONS
 from services.db import geo
+from services.db import priority as prio
 from services.db.auth import Principal, require
 from services.db.coverage import coverage_png, covered_mask, reward_map
 from services.db.models import (
@@ -51,6 +52,7 @@ from services.db.schemas import (
     Page,
     ResolveBody,
     SightingOut,
+    SurvivorDetailOut,
     SurvivorOut,
     UavOut,
     errors,
@@ -257,19 +259,32 @@ def _survivor(session: Session, mission: str, survivor_id: int) -> Survivor:
     return row
 
 
-@router.get("/survivors/{survivor_id}", response_model=SurvivorOut, tags=["survivors"], responses=errors(404),
-            summary="One survivor; an admin may ask for the face encoding")
+@router.get("/survivors/{survivor_id}", response_model=SurvivorDetailOut, tags=["survivors"], responses=errors(404),
+            summary="One survivor with its priority's terms; an admin may ask for the face encoding")
 def get_survivor(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId,
-                 include_encoding: Annotated[bool, Query(description="admin only")] = False) -> SurvivorOut:
+                 include_encoding: Annotated[bool, Query(description="admin only")] = False) -> SurvivorDetailOut:
     if include_encoding and not principal.can("admin"):
         raise HTTPException(403, detail="include_encoding needs the 'admin' role: face encodings are biometric")
     row = _survivor(session, mission, survivor_id)
-    out = SurvivorOut.model_validate({f: getattr(row, f) for f in _SURVIVOR_FIELDS})
+    out = SurvivorDetailOut.model_validate({f: getattr(row, f) for f in _SURVIVOR_FIELDS})
+    out.priority_terms = _priority_terms(session, mission, row)
     stored = session.get(SurvivorEncoding, survivor_id) if include_encoding else None
     if stored is not None:
         blob = stored.encoding[: len(stored.encoding) // 4 * 4]
         out.encoding = np.frombuffer(blob, dtype="<f4").astype(np.float64).tolist()
     return out
+
+
+def _priority_terms(session: Session, mission: str, row: Survivor) -> dict[str, float]:
+    """The survivor's priority terms at the mission's latest world time (the ingester's default weights)."""
+    cfg = prio.PriorityConfig()
+    now = session.scalar(select(Mission.last_time_s).where(Mission.id == mission)) or row.last_seen_s
+    severe = session.execute(select(Building.x, Building.y).where(Building.mission == mission,
+                                                                    Building.severity == "severe")).all()
+    d = prio.nearest_severe(np.array([[row.x, row.y]]), np.array(severe, dtype=np.float64).reshape(-1, 2))[0]
+    still = bool(prio.immobile(np.array([row.first_seen_s]), np.array([row.last_seen_s]),
+                               np.array([row.max_disp]), cfg)[0])
+    return prio.terms(row.emotion_scores, now - row.last_seen_s, still, d, cfg)
 
 
 @router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],

@@ -63,6 +63,12 @@ class SurvivorOut(_Out):
     created_at: Timestamp = None
 
 
+class SurvivorDetailOut(SurvivorOut):
+    priority_terms: dict[str, float] | None = Field(
+        None, description="the four weighted terms the priority sums (distress, unseen, immobile, near_severe), "
+                          "at the mission's latest world time")
+
+
 class SightingOut(_Out):
     write_id: str
     mission: str

@@ -391,6 +391,11 @@
                   ["first / last seen", `${fmt(s.first_seen_s, 0)} s / ${fmt(s.last_seen_s, 0)} s`],
                   ["sightings", s.sightings], ["face encoding", s.has_encoding ? "stored" : "none"]];
     if (s.emotion_scores) rows.push(["emotion scores", s.emotion_scores.map((v) => v.toFixed(2)).join(" ")]);
+    if (s.priority_terms) { // what the priority is made of, now
+      const t = s.priority_terms;
+      rows.splice(1, 0, ["priority terms", `distress ${fmt(t.distress, 2)} + unseen ${fmt(t.unseen, 2)} + ` +
+                                           `immobile ${fmt(t.immobile, 2)} + near severe damage ${fmt(t.near_severe, 2)}`]);
+    }
     for (const [k, v] of rows) dl.append(el("dt", k), el("dd", v));
     const list = $("d-sightings");
     clear(list);
