@@ -13,7 +13,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_train_bench_quick(tmp_path: Path) -> None:
     out = tmp_path / "train.json"
     cmd = [sys.executable, "-m", "bench.train_bench", "--quick", "--no-peer", "--out", str(out)]
-    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)  # generous: the cores are often shared
+    # a generous timeout: the cores are often shared
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     report = json.loads(out.read_text())
     h = report["headline"]
