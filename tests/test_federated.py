@@ -291,3 +291,112 @@ def test_a_strategy_loaded_from_another_s_state_continues_its_rounds_exactly():
         agg = make_aggregator(AggregatorConfig(name=name))
         assert agg.state() == {}
         agg.load_state({})
+
+
+# --- pinned by the mutation run -------------------------------------------------------------------------
+
+def test_every_refusal_says_what_is_wrong():
+    from services.aggregator.federated import FedSGD, chosen_count, n_layers
+
+    net = make_net((5, 8), 0)
+    BAD_WEIGHTS = r"^weights: must be finite and non-negative$"  # noqa: N806
+    cases = [
+        (lambda: stack([]), r"^stack: need at least one model$"),
+        (lambda: stack([net, {**net, "w9": net["w0"]}]), r"^stack: all models must have the same keys$"),
+        (lambda: broadcast(net, 0), r"^broadcast: n_agents must be >= 1, got 0$"),
+        (lambda: fedavg({**make_swarm(2, (5, 8)), "b1": torch.zeros(3, N_ACTIONS)}),
+         r"^stacked model: inconsistent agent dimension \[2, 3\]$"),
+        (lambda: fedavg(make_swarm(2), torch.tensor([1.0, float("nan")])), BAD_WEIGHTS),
+        (lambda: fedavg(make_swarm(2), torch.tensor([2.0, -1.0])), BAD_WEIGHTS),
+        (lambda: fedavg(make_swarm(2), torch.zeros(2)), r"^weights: total is zero, nothing to average$"),
+        (lambda: fedma(make_swarm(2), iterations=0), r"^iterations: must be >= 1, got 0$"),
+        (lambda: FedSGD(0.5).aggregate(make_swarm(2), None, None),
+         r"^fedsgd: needs the global model the gradients were taken at$"),
+        (lambda: chosen_count(1.5, 4), r"^fraction: 1.5 is out of range \(0, 1\]$"),
+        (lambda: n_layers({"w0": net["w0"], "b0": net["b0"], "w2": net["w1"], "b2": net["b1"]}), r"^expected keys"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
+def test_one_layer_one_agent_and_a_swarm_of_one_are_models_like_any_other():
+    from services.aggregator.federated import n_layers
+
+    single = {"w0": torch.ones(5, N_ACTIONS), "b0": torch.zeros(N_ACTIONS)}
+    assert n_layers(single) == 1
+    assert_same(fedavg(stack([single])), single)
+    assert broadcast(single, 1)["w0"].shape == (1, 5, N_ACTIONS)
+    net = make_net((5, 8), 3)
+    assert_same(unstack(stack([net]))[0], net)
+
+
+def test_the_strategies_default_to_unweighted_one_shot_rounds():
+    """What `FedAvg()`, `FedSGD(fraction)` and `FedMA()` do with no other argument, as documented:
+    every UAV alike, FedSGD seeded 0 with the server's step 0.05, FedMA one matching iteration."""
+    from services.aggregator.federated import FedAvg, FedMA, FedSGD
+
+    swarm, previous = make_swarm(6), make_net((5, 8, 6), 99)
+    counts = torch.tensor([5.0, 1.0, 2.0, 3.0, 4.0, 6.0])  # all different: any subset's weights are uneven
+    assert_same(FedAvg().aggregate(swarm, None, counts), fedavg(swarm))
+    expected, _ = fedsgd(swarm, previous, 0.5, torch.Generator().manual_seed(0), lr=0.05)
+    assert_same(FedSGD(0.5).aggregate(swarm, previous, counts), expected, atol=0)
+    assert_same(FedMA().aggregate(swarm, None, counts), fedma(swarm, iterations=1))
+    assert not torch.allclose(fedma(swarm, iterations=1)["w1"], fedma(swarm, iterations=2)["w1"])
+    assert_same(fedma(swarm), fedma(swarm, iterations=1), atol=0)
+
+
+def test_weighted_strategies_use_the_weights_they_are_given():
+    """With `weighted` each strategy is its function with the counts (and each differs from its
+    unweighted self); make_aggregator hands every setting through (FedSGD's seed and server step)."""
+    swarm, previous = make_swarm(6), make_net((5, 8, 6), 99)
+    counts = torch.tensor([5.0, 1.0, 0.0, 2.0, 1.0, 3.0])
+    cfg = dict(weighted=True, fraction=1.0, server_lr=0.3, seed=4, fedma_iterations=2)
+    fedavg_w = make_aggregator(AggregatorConfig(name="fedavg", **cfg)).aggregate(swarm, None, counts)
+    assert_same(fedavg_w, fedavg(swarm, counts))
+    assert not torch.allclose(fedavg_w["w0"], fedavg(swarm)["w0"])
+    fedsgd_w = make_aggregator(AggregatorConfig(name="fedsgd", **cfg)).aggregate(swarm, previous, counts)
+    expected, _ = fedsgd(swarm, previous, 1.0, torch.Generator().manual_seed(4), lr=0.3, weights=counts)
+    assert_same(fedsgd_w, expected, atol=0)
+    unweighted, _ = fedsgd(swarm, previous, 1.0, torch.Generator().manual_seed(4), lr=0.3)
+    assert not torch.allclose(fedsgd_w["w0"], unweighted["w0"])
+    fedma_w = make_aggregator(AggregatorConfig(name="fedma", **cfg)).aggregate(swarm, None, counts)
+    assert_same(fedma_w, fedma(swarm, counts, iterations=2))
+    assert not torch.allclose(fedma_w["w2"], fedma(swarm, iterations=2)["w2"])
+
+
+def test_fedsgd_weights_are_restricted_to_the_chosen_and_renormalised():
+    swarm, previous = make_swarm(5), make_net((5, 8, 6), 99)
+    counts = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])
+    out, chosen = fedsgd(swarm, previous, 0.6, torch.Generator().manual_seed(2), lr=1.0, weights=counts)
+    w = counts[chosen] / counts[chosen].sum()
+    for k, v in swarm.items():
+        manual = previous[k] - (v[chosen] * w.view(-1, *([1] * (v.dim() - 1)))).sum(0)
+        torch.testing.assert_close(out[k], manual, atol=1e-6, rtol=1e-6)
+
+
+def test_weighted_fedma_takes_the_heaviest_agent_as_reference_and_weighs_every_layer():
+    """One-hot weights: the global model is exactly that agent's network (its own units are the
+    reference, so nothing of it is permuted, and every mean, hidden and output, is its alone)."""
+    swarm = make_swarm(4)
+    glob = fedma(swarm, torch.tensor([0.0, 0.0, 1.0, 0.0]))
+    assert_same(glob, unstack(swarm)[2], atol=1e-6)
+
+
+def test_fedma_hands_retraining_the_matched_biases_and_the_class_passes_its_hook():
+    from services.aggregator.federated import FedMA
+
+    net = make_net((5, 8, 6), 7)
+    swarm = stack([net, permute(net, [torch.randperm(8, generator=torch.Generator().manual_seed(1)),
+                                      torch.arange(6)])])
+    calls = []
+
+    def retrain(current, frozen):
+        calls.append(frozen)
+        for layer in range(frozen):
+            assert current[f"b{layer}"] is not None
+            torch.testing.assert_close(current[f"b{layer}"][0], current[f"b{layer}"][1])
+        return current
+
+    FedMA().aggregate(swarm, None, None, retrain=retrain)
+    assert calls == [1, 2]
