@@ -106,3 +106,22 @@ def test_replicas_lease_disjoint_blocks_a_spare_takes_over_and_the_mission_compl
                 assert p.returncode == 0, p.stderr.read()[-2000:]
     finally:
         stop_all(procs)
+
+
+def test_a_holder_that_sees_an_older_claim_gives_its_block_up_and_exits_1(router, tmp_path):
+    """After a partition heals two holders can see each other: the younger one gives the block up and exits 1
+    (its restart policy, or supervisor, restarts it to claim afresh). The older claim is made by hand here."""
+    mission = "lease2"
+    ready = tmp_path / "uav.ready"
+    proc = auto_uav(router, mission, ready, block=3)  # tiny: one block, 0-2
+    try:
+        assert wait_for(lambda: read_ready([ready]) == ["0-2"], timeout=120), read_ready([ready])
+        with Bus(BusConfig(connect=(router,), mission=mission), "probe", "heal") as bus:
+            token = bus.session.liveliness().declare_token(bus.keys.alive(ROLE, "b0-1-0ld"))  # stamp 1 ns: older
+            try:
+                assert proc.wait(timeout=60) == 1
+            finally:
+                token.undeclare()
+        assert "UAV ids lost to an older claim" in proc.stderr.read()
+    finally:
+        stop_all([proc])
