@@ -121,7 +121,7 @@ class Consoles:
         self.stopping = threading.Event()
 
     def _run(self, client: httpx.Client) -> None:
-        last, kind, full, alerts = 0.0, "", False, False  # the first announcement says full: all read then
+        last, kind, full, alerts = 0.0, "", False, False
         try:
             with client.stream("GET", "/events") as r:
                 self.streams.append(r)
@@ -131,7 +131,10 @@ class Consoles:
                     if line.startswith("event: "):
                         kind = line[7:]
                         self.counts[kind] += 1
-                        if kind == "hello":
+                        if kind == "hello":  # logged in: the page reads every survivor and the alerts once
+                            for path in ("/survivors?format=geojson", self.ALERTS):
+                                self._get(client, path)
+                            self.counts["full_reads"] += 1
                             self.hello.release()
                         continue
                     if not line.startswith("data: "):
@@ -143,21 +146,31 @@ class Consoles:
                     if (full or alerts) and time.monotonic() - last >= 0.4:  # the page coalesces over 400 ms
                         last = time.monotonic()
                         if full:
-                            code = client.get("/survivors?format=geojson").status_code
+                            self._get(client, "/survivors?format=geojson")
                             self.counts["full_reads"] += 1
-                            self.counts["refetch_ok" if code == 200 else "refetch_bad"] += 1
                         if alerts:
-                            code = client.get(self.ALERTS).status_code
-                            self.counts["refetch_ok" if code == 200 else "refetch_bad"] += 1
+                            self._get(client, self.ALERTS)
                         full = alerts = False
-        except (httpx.HTTPError, RuntimeError):  # closed by stop()
-            pass
+        except (httpx.HTTPError, RuntimeError):  # closed by stop(), or the stream failed
+            if not self.stopping.is_set():
+                self.counts["stream_lost"] += 1
 
-    def start(self, timeout_s: float = 60.0) -> None:
+    def _get(self, client: httpx.Client, path: str) -> None:
+        """A read, counted ok or bad (a refused connection too: the console carries on, as a page would)."""
+        try:
+            ok = client.get(path).status_code == 200
+        except httpx.HTTPError:
+            ok = False
+        self.counts["refetch_ok" if ok else "refetch_bad"] += 1
+
+    def start(self, timeout_s: float = 120.0) -> None:
+        """Open the consoles one after another (people log in over a few seconds, not in one instant)
+        and wait until each has its stream open and has read what the page reads at login."""
         for t in self.threads:
             t.start()
+            time.sleep(0.05)
         deadline = time.monotonic() + timeout_s
-        for _ in range(self.n):  # every console has its stream open before the burst
+        for _ in range(self.n):  # every console has its stream open and its first reads done before the burst
             if not self.hello.acquire(timeout=max(deadline - time.monotonic(), 0.01)):
                 raise RuntimeError(f"only {self.counts['hello']} of {self.n} consoles connected")
 
@@ -388,7 +401,10 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmpdir)
         router, endpoint = start_router(tmp)
         db = Service("db", [*CLI, "db", "serve", "--router", endpoint, "--mission", "bench", "--scenario", "paper",
-                            "--db", f"sqlite:///{tmp / 'db.sqlite'}", "--port", "0"], False, log=tmp / "db.log",
+                            "--db", f"sqlite:///{tmp / 'db.sqlite'}", "--port", "0",
+                            # the 50 consoles all come from 127.0.0.1, with a stream and a read each: two
+                            # connections a console, past the 64 a client may hold (which shed some of them)
+                            "--max-per-client", "256"], False, log=tmp / "db.log",
                      env=ENV)
         db.start(stdout=subprocess.PIPE)
         try:

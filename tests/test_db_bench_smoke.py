@@ -28,7 +28,8 @@ def test_db_bench_quick(tmp_path: Path) -> None:
     assert alone["applied"] == crowded["applied"] == after["applied"] == 1000 and alone["console_events"] == {}
     seen = crowded["console_events"]  # 50 consoles were connected, were told, and read without an error
     assert seen["hello"] == 50 and seen["survivors"] >= 50 and seen["full_reads"] >= 50
-    assert seen["refetch_ok"] >= 50 and "refetch_bad" not in seen and seen["pushed_bytes"] > 0
+    assert seen["refetch_ok"] >= 100 and "refetch_bad" not in seen and "stream_lost" not in seen
+    assert seen["pushed_bytes"] > 0
     ident = report["identification"]
     assert ident["sightings"] == 4000 and ident["people_seen"] == 200 and ident["purity"] > 0.9
     assert all(ok is None for ok in report["targets"].values())  # --quick: not judged
