@@ -71,7 +71,7 @@ class ValidateConfig:
     gif_uavs: int = setting(4, 0, 1000, doc="UAVs drawn in the animation of the first episode (0: none)")
     gif_frames: int = setting(60, 2, 10_000, doc="frames of that animation")
     quick: bool = setting(False, doc="a seconds-long smoke run: 1 episode of 8 steps, a short animation")
-    out: str = setting("", doc="output folder (default runs/physics-SCENARIO-wWIND-gGPS-sSEED)")
+    out: str = setting("", doc="output folder (default runs/physics-SCENARIO-tSTEP-wWIND-gGPS-sSEED)")
 
     def __post_init__(self) -> None:
         check(self)

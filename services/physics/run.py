@@ -26,7 +26,7 @@ GRID_KEYS = ("coverage_pct", "survivors_found_pct", "collisions")
 
 
 def default_out(v: ValidateConfig, p: PhysicsConfig, cfg: WorldConfig) -> Path:
-    return Path(v.out or f"runs/physics-{cfg.name}-w{p.wind_mps:g}-g{p.gps_sigma_m:g}-s{v.seed}")
+    return Path(v.out or f"runs/physics-{cfg.name}-t{cfg.step_s:g}-w{p.wind_mps:g}-g{p.gps_sigma_m:g}-s{v.seed}")
 
 
 def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> dict:
