@@ -17,7 +17,7 @@ COLUMNS = ("run", "step_s", "wind_mps", "gps_sigma_m", "moves", "moves_completed
            "move_time_p50_s", "move_time_p95_s", "tracking_p50_m", "tracking_p95_m", "tracking_max_m",
            "collisions_continuous_per_episode", "grid_collisions_per_episode", "flown_grid_refusals_per_episode",
            "coverage_flown_pct", "coverage_grid_pct", "found_flown_pct", "found_grid_pct", "thrust_ns_per_uav",
-           "hover_thrust_ns_per_uav", "desynced_uav_steps", "real_time_ratio")
+           "hover_thrust_ns_per_uav", "desynced_uav_steps", "lost", "real_time_ratio")
 
 
 def row(name: str, r: dict) -> dict:
@@ -34,13 +34,20 @@ def row(name: str, r: dict) -> dict:
             "found_flown_pct": m["flown_survivors_found_pct"], "found_grid_pct": m["grid_survivors_found_pct"],
             "thrust_ns_per_uav": f["thrust_ns_per_uav_episode"],
             "hover_thrust_ns_per_uav": r["hover_thrust_ns_per_uav_episode"],
-            "desynced_uav_steps": f["desynced_uav_steps"], "real_time_ratio": f["real_time_ratio"],
+            "desynced_uav_steps": f["desynced_uav_steps"], "real_time_ratio": f["real_time_ratio"], "uavs": r["uavs"],
             "detours": f.get("diagonal_detours", {}),
+            "lost": r.get("lost_uavs", 0),
             "by_kind": f["collisions_by_kind"], "by_move": f["by_move"], "episodes": e}
 
 
-def _fmt(v: object) -> str:
-    return f"{v:,.1f}" if isinstance(v, float) else str(v)
+def lost_uavs(moves_csv: Path, cell_m: float) -> int:
+    """UAVs further than a cube from their target at their episode's last step (from ``moves.csv``): the
+    quadrotors a collision or the air took out, which the grid flew on without."""
+    last: dict = {}
+    with open(moves_csv) as f:
+        for r in csv.DictReader(f):
+            last[(r["episode"], r["uav"])] = float(r["end_error_m"])
+    return sum(e > cell_m for e in last.values())
 
 
 def tables(rows: list[dict]) -> str:
@@ -62,13 +69,13 @@ def tables(rows: list[dict]) -> str:
     kinds = list(rows[0]["by_kind"])
     lines += ["", "Continuous collisions by kind (all episodes together; contact onsets):", "",
               "| run | " + " | ".join(kinds) + " | UAV-steps moved to another cube than the grid's | diagonals past "
-              "a corner / crossing / squeezed between two obstacles |",
-              "|---|" + "---|" * (len(kinds) + 2)]
+              "a corner / crossing / squeezed between two obstacles | UAVs lost (more than a cube off at the end) |",
+              "|---|" + "---|" * (len(kinds) + 3)]
     for r in rows:
         d = r["detours"]
         lines.append(f"| {r['run']} | " + " | ".join(str(r["by_kind"][k]) for k in kinds)
                      + f" | {r['desynced_uav_steps']} | {d.get('corner', 0)} / {d.get('crossing', 0)} / "
-                     f"{d.get('squeeze', 0)} |")
+                     f"{d.get('squeeze', 0)} | {r['lost']} of {r['episodes'] * r['uavs']} |")
     moves = [k for k in rows[0]["by_move"] if k != "hold"]
     lines += ["", "Moves completed within the step, by kind of move (n in brackets):", "",
               "| run | " + " | ".join(moves) + " |", "|---|" + "---|" * len(moves)]
@@ -102,7 +109,13 @@ def collect(folder: Path) -> list[dict]:
     runs = sorted(folder.glob("*/results.json"), key=lambda p: (json.loads(p.read_text())["step_s"],
                                                                  json.loads(p.read_text())["physics"]["gps_sigma_m"],
                                                                  json.loads(p.read_text())["physics"]["wind_mps"]))
-    return [row(p.parent.name, json.loads(p.read_text())) for p in runs]
+    out = []
+    for p in runs:
+        r = json.loads(p.read_text())
+        if (p.parent / "moves.csv").exists():
+            r["lost_uavs"] = lost_uavs(p.parent / "moves.csv", r["cell_m"])
+        out.append(row(p.parent.name, r))
+    return out
 
 
 def write(folder: Path, preface: str = "") -> Path:
