@@ -195,11 +195,14 @@ def test_physics_bench_quick_writes_its_ratios(tmp_path):
     (["--control-hz", "33"], "control_hz"),
     (["--checkpoint", "no/such.pt"], "checkpoint"),
     (["--episodes", "0"], "episodes"),
+    (["--steps", "101"], "steps"),
+    (["--scenario", "tiny"], "does not fit"),
 ])
 def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys):
     from services.cli import main
 
-    assert main(["validate", "physics", "--quick", "--out", str(tmp_path), *args]) == 2
+    quick = [] if "--steps" in args else ["--quick"]  # --quick stands for 8 steps
+    assert main(["validate", "physics", *quick, "--out", str(tmp_path), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
 

@@ -39,6 +39,8 @@ def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> di
     v = v.effective()
     cfg = load_scenario(v.scenario, **({"step_s": v.step_s} if v.step_s else {}))
     steps = v.steps or cfg.max_steps
+    if steps > cfg.max_steps:
+        raise ConfigError(f"steps: {steps} is more than an episode of {cfg.name} ({cfg.max_steps} steps)")
     checkpoint = Path(v.checkpoint)
     if not checkpoint.exists() and (REPO_ROOT / checkpoint).exists():  # the shipped one, from anywhere
         checkpoint = REPO_ROOT / checkpoint
