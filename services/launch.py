@@ -393,7 +393,15 @@ def _up(m: Mission, console: Console, hook: LaunchHook | None, services: list[Se
     services.append(env)
     env.start(stdout=subprocess.PIPE)
     rows: list[dict] = []
-    reader = threading.Thread(target=lambda: rows.extend(json.loads(line) for line in env.proc.stdout), daemon=True)
+
+    def read_rows() -> None:
+        # done at the last episode's row, not at EOF: a process the env started may hold the pipe open
+        for line in env.proc.stdout:
+            rows.append(json.loads(line))
+            if len(rows) >= m.episodes:
+                return
+
+    reader = threading.Thread(target=read_rows, daemon=True)
     reader.start()
     failed = None
     try:
@@ -435,7 +443,7 @@ def _up(m: Mission, console: Console, hook: LaunchHook | None, services: list[Se
                             s.start(spare=spares.take(s.spare) if s.spare else None)
                         else:
                             failed = f"{s.name} died (exit code {s.proc.returncode})"
-            reader.join(timeout=2)
+            reader.join(timeout=30)  # the env has exited; its last rows may still be on their way (a busy machine)
             if progress:
                 progress.update(task, completed=len(rows))
             elif failed is None:
