@@ -185,3 +185,18 @@ class WebDriver:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def console_login(wd: WebDriver, url: str, token: str) -> None:
+    """Log in to the console at ``url`` with an API token and wait until the page knows the role."""
+    wd.get(url + "/")
+    wd.wait("return !document.getElementById('login-view').hidden")
+    wd.type("#token", token)
+    wd.click("#login-button")
+    wd.wait("return document.body.dataset.role")
+
+
+def map_count(wd: WebDriver, what: str) -> int:
+    """How many of ``what`` (a data attribute of the console's map: survivors, uavs, debris, ...) it
+    draws; -1 before the first draw."""
+    return int(wd.js(f"return Number(document.getElementById('map').dataset.{what} || -1)"))

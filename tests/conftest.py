@@ -172,3 +172,15 @@ def postgres_db(postgres) -> str:
         conn.execute(text(f"CREATE DATABASE {name}"))
     admin.dispose()
     return postgres + name
+
+
+@pytest.fixture
+def browser(tmp_path):
+    """A headless Chromium driven over chromedriver, offline; skips with the reason where either is missing."""
+    from browser import WebDriver, chromedriver, chromium
+
+    for found, why in (chromium(), chromedriver()):
+        if found is None:
+            pytest.skip(why)
+    with WebDriver(tmp_path / "profile") as wd:
+        yield wd

@@ -11,7 +11,7 @@ from urllib.parse import urljoin, urlsplit
 
 import httpx
 import pytest
-from browser import PageRefs, WebDriver, chromedriver, chromium, policy
+from browser import PageRefs, console_login, map_count, policy
 from db_fixtures import ADMIN_TOKEN, AUTH, READER_TOKEN, RESPONDER_TOKEN, bearer, populate, serve
 from sqlalchemy import insert, select
 
@@ -263,31 +263,10 @@ def test_the_survivors_a_batch_changed_are_pushed_from_memory(tmp_path):
 # ---------------------------------------------------------------- in a real browser (Debian's Chromium)
 
 
-@pytest.fixture
-def browser(tmp_path):
-    for found, why in (chromium(), chromedriver()):
-        if found is None:
-            pytest.skip(why)
-    with WebDriver(tmp_path / "profile") as wd:
-        yield wd
-
-
-def _login(wd: WebDriver, url: str, token: str) -> None:
-    wd.get(url + "/")
-    wd.wait("return !document.getElementById('login-view').hidden")
-    wd.type("#token", token)
-    wd.click("#login-button")
-    wd.wait("return document.body.dataset.role")
-
-
-def _count(wd: WebDriver, what: str) -> int:
-    return int(wd.js(f"return Number(document.getElementById('map').dataset.{what} || -1)"))
-
-
 def test_the_console_in_chromium_live_updates_roles_and_escaped_notes(env, browser, tmp_path):
     wd, url = browser, env.url
     n = len(env.data.survivors)
-    _login(wd, url, READER_TOKEN)
+    console_login(wd, url, READER_TOKEN)
     assert wd.js("return document.getElementById('who').textContent") == "team-a (reader)"
     wd.wait(f"return document.getElementById('map').dataset.survivors === '{n}'")
     wd.wait("return document.getElementById('live').textContent === 'live'")  # the event stream is open
@@ -306,7 +285,7 @@ def test_the_console_in_chromium_live_updates_roles_and_escaped_notes(env, brows
         s.execute(insert(Uav), [{"mission": "m1", "uav_id": 42, "tick": 501, "episode": 1, "x": 5, "y": 5, "z": 2,
                                  "status": "flying", "collisions": 0, "reward": 0.0}])
         s.commit()
-    uavs_before = _count(wd, "uavs")
+    uavs_before = map_count(wd, "uavs")
     wd.js("window.__marker = 1")  # gone if the page reloads
     env.hub.publish("survivors")
     env.hub.publish("uavs", {"uavs": [{"uav_id": 42, "tick": 501, "x": 5, "y": 5, "z": 2, "status": "flying"}]})
@@ -321,7 +300,7 @@ def test_the_console_in_chromium_live_updates_roles_and_escaped_notes(env, brows
     # a responder acknowledges an open alert with a note that is markup: it shows as text
     wd.click("#logout")
     assert wd.js("return sessionStorage.getItem('dreus.console.token')") is None
-    _login(wd, url, RESPONDER_TOKEN)
+    console_login(wd, url, RESPONDER_TOKEN)
     wd.wait("return document.querySelector('#alerts li[data-state=open] button[data-action=ack]:not(:disabled)')")
     alert_id = wd.js("return document.querySelector('#alerts li[data-state=open]').dataset.alert")
     sel = f"#alerts li[data-alert='{alert_id}']"

@@ -19,7 +19,7 @@ from collections.abc import Iterator
 
 import httpx
 import pytest
-from browser import WebDriver, chromedriver, chromium
+from browser import console_login, map_count
 from conftest import wait_for
 from db_fixtures import READER_TOKEN, RESPONDER_TOKEN, bearer
 
@@ -60,31 +60,10 @@ def mission(tmp_path) -> Iterator[str]:
             proc.wait()
 
 
-@pytest.fixture
-def browser(tmp_path) -> Iterator[WebDriver]:
-    for found, why in (chromium(), chromedriver()):
-        if found is None:
-            pytest.skip(why)
-    with WebDriver(tmp_path / "profile") as wd:
-        yield wd
-
-
-def _login(wd: WebDriver, url: str, token: str) -> None:
-    wd.get(url + "/")
-    wd.wait("return !document.getElementById('login-view').hidden")
-    wd.type("#token", token)
-    wd.click("#login-button")
-    wd.wait("return document.body.dataset.role")
-
-
-def _count(wd: WebDriver, what: str) -> int:
-    return int(wd.js(f"return Number(document.getElementById('map').dataset.{what} || -1)"))
-
-
 @pytest.mark.timeout(400)
 def test_the_console_follows_a_live_mission_acks_a_real_alert_and_a_reader_cannot(mission, browser, tmp_path):
     wd, url = browser, mission
-    _login(wd, url, RESPONDER_TOKEN)
+    console_login(wd, url, RESPONDER_TOKEN)
     assert wd.js("return document.getElementById('who').textContent") == "medic-1 (responder)"
     wd.wait("return document.getElementById('live').textContent === 'live'")
     wd.js("window.__marker = 1")  # gone if the page reloads
@@ -92,7 +71,7 @@ def test_the_console_follows_a_live_mission_acks_a_real_alert_and_a_reader_canno
     debris = load_scenario("small").debris
     wd.wait(f"return Number(document.getElementById('map').dataset.debris) === {debris}", 90)  # its moving debris
     wd.wait("return Number(document.getElementById('map').dataset.survivors) > 0", 90)
-    first = _count(wd, "survivors")
+    first = map_count(wd, "survivors")
     wd.wait(f"return Number(document.getElementById('map').dataset.survivors) > {first}", 90)  # pushed, no reload
     assert wd.js("return window.__marker") == 1
 
@@ -114,7 +93,7 @@ def test_the_console_follows_a_live_mission_acks_a_real_alert_and_a_reader_canno
 
     # a reader sees the same mission and cannot act on alerts
     wd.click("#logout")
-    _login(wd, url, READER_TOKEN)
+    console_login(wd, url, READER_TOKEN)
     wd.wait("return document.querySelectorAll('#alerts li').length > 0", 60)
     assert wd.js("return [...document.querySelectorAll('#alerts button')].every(b => b.disabled)")
     wd.wait("return Number(document.getElementById('map').dataset.survivors) > 0")
