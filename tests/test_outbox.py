@@ -290,3 +290,106 @@ def test_an_outbox_in_a_folder_not_made_yet_is_created(tmp_path: Path) -> None:
         out.put("k/0", b"x")
         assert out.pump() == 1
     assert path.exists() and len(sent) == 1
+
+
+# ---------------------------------------------------------------- pinned by the mutation run
+def test_due_peeks_at_what_is_due_oldest_first_and_changes_nothing(tmp_path: Path) -> None:
+    clock = FakeClock()
+    sent: list[str] = []
+    box = Outbox(tmp_path / "o.sqlite", lambda w, k, p: sent.append(w), clock=clock, base_delay=5.0, max_delay=5.0,
+                 jitter=0.0)
+    for w in ("a", "b", "c"):
+        box.put("dreus/m1/cells", w.encode(), write_id=w)
+    assert [w for w, _, _ in box.due()] == ["a", "b", "c"]
+    assert box.due(limit=2) == [("a", "dreus/m1/cells", b"a"), ("b", "dreus/m1/cells", b"b")]
+    assert box.pump(limit=1) == 1 and sent == ["a"]  # a is now scheduled 5 s ahead
+    assert [w for w, _, _ in box.due()] == ["b", "c"]
+    assert [w for w, _, _ in box.due(now=clock.t + 5.0)] == ["a", "b", "c"]
+    assert box.due() == box.due() and box.pending() == 3 and sent == ["a"]  # a peek sends nothing
+    box.close()
+
+
+def test_two_named_outboxes_share_a_file_and_keep_apart(tmp_path: Path) -> None:
+    path = tmp_path / "shared.sqlite"
+    first = Outbox(path, lambda *a: None)
+    hooks = Outbox(path, lambda *a: None, table="webhook_outbox")
+    first.put("k", b"1", write_id="x")
+    hooks.put("k", b"2", write_id="y")
+    hooks.put("k", b"3", write_id="z")
+    assert (first.pending(), hooks.pending()) == (1, 2)
+    assert first.ledger() == [("x", "k")] and [w for w, _ in hooks.ledger()] == ["y", "z"]
+    first.ack(["y", "z"])  # another queue's ids: nothing of this one
+    assert (first.pending(), hooks.pending()) == (1, 2)
+    import sqlite3
+
+    with sqlite3.connect(path) as conn:
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    assert {"outbox", "ledger", "outbox_failed", "webhook_outbox", "webhook_outbox_ledger",
+            "webhook_outbox_failed"} <= tables
+    first.close()
+    hooks.close()
+
+
+def test_an_entry_is_given_up_after_max_attempts_with_its_last_error(tmp_path: Path) -> None:
+    clock = FakeClock()
+
+    def refuse(w: str, k: str, p: bytes) -> None:
+        raise ConnectionError(f"no route for {w}")
+
+    box = Outbox(tmp_path / "o.sqlite", refuse, clock=clock, base_delay=1.0, max_delay=1.0, jitter=0.0,
+                 max_attempts=3)
+    box.put("k", b"payload", write_id="w1")
+    box.put("k", b"other", write_id="w2")
+    for attempt in range(1, 4):
+        assert box.pump() == 0
+        expected = (2, 0) if attempt < 3 else (0, 2)
+        assert (box.pending(), box.failed()) == expected, attempt
+        clock.t += 1.0
+    stats = box.stats()
+    assert (stats["send_errors"], stats["gave_up"], stats["failed"], stats["pending"]) == (6, 2, 2, 0)
+    import sqlite3
+
+    with sqlite3.connect(tmp_path / "o.sqlite") as conn:
+        row = conn.execute("SELECT key, payload, attempts, error FROM outbox_failed WHERE write_id = 'w1'").fetchone()
+    assert row == ("k", b"payload", 3, "ConnectionError: no route for w1")
+    assert box.pump() == 0 and box.next_due() is None  # nothing left to send or wait for
+    box.close()
+
+
+def test_without_max_attempts_an_entry_is_retried_forever(tmp_path: Path) -> None:
+    clock = FakeClock()
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: (_ for _ in ()).throw(OSError("down")), clock=clock,
+                 base_delay=1.0, max_delay=1.0, jitter=0.0)
+    box.put("k", b"p", write_id="w")
+    for _ in range(20):
+        box.pump()
+        clock.t += 1.0
+    assert (box.pending(), box.failed(), box.stats()["send_errors"]) == (1, 0, 20)
+    box.close()
+
+
+def test_an_outbox_file_is_wal_with_full_synchronous_commits(tmp_path: Path) -> None:
+    """The module's durability choice (its docstring): WAL journal, synchronous=FULL on every connection."""
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    conn = box._db()
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    assert conn.isolation_level is None  # explicit transactions only
+    box.close()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"table": "outbox; DROP TABLE x"}, r"^table: must be a plain identifier, got 'outbox; DROP TABLE x'$"),
+    ({"table": "tablé"}, r"^table: must be a plain identifier"),
+    ({"max_attempts": 0}, r"^max_attempts: must be a positive integer or None, got 0$"),
+    ({"max_attempts": True}, r"^max_attempts: must be a positive integer or None, got True$"),
+    ({"max_attempts": 2.0}, r"^max_attempts: must be a positive integer or None, got 2.0$"),
+    ({"base_delay": 0.0}, r"^base_delay: must be > 0, got 0.0$"),
+    ({"base_delay": 2.0, "max_delay": 1.0}, r"^max_delay: must be >= base_delay \(2.0\), got 1.0$"),
+    ({"jitter": 1.0}, r"^jitter: must be in \[0, 1\), got 1.0$"),
+    ({"jitter": float("nan")}, r"^jitter: must be a finite number, got nan$"),
+])
+def test_bad_outbox_settings_are_refused_with_the_reason(tmp_path: Path, kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        Outbox(tmp_path / "o.sqlite", lambda *a: None, **kwargs)
+    assert not (tmp_path / "o.sqlite").exists()  # refused before anything was written
