@@ -393,3 +393,41 @@ def test_bad_outbox_settings_are_refused_with_the_reason(tmp_path: Path, kwargs:
     with pytest.raises(ValueError, match=message):
         Outbox(tmp_path / "o.sqlite", lambda *a: None, **kwargs)
     assert not (tmp_path / "o.sqlite").exists()  # refused before anything was written
+
+
+def test_an_outbox_without_wal_says_so_and_still_works(caplog: pytest.LogCaptureFixture) -> None:
+    """An in-memory database cannot be WAL (nor can a filesystem without shared memory): one warning
+    that names the file and the mode it got, and the queue works as before."""
+    with caplog.at_level("WARNING", logger="dreus.outbox"):
+        box = Outbox(":memory:", lambda *a: None)
+    assert [r.getMessage() for r in caplog.records] == ["sqlite :memory:: journal_mode is memory, not wal"]
+    box.put("k", b"p", write_id="w")
+    assert box.pending() == 1
+    box.close()
+
+
+def test_an_outbox_opens_with_the_documented_defaults_and_zero_counters(tmp_path: Path) -> None:
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    assert box.policy == RetryPolicy(base_delay=0.2, max_delay=10.0, jitter=0.1)
+    assert (box.table, box.max_attempts) == ("outbox", None)
+    assert box.stats() == {"put": 0, "sent": 0, "resent": 0, "acked": 0, "send_errors": 0, "gave_up": 0,
+                           "pending": 0, "failed": 0}
+    box.close()
+    clock = FakeClock()
+    schedules = []
+    for kwargs in ({}, {"jitter_seed": 0}):  # the default seed is 0: the same jittered schedule
+        b = Outbox(tmp_path / f"s{len(schedules)}.sqlite", lambda *a: None, clock=clock, **kwargs)
+        for i in range(5):
+            b.put("k", b"p", write_id=str(i))
+        b.pump()
+        schedules.append(b._db().execute("SELECT next_try FROM outbox ORDER BY rowid").fetchall())
+        b.close()
+    assert schedules[0] == schedules[1]
+
+
+def test_one_attempt_is_a_valid_limit(tmp_path: Path) -> None:
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: (_ for _ in ()).throw(OSError("down")), max_attempts=1)
+    box.put("k", b"p", write_id="w")
+    box.pump()
+    assert (box.pending(), box.failed()) == (0, 1)
+    box.close()
