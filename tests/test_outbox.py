@@ -431,3 +431,31 @@ def test_one_attempt_is_a_valid_limit(tmp_path: Path) -> None:
     box.pump()
     assert (box.pending(), box.failed()) == (0, 1)
     box.close()
+
+
+def test_a_pump_at_a_given_time_sends_what_is_due_then_and_counts_each_resend(tmp_path: Path,
+                                                                             caplog: pytest.LogCaptureFixture) -> None:
+    clock = FakeClock()
+    fail = {"a", "b"}
+    sent: list[str] = []
+
+    def send(w: str, k: str, p: bytes) -> None:
+        if w in fail:
+            raise TimeoutError(f"{w} timed out")
+        sent.append(w)
+
+    box = Outbox(tmp_path / "o.sqlite", send, clock=clock, base_delay=4.0, max_delay=4.0, jitter=0.0)
+    for w in ("a", "b", "c"):
+        box.put("dreus/m1/damage", b"p", write_id=w)
+    with caplog.at_level("WARNING", logger="dreus.outbox"):
+        assert box.pump() == 1 and sent == ["c"]
+    assert sorted(r.getMessage() for r in caplog.records) == [
+        "outbox send failed for a on dreus/m1/damage (attempt 1): TimeoutError: a timed out",
+        "outbox send failed for b on dreus/m1/damage (attempt 1): TimeoutError: b timed out"]
+    fail.clear()
+    box.ack(["c"])
+    assert box.pump() == 0  # a and b wait 4 s on the clock ...
+    assert box.pump(now=clock.t + 4.0) == 2 and sent == ["c", "a", "b"]  # ... due at the time given
+    stats = box.stats()
+    assert (stats["sent"], stats["resent"], stats["send_errors"]) == (3, 2, 2)
+    box.close()
