@@ -229,10 +229,14 @@ class Outbox:
         """Entries whose next try is at or before ``now``, oldest put first (a read-only peek)."""
         now = self._clock() if now is None else now
         with self._lock:
-            rows = self._db().execute(
-                f"SELECT write_id, key, payload FROM {self.table} WHERE next_try <= ? ORDER BY rowid LIMIT ?",
-                (now, -1 if limit is None else int(limit))).fetchall()
-        return [(w, k, bytes(p)) for w, k, p in rows]
+            rows = self._due_rows(self._db(), now, limit)
+        return [(w, k, bytes(p)) for w, k, p, _ in rows]
+
+    def _due_rows(self, conn: sqlite3.Connection, now: float, limit: int | None) -> list[tuple]:
+        """``(write_id, key, payload, attempts)`` of the entries due at ``now``, oldest put first."""
+        return conn.execute(
+            f"SELECT write_id, key, payload, attempts FROM {self.table} WHERE next_try <= ? ORDER BY rowid LIMIT ?",
+            (now, -1 if limit is None else int(limit))).fetchall()
 
     def pump(self, now: float | None = None, limit: int | None = None) -> int:
         """Send every due entry (at most ``limit``); return how many ``send`` calls succeeded.
@@ -245,9 +249,7 @@ class Outbox:
         with self._lock:
             conn = self._db()
             with _tx(conn) as c:
-                rows = c.execute(
-                    f"SELECT write_id, key, payload, attempts FROM {self.table} WHERE next_try <= ? "
-                    "ORDER BY rowid LIMIT ?", (now, -1 if limit is None else int(limit))).fetchall()
+                rows = self._due_rows(c, now, limit)
                 c.executemany(
                     f"UPDATE {self.table} SET attempts = attempts + 1, next_try = ? WHERE write_id = ?",
                     [(now + self.policy.delay(a, self._rng.random()), w) for w, _, _, a in rows])
