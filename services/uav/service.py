@@ -28,6 +28,7 @@ from services.aggregator.federated import AggregatorConfig, broadcast
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 from services.common.config import ConfigError, add_field_option, check, config_from_args, setting
+from services.common.files import atomic_path
 from services.common.logs import event
 from services.common.process import shutdown_event
 from services.env.config import load_scenario
@@ -277,9 +278,8 @@ def _first(*events: threading.Event) -> None:
 def _write_ready(path: Path | None, text: str) -> None:
     """The readiness file (a healthcheck reads it): the ids flown, or ``spare``."""
     if path is not None:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text + "\n")
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            tmp.write_text(text + "\n")
 
 
 def add_cli(sub: argparse._SubParsersAction) -> None:
