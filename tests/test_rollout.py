@@ -17,3 +17,14 @@ def test_the_hook_sees_the_reset_then_every_step_and_a_seed_replays_the_episode(
     other = rollout(world, make_policy("random", cfg, 0), 8)
     strip = lambda m: {k: v for k, v in m.items() if k != "agent_steps_per_s"}  # noqa: E731
     assert strip(again) == strip(first) and strip(other) != strip(first)
+
+
+def test_a_step_limit_stops_the_episode_there_and_the_same_steps_match_a_full_run():
+    cfg = load_scenario("tiny")
+    policy = make_policy("greedy", cfg, 3)
+    seen = []
+    short = rollout(World(cfg), policy, 3, lambda w, info: seen.append(w.t), steps=5)
+    assert short["steps"] == 5 and seen[-1] == 5
+    steps = []
+    rollout(World(cfg), policy, 3, lambda w, info: steps.append(w.stats.found[0]))
+    assert steps[5] == short["survivors_found"]  # the first five steps of the full run found as many

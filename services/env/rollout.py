@@ -27,17 +27,19 @@ class Acting(Protocol):
 Hook = Callable[[World, dict | None], None]
 
 
-def rollout(world: World, policy: Acting, seed: int, hook: Hook | None = None) -> dict:
-    """One full episode from ``reset(seed)``; the world's full metrics plus ``seed`` and the
-    agent-steps/s achieved (hook time included: a recording's rate is that of recording)."""
+def rollout(world: World, policy: Acting, seed: int, hook: Hook | None = None, steps: int | None = None) -> dict:
+    """One episode from ``reset(seed)``, to its end or for at most ``steps`` steps; the world's full
+    metrics plus ``seed`` and the agent-steps/s achieved (hook time included: a recording's rate is
+    that of recording)."""
     obs, _ = world.reset(seed)
     policy.reset(seed)
     if hook is not None:
         hook(world, None)
-    t0, done = time.perf_counter(), False
+    t0, done, t = time.perf_counter(), False, 0
     while not done:
         obs, _, terminated, truncated, info = world.step(policy.act(obs))
-        done = bool(np.all(np.logical_or(terminated, truncated)))
+        t += 1
+        done = bool(np.all(np.logical_or(terminated, truncated))) or (steps is not None and t >= steps)
         if hook is not None:
             hook(world, info)
     metrics = world.metrics()

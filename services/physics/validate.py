@@ -25,6 +25,7 @@ import numpy as np
 from services.common.actions import DELTAS
 from services.env.config import WorldConfig
 from services.env.observe import BOUNDARY, BUILDING, DEBRIS, UAV
+from services.env.rollout import rollout
 from services.env.world import World
 from services.physics.config import PhysicsConfig
 from services.physics.mujoco_sim import KINDS
@@ -173,12 +174,7 @@ def _pct(x: np.ndarray, q: float) -> float:
 
 def grid_episode(cfg: WorldConfig, policy, seed: int, steps: int) -> dict:
     """The pure grid run: ``steps`` steps of the policy on a lone world from ``reset(seed)``."""
-    world = World(cfg)
-    obs, _ = world.reset(seed)
-    policy.reset(seed)
-    for _ in range(steps):
-        obs, *_ = world.step(policy.act(obs))
-    return world.metrics()
+    return rollout(World(cfg), policy, seed, steps=steps)
 
 
 def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig, seed: int, steps: int,
