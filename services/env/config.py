@@ -52,6 +52,8 @@ class WorldConfig:
     layers: int = setting(1, 1, 4, doc="L: the (2L+1)^3 cube around the UAV")
     reward_window: int = setting(5, 0, 64, doc="W: egocentric (2W+1)^2 window of the reward map")
     summary_cells: int = setting(4, 1, 64, doc="C: coarse C x C summary of the whole reward map")
+    look_window: int = setting(0, 0, 64, doc="V: egocentric (2V+1)^2 window of the look map (the chance "
+                               "that a survivor in a cell would still be missed); 0 = not observed")
     # rewards
     survivor_reward: float = setting(10.0, 0.0, 1e6, doc="r_s; a first detection pays 2 r_s")
     rpr: float = setting(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")

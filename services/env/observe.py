@@ -8,6 +8,10 @@ One observation is a flat float32 vector made of four named segments (``ObsLayou
   cube only when flying at most L levels high; higher up, its camera finds them instead.
 - ``window``: the (2W+1)^2 egocentric window of the shared ground reward map, each value divided
   by ``initial_cell_reward + max_steps`` (so in [0, 1]); buildings and cells outside the grid = -1.
+- ``looks`` (only when ``look_window`` V > 0): the (2V+1)^2 egocentric window of the look map: per
+  ground cell, the chance that a survivor standing there would still be missed by every camera
+  look so far (1 before any look, times ``1 - p(d)`` at each look from distance d); -1 for
+  buildings and outside. Coverage says where a UAV has been; this says how well the cameras saw.
 - ``summary``: the reward map averaged over C x C blocks of the whole ground, same scale, -1 for a
   block with no free ground. It is the same for every UAV and gives a sense of where work is left.
 - ``position``: the UAV's own position divided by (X-1, Y-1, Z-1).
@@ -42,6 +46,7 @@ class ObsLayout:
     layers: int
     window: int
     summary: int
+    looks: int = 0  # V; 0 = no look-map segment
 
     @property
     def cube_cells(self) -> int:
@@ -49,8 +54,10 @@ class ObsLayout:
 
     @property
     def sizes(self) -> dict[str, int]:
-        return {"cube": 3 * self.cube_cells, "window": (2 * self.window + 1) ** 2,
-                "summary": self.summary ** 2, "position": 3}
+        sizes = {"cube": 3 * self.cube_cells, "window": (2 * self.window + 1) ** 2}
+        if self.looks:
+            sizes["looks"] = (2 * self.looks + 1) ** 2
+        return {**sizes, "summary": self.summary ** 2, "position": 3}
 
     @property
     def slices(self) -> dict[str, slice]:
@@ -66,7 +73,7 @@ class ObsLayout:
 
     @classmethod
     def of(cls, cfg: WorldConfig) -> ObsLayout:
-        return cls(cfg.layers, cfg.reward_window, cfg.summary_cells)
+        return cls(cfg.layers, cfg.reward_window, cfg.summary_cells, cfg.look_window)
 
     def unflatten(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """Split observations (..., size) into named segments; the cube as (..., (2L+1)^3, 3)."""
@@ -79,13 +86,14 @@ def build_observations(
     code: np.ndarray, uav_v: np.ndarray, cube_offsets: np.ndarray,
     stamp_windows: np.ndarray, env: np.ndarray, xy: np.ndarray, t: int, value_scale: float,
     summary: np.ndarray, pos_scaled: np.ndarray, out: np.ndarray | None = None,
+    look_windows: np.ndarray | None = None,
 ) -> np.ndarray:
     """Observations (A, size) of UAVs at volume indices ``uav_v`` and ground cells ``xy``.
 
     ``stamp_windows`` is a sliding-window view of the padded ground maps' step of last coverage,
     indexed by world and interior cell (the map's value is ``t - stamp``; buildings and padding
     hold a huge stamp so that their value clips to -1). ``summary`` is one row for all UAVs, or one
-    row per UAV.
+    row per UAV. ``look_windows``, when given, is the same kind of view of the padded look maps.
     """
     A = len(uav_v)
     cells = code[uav_v[:, None] + cube_offsets]
@@ -96,6 +104,8 @@ def build_observations(
     window *= np.float32(value_scale)
     np.maximum(window, -1.0, out=window)
     parts = [cube, window, np.broadcast_to(summary, (A, summary.shape[-1])), pos_scaled]
+    if look_windows is not None:
+        parts.insert(2, look_windows[env, xy[:, 0], xy[:, 1]].reshape(A, -1))
     if out is None:
         return np.concatenate(parts, axis=1, dtype=np.float32)
     return np.concatenate(parts, axis=1, out=out, casting="same_kind")

@@ -21,7 +21,9 @@ One step, in order:
 5. Cameras look down. Each ground cell in some footprint is seen by one UAV (the lowest, then the
    highest index): the first look at a building's roof pays its damage-assessment reward; survivors
    in the cell are detected with a probability that falls with their distance to that UAV's camera.
-   What is seen (detection, assessment) is apart from what is visited (coverage, map reward).
+   What is seen (detection, assessment) is apart from what is visited (coverage, map reward). With
+   ``look_window`` on, each seen cell's look map (the chance that a survivor there is still missed)
+   is multiplied by the chance that this look missed.
 
 The ground reward map is stored lazily as the step of last coverage (``value = t - stamp``), so the
 "+1 on every cell each step" costs nothing and no per-step work grows with the grid's area.
@@ -86,7 +88,7 @@ class World:
         self._obs_buffer = obs_buffer
         self.radius_by_z = np.floor(np.arange(cfg.size_z) * cfg.footprint_slope + 1e-9).astype(np.intp)
         geo = self.geo = Geometry(cfg.size_x, cfg.size_y, cfg.size_z,
-                                  ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window))
+                                  ground_pad=max(int(self.radius_by_z[-1]), cfg.reward_window, cfg.look_window))
         self._agent_voff = self.agent_env * geo.vol_size
         self._agent_goff = self.agent_env * geo.ground_size
         self._cube_off = geo.cube_offsets(cfg.layers)
@@ -97,6 +99,11 @@ class World:
         self._foot_all = np.concatenate(per_z)
         self._foot_count = np.array([len(o) for o in per_z], dtype=np.intp)
         self._foot_start = np.cumsum(self._foot_count) - self._foot_count
+        # squared distance from a camera at altitude z to each footprint cell, less z^2
+        foot_dx, foot_dy = np.divmod(foot_off + int(self.radius_by_z[-1]) * (geo.ground_strides[0] + 1),
+                                     geo.ground_strides[0])
+        foot_h2 = (foot_dx - self.radius_by_z[-1]) ** 2 + (foot_dy - self.radius_by_z[-1]) ** 2
+        self._foot_h2 = np.concatenate([foot_h2[cheb <= r] for r in self.radius_by_z]).astype(np.float64)
         self._arange = np.arange(self.n_agents * int(self._foot_count.max()), dtype=np.intp)
         self._move_off = DELTAS @ geo.vol_strides
         self._debris_off = _DEBRIS_DELTAS @ geo.vol_strides
@@ -164,6 +171,14 @@ class World:
         self._stamp_windows = sliding_window_view(self.stamp, (2 * W + 1, 2 * W + 1), axis=(1, 2)
                                                   )[:, q - W:, q - W:]
         self.stamp = self.stamp.ravel()
+        self.looks = None  # the padded look maps, when observed
+        if cfg.look_window:
+            self.looks = np.full((E, *geo.ground_shape), -1.0, dtype=np.float32)
+            geo.interior_ground(self.looks)[~blocked] = 1.0
+            V = cfg.look_window
+            self._look_windows = sliding_window_view(self.looks, (2 * V + 1, 2 * V + 1), axis=(1, 2)
+                                                     )[:, q - V:, q - V:]
+            self.looks = self.looks.ravel()
         self._owner = np.full(self.stamp.shape, -1, dtype=np.int64)
         self._building_g = np.full(self.stamp.shape, -1, dtype=np.int32)
         geo.interior_ground(self._building_g)[:] = id_maps
@@ -284,6 +299,9 @@ class World:
             won_below[lowest] = True
             ground = np.empty(A)
             ground[order] = self._cover(below, won_below, t - self.stamp[below], np.arange(A))
+        if self.looks is not None:
+            self._update_looks(cells[won & (value >= 0)], z.repeat(count)[won & (value >= 0)],
+                               k[won & (value >= 0)])
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
             return ground, np.zeros(A), roof, roof
@@ -296,6 +314,13 @@ class World:
         self.assessed[bid] = True
         rewards = np.asarray(self.cfg.assessment_rewards)[self.severity[bid]]
         return ground, np.bincount(by, weights=rewards, minlength=A), bid, by
+
+    def _update_looks(self, cells: np.ndarray, z: np.ndarray, k: np.ndarray) -> None:
+        """Multiply the look map of free ground ``cells`` (distinct: one look each) by the chance that
+        the look missed, the camera at altitude ``z`` and the cell at footprint offset ``k``."""
+        d = np.sqrt(self._foot_h2[k] + z.astype(np.float64) ** 2)
+        p = np.minimum(self.cfg.detect_p_max * np.exp(-self.cfg.detect_decay * (d - 1.0)), 1.0)
+        self.looks[cells] *= (1.0 - p).astype(np.float32)
 
     def _cover(self, cells: np.ndarray, won: np.ndarray, value: np.ndarray, first: np.ndarray) -> np.ndarray:
         """Cover ground ``cells`` (grouped by UAV, group g starting at ``first[g]``): each free cell's
@@ -393,7 +418,8 @@ class World:
         return build_observations(self.code, self._uav_v, self._cube_off, self._stamp_windows, self.agent_env,
                                   self.pos, self.t, self.value_scale,
                                   summary[0] if self.n_envs == 1 else summary[self.agent_env],
-                                  self.pos * self._pos_scale, out=self._obs_buffer)
+                                  self.pos * self._pos_scale, out=self._obs_buffer,
+                                  look_windows=self._look_windows if self.looks is not None else None)
 
     # ------------------------------------------------------------------ per-world views
     def env(self, e: int) -> WorldView:
@@ -428,6 +454,12 @@ class World:
         """World e's shared ground reward map (X, Y) as float32; NaN on buildings."""
         value = self.t - self.geo.interior_ground(self.stamp)[e]
         return np.where(value >= 0, value, np.nan).astype(np.float32)
+
+    def look_map(self, e: int = 0) -> np.ndarray:
+        """(X, Y) world e's look map: the chance a survivor in each cell is still missed (-1: building)."""
+        if self.looks is None:
+            raise RuntimeError("look_map: this world's look_window is 0 (no look map is kept)")
+        return self.geo.interior_ground(self.looks)[e].copy()
 
     def covered_map(self, e: int = 0) -> np.ndarray:
         """(X, Y) bool: world e's ground cells that some camera has covered this episode."""

@@ -12,7 +12,11 @@ that does not help is reported as such. Levers so far:
 - **no shield** beside the shielded run (the issue asks for it): the same band, learners free to
   pick a move their observation shows blocked;
 - **the survey altitude only** (a band of one level): with two levels the swarm settled on the
-  upper one, where the camera's chance of a detection is lower.
+  upper one, where the camera's chance of a detection is lower;
+- **the look map** (``look_window``): the UAV also observes, around it, how likely a survivor in
+  each cell is to have been missed by every camera look so far. The coverage window says where a
+  UAV has been, not how well it saw: most survivors a swarm misses were looked at and missed, so
+  finding more means looking again where the looks were few or far.
 """
 
 from __future__ import annotations
@@ -46,14 +50,21 @@ def kept(scenario: str) -> Lever:
                  {"altitude_band": (z, z)})
 
 
+#: the look map's window half-width: 7 x 7 cells, the footprint's 3 x 3 and two moves around it
+LOOK_WINDOW = 3
+
+
 def levers(scenario: str) -> list[Lever]:
     z = survey_altitude(load_scenario(scenario))
     band = {"altitude_band": (z, z + 1)}
+    recipe = kept(scenario)
+    side = 2 * LOOK_WINDOW + 1
     return [
         Lever("paper method (SRMB-FDRL)", None),
         Lever(f"+ altitude band {z}-{z + 1}", "paper method (SRMB-FDRL)", band),
         Lever(f"+ altitude band {z}-{z + 1}, no shield", f"+ altitude band {z}-{z + 1}", {**band, "shield": False}),
-        kept(scenario),
+        recipe,
+        Lever(f"+ look map {side}x{side}", recipe.label, recipe.dqn, {"look_window": LOOK_WINDOW}),
     ]
 
 

@@ -24,7 +24,7 @@ from services.env.observe import ObsLayout
 from services.uav import qnet
 
 FORMAT_VERSION = 1
-LAYOUT_FIELDS = ("layers", "reward_window", "summary_cells")  # the fields that shape an observation
+LAYOUT_FIELDS = ("layers", "reward_window", "summary_cells", "look_window")  # the fields that shape an observation
 
 
 def header(kind: str, world: WorldConfig, sizes: list[int], **fields: Any) -> dict[str, Any]:
@@ -66,11 +66,14 @@ def load(path: str | Path, kind: str | tuple[str, ...]) -> dict:
 
 
 def world_differences(saved: dict, cfg: WorldConfig, fields: tuple[str, ...] | None = None) -> list[str]:
-    """'field: old then, new now' for each of ``fields`` (default all but the name) that changed."""
+    """'field: old then, new now' for each of ``fields`` (default all but the name) that changed. A
+    field the saved world lacks (a file older than the field) had the field's default."""
     now = dataclasses.asdict(cfg)
     names = fields or tuple(now)
-    return [f"{k}: {_norm(saved.get(k))!r} then, {_norm(now[k])!r} now" for k in names
-            if _norm(saved.get(k)) != _norm(now[k]) and k != "name"]
+    defaults = {f.name: f.default for f in dataclasses.fields(WorldConfig)}
+    then = {k: saved.get(k, defaults.get(k)) for k in names}
+    return [f"{k}: {_norm(then[k])!r} then, {_norm(now[k])!r} now" for k in names
+            if _norm(then[k]) != _norm(now[k]) and k != "name"]
 
 
 def _norm(v: Any) -> Any:

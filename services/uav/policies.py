@@ -6,7 +6,9 @@ so they run unchanged in the trainer and in a UAV process. Each is vectorised ov
 - ``random``: uniform over the 11 actions.
 - ``greedy``: climbs to a survey altitude, then heads where the shared reward map (egocentric
   window, then the coarse summary) holds the most value, avoiding cubes its observation shows
-  blocked. Ties are broken by seeded noise so that neighbours do not move in lock-step.
+  blocked. Ties are broken by seeded noise so that neighbours do not move in lock-step. Where the
+  observation holds the look map (``look_window``), greedy reads it too: it also heads where the
+  cameras' looks so far were few or far (``LOOK_WEIGHT``), so that it sees the same map a learner does.
 - ``lawnmower``: the ground is split into one rectangle per UAV (more UAVs than rectangles share
   them), each swept in a boustrophedon whose lanes are as far apart as one pass covers: the top
   level's camera footprint under the "seen" rule, one cell under the paper's "visited" rule.
@@ -68,17 +70,29 @@ def shielded(obs: np.ndarray, layout: ObsLayout, cfg: WorldConfig, traffic: bool
     return blocked | traffic_moves(obs, layout, cfg) if traffic else blocked
 
 
+#: greedy's weight on the look map's window against the reward map's (both in [0, 1] a cell),
+#: chosen on training seeds 0-4 of the paper preset at 50 UAVs (see the levers report)
+LOOK_WEIGHT = 1.0
+
+
 class GreedyPolicy:
-    def __init__(self, cfg: WorldConfig, seed: int | None = 0, traffic: bool = False) -> None:
+    def __init__(self, cfg: WorldConfig, seed: int | None = 0, traffic: bool = False,
+                 look_weight: float = LOOK_WEIGHT) -> None:
         self.cfg, self.layout, self.traffic = cfg, ObsLayout.of(cfg), traffic
         self.altitude = survey_altitude(cfg)
-        W, C = cfg.reward_window, cfg.summary_cells
+        self.look_weight = look_weight
         # how much each window cell / summary block counts toward each of the 11 moves
-        o = np.arange(-W, W + 1)
-        ox, oy = (g.ravel() for g in np.meshgrid(o, o, indexing="ij"))
-        self._w_window = self._direction_weights(ox, oy)
+        self._w_window = self._square_weights(cfg.reward_window)
+        self._w_looks = self._square_weights(cfg.look_window)
+        C = cfg.summary_cells
         self._block_xy = (np.arange(C) + 0.5) / C  # block centres as fractions of the grid
         self.reset(seed)
+
+    @classmethod
+    def _square_weights(cls, half: int) -> np.ndarray:
+        o = np.arange(-half, half + 1)
+        ox, oy = (g.ravel() for g in np.meshgrid(o, o, indexing="ij"))
+        return cls._direction_weights(ox, oy)
 
     @staticmethod
     def _direction_weights(ox: np.ndarray, oy: np.ndarray) -> np.ndarray:
@@ -96,6 +110,8 @@ class GreedyPolicy:
         cfg, parts = self.cfg, self.layout.unflatten(obs)
         pos = _positions(obs, self.layout, cfg)
         score = np.clip(parts["window"], 0, None) @ self._w_window.T
+        if "looks" in parts and self.look_weight:
+            score = score + self.look_weight * (np.clip(parts["looks"], 0, None) @ self._w_looks.T)
         # far-away work: blocks of the summary, seen from the UAV's position
         C = cfg.summary_cells
         bx = self._block_xy[None, :] * cfg.size_x - pos[:, 0, None]  # (A, C)

@@ -1,0 +1,95 @@
+"""``dreus experiment looks``: the look map added to the best recipe so far (ours, beyond the paper).
+
+Why: with the traffic shield, 50 learned UAVs cover more than greedy but find no more survivors.
+A count of camera looks showed why: both policies look at 97 % of the survivors at least once an
+episode; what is not found was looked at and missed (a look at the survey altitude detects with
+p = 0.28). The coverage window says where a UAV has been, not how well it saw. The look map
+(``WorldConfig.look_window``) adds, around each UAV, the chance that a survivor in each cell would
+still be missed by every look so far, so a UAV can learn to look again where looks were few or far.
+
+The parent is the ``traffic`` report's best arm (the recipe, trained and flown with the traffic
+shield); the child is the same with the look map. Greedy is given the map too, as it reads the
+same shared map a learner observes (``policies.LOOK_WEIGHT``), so the bar is the stronger greedy;
+greedy without the map is reported beside it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.env.config import load_scenario
+from services.experiments import figures
+from services.experiments.base import Context
+from services.experiments.levers import LOOK_WINDOW, kept
+from services.experiments.measure import margin_verdict, spread
+from services.experiments.recipe import TRAFFIC, evaluation_tables
+from services.experiments.report import Claim, Report, pm
+from services.experiments.swarm import ahead_claims
+
+LOOKS = {"look_window": LOOK_WINDOW}
+ARMS = {"recipe + traffic shield": {}, "recipe + traffic shield + look map": LOOKS}  # arm -> world overrides
+FILES = (("swarm", "resume.pt"), ("global model", "model.pt"))
+
+
+def looks(ctx: Context) -> Report:
+    dqn = {**kept(ctx.scale.scenario).dqn, "traffic": True}
+    report = Report("looks", "The look map: how well the cameras saw, beside where the UAVs have been",
+                    "(none: ours, beyond the paper)", ctx.scale.describe(), ctx.command)
+    fig, axes = figures.figure(2)
+    for size_i, n in enumerate(ctx.scale.uavs):
+        n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
+        learned: dict[str, list[dict]] = {}
+        curves: dict[str, list[list[dict]]] = {arm: [] for arm in ARMS}
+        for arm, world in ARMS.items():
+            for seed in range(ctx.scale.seeds):
+                folder, rows = ctx.train(ctx.config(n, seed, world=world, dqn=dqn))
+                curves[arm].append(rows)
+                for which, file in FILES:
+                    learned.setdefault(f"{arm}, {which}", []).extend(
+                        ctx.evaluate(n, "dqn", folder / file, world=world, traffic=True))
+        policies = dict(learned)
+        policies["greedy" + TRAFFIC] = ctx.evaluate(n, "greedy", world=LOOKS, traffic=True)
+        policies["greedy" + TRAFFIC + ", without the look map"] = ctx.evaluate(n, "greedy", traffic=True)
+        policies["lawnmower" + TRAFFIC] = ctx.evaluate(n, "lawnmower", traffic=True)
+        pairs = [(who, eps, name + TRAFFIC) for who, eps in learned.items() for name in ("greedy", "lawnmower")]
+        evaluation_tables(report, n, f"held-out seeds (epsilon 0), every policy with the traffic shield, "
+                          f"{ctx.scale.seeds} training seeds; greedy reads the look map where the row does not "
+                          "say otherwise", policies, pairs)
+        child = list(ARMS)[1]
+        for which, _ in FILES:
+            report.claims.extend(ahead_claims(learned[f"{child}, {which}"], policies, n, n_surv,
+                                              f"the {which} with the look map", TRAFFIC))
+            mine, parent = learned[f"{child}, {which}"], learned[f"{list(ARMS)[0]}, {which}"]
+            verdicts = {key: margin_verdict([e[key] for e in mine], [e[key] for e in parent])
+                        for key in ("coverage_pct", "survivors_found_pct")}
+            report.claims.append(Claim(
+                f"(ours) with {n} UAVs the {which} with the look map covers and finds more than without it",
+                ", ".join(f"{k.removesuffix('_pct').replace('_', ' ')}: {pm(spread([e[k] for e in mine]))} vs "
+                          f"{pm(spread([e[k] for e in parent]))}" for k in verdicts),
+                "agrees" if all(v == "agrees" for v in verdicts.values())
+                else "differs" if all(v == "differs" for v in verdicts.values()) else "partly"))
+        style = ("-", "--", ":")[size_i % 3]
+        for j, arm in enumerate(ARMS):
+            for key, ax in zip(("survivors_found_pct", "coverage_pct"), axes, strict=True):
+                per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
+                ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
+                        label=f"{arm}, {n} UAVs")
+    for ax, label in zip(axes, ("survivors found per training episode (%)", "coverage per training episode (%)"),
+                         strict=True):
+        ax.set(xlabel="training episode", ylabel=label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0].set_title(f"training curves, mean of {ctx.scale.seeds} seeds")
+    report.figures.append(figures.save(fig, ctx.out / "looks.png"))
+    report.notes.append(f"Both arms are the recipe (SRMB-FDRL, FedAvg every 6 episodes, the shield, the survey "
+                        f"altitude only) trained and flown with the traffic shield; the child adds look_window "
+                        f"{LOOK_WINDOW} (a {2 * LOOK_WINDOW + 1} x {2 * LOOK_WINDOW + 1} window of the look map). "
+                        "Learned rows pool the training seeds x the held-out episodes; a verdict compares the "
+                        "pooled samples (agrees only beyond the larger spread).")
+    report.notes.append("Greedy's weight on the look map (LOOK_WEIGHT = 1, against 1 for the reward map) was chosen "
+                        "on training seeds 0-2 at 50 UAVs, not on the held-out seeds: coverage / found with the "
+                        "traffic shield 73.0 / 87.1 % at weight 0, 73.9 / 88.5 at 0.5, 74.2 / 89.7 at 1, 73.8 / 90.6 "
+                        "at 2, 73.1 / 91.2 at 4, 72.1 / 89.3 at 8; without the shield 71.3 / 86.1 at 0, 73.1 / 89.2 "
+                        "at 1, 72.5 / 89.3 at 2, 70.8 / 89.8 at 4. Weight 1 has the best coverage in both and the "
+                        "best sum of the two without the shield (tied with 2 over both).")
+    return report
