@@ -8,9 +8,10 @@ p = 0.28). The coverage window says where a UAV has been, not how well it saw. T
 still be missed by every look so far, so a UAV can learn to look again where looks were few or far.
 
 The parent is the ``traffic`` report's best arm (the recipe, trained and flown with the traffic
-shield); the child is the same with the look map. Greedy is given the map too, as it reads the
-same shared map a learner observes (``policies.LOOK_WEIGHT``), so the bar is the stronger greedy;
-greedy without the map is reported beside it.
+shield); the child is the same with the look map. The parent is trained at the first swarm size
+only (the ablation); at the larger sizes only the child is, against the heuristics. Greedy is
+given the map too, as it reads the same shared map a learner observes (``policies.LOOK_WEIGHT``),
+so the bar is the stronger greedy; greedy without the map is reported beside it.
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ def looks(ctx: Context) -> Report:
     for size_i, n in enumerate(ctx.scale.uavs):
         n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
         learned: dict[str, list[dict]] = {}
-        curves: dict[str, list[list[dict]]] = {arm: [] for arm in ARMS}
-        for arm, world in ARMS.items():
+        arms = ARMS if size_i == 0 else dict(list(ARMS.items())[1:])
+        curves: dict[str, list[list[dict]]] = {arm: [] for arm in arms}
+        for arm, world in arms.items():
             for seed in range(ctx.scale.seeds):
                 folder, rows = ctx.train(ctx.config(n, seed, world=world, dqn=dqn))
                 curves[arm].append(rows)
@@ -59,6 +61,8 @@ def looks(ctx: Context) -> Report:
         for which, _ in FILES:
             report.claims.extend(ahead_claims(learned[f"{child}, {which}"], policies, n, n_surv,
                                               f"the {which} with the look map", TRAFFIC))
+            if len(arms) < len(ARMS):
+                continue
             mine, parent = learned[f"{child}, {which}"], learned[f"{list(ARMS)[0]}, {which}"]
             verdicts = {key: margin_verdict([e[key] for e in mine], [e[key] for e in parent])
                         for key in ("coverage_pct", "survivors_found_pct")}
@@ -70,6 +74,8 @@ def looks(ctx: Context) -> Report:
                 else "differs" if all(v == "differs" for v in verdicts.values()) else "partly"))
         style = ("-", "--", ":")[size_i % 3]
         for j, arm in enumerate(ARMS):
+            if arm not in arms:
+                continue
             for key, ax in zip(("survivors_found_pct", "coverage_pct"), axes, strict=True):
                 per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
                 ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
