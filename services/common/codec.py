@@ -89,6 +89,12 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: (``services.perception.detector.MAX_SIDE``); the bound keeps a forged header from asking for gigabytes.
 FACE_CROP_MAX_SIDE = 8192
 _BIG_ENDIAN = sys.byteorder == "big"
+#: A sighting's face thumbnail (``Sighting.face_jpeg``): the most bytes and the largest side, px. The perception
+#: chain writes 64 px, quality 80 (about 2-3 KB); anything over these is refused (dropped and counted, the sighting
+#: kept), so a survivor's stored face stays small and one forged message cannot fill the database.
+FACE_JPEG_MAX_BYTES = 16 * 1024
+FACE_JPEG_MAX_SIDE = 64
+_JPEG_SOF = frozenset({0xC0, 0xC1, 0xC2})  # baseline, extended, progressive (Huffman): what a browser shows
 
 
 def _payload_types() -> dict[str, type[Message]]:
@@ -364,6 +370,65 @@ def png_size(data: bytes) -> tuple[int, int]:
     if pos != len(data):
         raise ValueError(f"{len(data) - pos} bytes after the PNG's IEND")
     return size
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of a JPEG with 8-bit samples and 1 or 3 components, read from its frame header.
+
+    Raises ValueError naming the first thing wrong: not a JPEG (no SOI), a segment cut short or without its
+    marker, no frame header (SOF0-2) before the scan, another precision or component count, a side of 0 or over
+    :data:`FACE_JPEG_MAX_SIDE`, no scan, or data that does not end with EOI (a truncated file). A structural
+    check only (microseconds, no decoder): what passes is a whole JPEG a browser can show.
+    """
+    if not data.startswith(_JPEG_SOI):
+        raise ValueError("not a JPEG image")
+    pos, size, n = 2, None, len(data)
+    while True:
+        while pos < n and data[pos] == 0xFF and pos + 1 < n and data[pos + 1] == 0xFF:
+            pos += 1  # fill bytes
+        if pos + 4 > n or data[pos] != 0xFF:
+            raise ValueError(f"JPEG segment at byte {pos} is cut short or has no marker")
+        marker, length = data[pos + 1], struct.unpack_from(">H", data, pos + 2)[0]
+        if length < 2 or pos + 2 + length > n:
+            raise ValueError(f"JPEG segment 0x{marker:02X} at byte {pos} is cut short")
+        if marker in _JPEG_SOF:
+            if length < 8:
+                raise ValueError("JPEG frame header cut short")
+            precision, h, w, comps = struct.unpack_from(">BHHB", data, pos + 4)
+            if precision != 8 or comps not in (1, 3):
+                raise ValueError(f"JPEG of {precision}-bit samples and {comps} components (needs 8-bit, 1 or 3)")
+            if not (1 <= w <= FACE_JPEG_MAX_SIDE and 1 <= h <= FACE_JPEG_MAX_SIDE):
+                raise ValueError(f"JPEG of {w}x{h} px (sides 1..{FACE_JPEG_MAX_SIDE})")
+            size = (w, h)
+        elif 0xC3 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            raise ValueError(f"JPEG frame type 0x{marker:02X} (lossless or arithmetic coding) is not shown by browsers")
+        if marker == 0xDA:  # start of scan: entropy-coded data to the end
+            if size is None:
+                raise ValueError("JPEG scan before its frame header")
+            break
+        if marker == 0xD9:
+            raise ValueError("JPEG ends before its scan")
+        pos += 2 + length
+    if not data.endswith(b"\xff\xd9") or n < pos + 2 + length + 2:
+        raise ValueError("JPEG cut short (no EOI after the scan)")
+    return size
+
+
+def face_jpeg_problem(data: bytes) -> str | None:
+    """Why ``data`` cannot be a sighting's face thumbnail (``Sighting.face_jpeg``), or None (empty is fine: no face).
+
+    The reason starts with a tag to count by (``too_large``, ``malformed``). Not a hook of the Sighting validator
+    on purpose: a bad thumbnail must not cost the sighting it came with; its receivers drop the thumbnail alone.
+    """
+    if not data:
+        return None
+    if len(data) > FACE_JPEG_MAX_BYTES:
+        return f"too_large: a face JPEG of {len(data)} bytes (at most {FACE_JPEG_MAX_BYTES})"
+    try:
+        jpeg_size(data)
+    except ValueError as err:
+        return f"malformed: {err}"
+    return None
 
 
 @validator(FaceCrops)

@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Sighting(_message.Message):
-    __slots__ = ("schema", "write_id", "uav_id", "tick", "time_s", "x", "y", "confidence", "emotion_scores", "encoding", "track_id")
+    __slots__ = ("schema", "write_id", "uav_id", "tick", "time_s", "x", "y", "confidence", "emotion_scores", "encoding", "track_id", "face_jpeg")
     SCHEMA_FIELD_NUMBER: _ClassVar[int]
     WRITE_ID_FIELD_NUMBER: _ClassVar[int]
     UAV_ID_FIELD_NUMBER: _ClassVar[int]
@@ -20,6 +20,7 @@ class Sighting(_message.Message):
     EMOTION_SCORES_FIELD_NUMBER: _ClassVar[int]
     ENCODING_FIELD_NUMBER: _ClassVar[int]
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
+    FACE_JPEG_FIELD_NUMBER: _ClassVar[int]
     schema: int
     write_id: str
     uav_id: int
@@ -31,7 +32,8 @@ class Sighting(_message.Message):
     emotion_scores: _containers.RepeatedScalarFieldContainer[float]
     encoding: _containers.RepeatedScalarFieldContainer[float]
     track_id: int
-    def __init__(self, schema: _Optional[int] = ..., write_id: _Optional[str] = ..., uav_id: _Optional[int] = ..., tick: _Optional[int] = ..., time_s: _Optional[float] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., confidence: _Optional[float] = ..., emotion_scores: _Optional[_Iterable[float]] = ..., encoding: _Optional[_Iterable[float]] = ..., track_id: _Optional[int] = ...) -> None: ...
+    face_jpeg: bytes
+    def __init__(self, schema: _Optional[int] = ..., write_id: _Optional[str] = ..., uav_id: _Optional[int] = ..., tick: _Optional[int] = ..., time_s: _Optional[float] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., confidence: _Optional[float] = ..., emotion_scores: _Optional[_Iterable[float]] = ..., encoding: _Optional[_Iterable[float]] = ..., track_id: _Optional[int] = ..., face_jpeg: _Optional[bytes] = ...) -> None: ...
 
 class CoveredCells(_message.Message):
     __slots__ = ("schema", "write_id", "uav_id", "tick", "episode", "cells")

@@ -103,14 +103,16 @@ class PerceptionJob(_message.Message):
     def __init__(self, schema: _Optional[int] = ..., job_id: _Optional[int] = ..., stage: _Optional[str] = ..., frame: _Optional[_Union[_world_pb2.CameraFrame, _Mapping]] = ..., persons: _Optional[_Union[PersonBoxes, _Mapping]] = ..., faces: _Optional[_Union[FaceCrops, _Mapping]] = ...) -> None: ...
 
 class Described(_message.Message):
-    __slots__ = ("track_id", "emotion_scores", "encoding")
+    __slots__ = ("track_id", "emotion_scores", "encoding", "face_jpeg")
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
     EMOTION_SCORES_FIELD_NUMBER: _ClassVar[int]
     ENCODING_FIELD_NUMBER: _ClassVar[int]
+    FACE_JPEG_FIELD_NUMBER: _ClassVar[int]
     track_id: int
     emotion_scores: _containers.RepeatedScalarFieldContainer[float]
     encoding: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, track_id: _Optional[int] = ..., emotion_scores: _Optional[_Iterable[float]] = ..., encoding: _Optional[_Iterable[float]] = ...) -> None: ...
+    face_jpeg: bytes
+    def __init__(self, track_id: _Optional[int] = ..., emotion_scores: _Optional[_Iterable[float]] = ..., encoding: _Optional[_Iterable[float]] = ..., face_jpeg: _Optional[bytes] = ...) -> None: ...
 
 class PerceptionResult(_message.Message):
     __slots__ = ("schema", "job_id", "stage", "replica", "persons", "faces", "described", "busy_ms", "error")
@@ -147,7 +149,7 @@ class WorkerReady(_message.Message):
     def __init__(self, schema: _Optional[int] = ..., stage: _Optional[str] = ..., replica: _Optional[int] = ..., credits: _Optional[int] = ...) -> None: ...
 
 class PerceptionStats(_message.Message):
-    __slots__ = ("schema", "frames_in", "sightings", "bad_frames", "stages")
+    __slots__ = ("schema", "frames_in", "sightings", "bad_frames", "stages", "bad_face_crops")
     class Stage(_message.Message):
         __slots__ = ("stage", "depth", "replicas", "in_flight", "done", "dropped", "failed", "requeued", "wait_p50_ms", "wait_p99_ms", "busy_p50_ms", "busy_p99_ms")
         STAGE_FIELD_NUMBER: _ClassVar[int]
@@ -180,9 +182,11 @@ class PerceptionStats(_message.Message):
     SIGHTINGS_FIELD_NUMBER: _ClassVar[int]
     BAD_FRAMES_FIELD_NUMBER: _ClassVar[int]
     STAGES_FIELD_NUMBER: _ClassVar[int]
+    BAD_FACE_CROPS_FIELD_NUMBER: _ClassVar[int]
     schema: int
     frames_in: int
     sightings: int
     bad_frames: int
     stages: _containers.RepeatedCompositeFieldContainer[PerceptionStats.Stage]
-    def __init__(self, schema: _Optional[int] = ..., frames_in: _Optional[int] = ..., sightings: _Optional[int] = ..., bad_frames: _Optional[int] = ..., stages: _Optional[_Iterable[_Union[PerceptionStats.Stage, _Mapping]]] = ...) -> None: ...
+    bad_face_crops: int
+    def __init__(self, schema: _Optional[int] = ..., frames_in: _Optional[int] = ..., sightings: _Optional[int] = ..., bad_frames: _Optional[int] = ..., stages: _Optional[_Iterable[_Union[PerceptionStats.Stage, _Mapping]]] = ..., bad_face_crops: _Optional[int] = ...) -> None: ...
