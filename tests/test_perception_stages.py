@@ -176,3 +176,56 @@ def test_a_frame_of_the_wrong_size_or_an_oversized_one_is_refused(workers, zidan
 
 def test_a_job_for_another_stage_is_refused(workers, zidane) -> None:
     assert "a detect job sent to a face worker" in workers["face"].handle(job("detect", frame=frame_of(zidane))).error
+
+
+def _described_through_the_manager(workers, image):
+    """A frame through the manager's core and the three real workers, untracked: (pipeline, describe result)."""
+    from services.perception.pipeline import Pipeline
+
+    pipe = Pipeline()
+    for stage in codec.PERCEPTION_STAGES:
+        pipe.ready(stage, "0", 1)
+    pipe.frame(frame_of(image))
+    ((_, _, detect),) = pipe.dispatch()
+    pipe.result(workers["detect"].handle(detect))
+    ((_, _, face),) = pipe.dispatch()
+    pipe.result(workers["face"].handle(face))
+    ((_, _, describe),) = pipe.dispatch()
+    return pipe, describe, workers["describe"].handle(describe)
+
+
+def test_a_described_face_s_sighting_carries_its_thumbnail_the_chain_makes_the_same(workers, zidane) -> None:
+    """describe cuts the face's thumbnail from its crop, the manager puts it on the sighting, and the in-process
+    chain cuts the same bytes from the whole frame: a 64 px JPEG of a few KB."""
+    from services.perception.chain import Chain, ChainConfig
+
+    pipe, _, out = _described_through_the_manager(workers, zidane)
+    (d,) = out.described
+    sightings = pipe.result(out)
+    face = [s for s in sightings if s.face_jpeg]
+    assert len(face) == 1 and face[0].face_jpeg == d.face_jpeg and face[0].emotion_scores
+    data = face[0].face_jpeg
+    assert codec.face_jpeg_problem(data) is None and max(codec.jpeg_size(data)) == 64
+    assert 500 < len(data) <= 4096  # 64 px, quality 80: a few KB (the cap is 16 KiB)
+    thumb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert thumb.shape[2] == 3 and thumb.std() > 10  # a picture, not a flat patch
+    codec.validate(face[0])
+    seen = cv2.imdecode(np.frombuffer(frame_of(zidane).jpeg, np.uint8), cv2.IMREAD_COLOR)  # what the workers saw
+    persons = Chain(ChainConfig(encode=False)).run(seen)
+    assert [p.face_jpeg for p in persons if p.face is not None] == [data]
+    assert "face_jpeg" not in persons[0].to_dict()  # the JSON report of `dreus perceive` leaves it out
+
+
+@pytest.mark.parametrize("bad", [b"\xff\xd8\xff\xe0 not a jpeg", "cut", "huge"])
+def test_a_bad_thumbnail_from_describe_is_dropped_and_counted_and_its_sighting_still_sent(workers, zidane, bad):
+    pipe, _, out = _described_through_the_manager(workers, zidane)
+    good = out.described[0].face_jpeg
+    if bad == "cut":
+        bad = good[: len(good) // 2]
+    elif bad == "huge":  # a whole JPEG, but over the 16 KiB cap (comment segments after the SOI)
+        bad = good[:2] + (b"\xff\xfe\xff\xff" + b"x" * 65533) + good[2:]
+    out.described[0].face_jpeg = bad
+    codec.validate(out)  # the result is well formed: the thumbnail alone is bad
+    sightings = pipe.result(out)
+    assert len(sightings) == 1 and sightings[0].emotion_scores and sightings[0].face_jpeg == b""
+    assert pipe.totals["bad_face_crops"] == 1 and pipe.stats().bad_face_crops == 1

@@ -47,7 +47,9 @@ class ChainConfig:
 class Person:
     """One person in a frame, JSON-ready (plain lists and floats). ``box`` xyxy px; ``confidence`` YOLO's,
     None for a face-only person from ``Chain.run_photo``; ``track_id`` 0 when untracked; ``face`` xyxy int px
-    or None; ``emotion`` scores in ``EMOTIONS`` order (None without a face); ``encoding`` 128 floats or None."""
+    or None; ``emotion`` scores in ``EMOTIONS`` order (None without a face); ``encoding`` 128 floats or None;
+    ``face_jpeg`` the face's small thumbnail (``thumbnail.face_jpeg``, what a sighting carries), left out of
+    ``to_dict`` (bytes, and personal data: a JSON report of a photo does not need it)."""
 
     box: list[float]
     confidence: float | None
@@ -56,9 +58,12 @@ class Person:
     emotion: dict[str, float] | None = None
     emotion_top: str | None = None
     encoding: list[float] | None = None
+    face_jpeg: bytes | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        del out["face_jpeg"]
+        return out
 
 
 class Chain:
@@ -94,8 +99,11 @@ class Chain:
     def _describe(self, image: np.ndarray, persons: list[Person], t: float, uav_id: int | None = None) -> list[Person]:
         """Fill emotion (and encoding) for the persons that have a face; time both stages."""
         from services.perception.emotion import crop_face
+        from services.perception.thumbnail import face_jpeg
 
         with_face = [p for p in persons if p.face is not None]
+        for p in with_face:  # the bus's describe stage cuts the same pixels from its crop: the same bytes
+            p.face_jpeg = face_jpeg(image, p.face)
         if with_face:
             # crop_face wants (x, y, w, h) and adds fer's margin: the net was trained on loose crops
             crops = [crop_face(image, (f[0], f[1], f[2] - f[0], f[3] - f[1])) for f in (p.face for p in with_face)]

@@ -27,7 +27,9 @@ frame, and a UAV that moves a whole view per step often never shows it twice) ar
 time, the faceless ones only from ``untracked_conf`` up (a lone low-score box is more often rubble
 than a person); the database identifies them by face or position. Write ids are derived from (UAV,
 tick, track or index), so a job done twice after a requeue writes the same sighting, which the
-database applies once.
+database applies once. A described face's thumbnail (``Described.face_jpeg``) goes on its sighting;
+one that is malformed or over ``codec.FACE_JPEG_MAX_BYTES`` is dropped and counted (``bad_face_crops``),
+and its sighting is sent without it.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ class Pipeline:
         self.wait = {s: LatencyStats() for s in STAGES}
         self.busy = {s: LatencyStats() for s in STAGES}
         self.counts = {s: Counter() for s in STAGES}
-        self.totals: Counter = Counter()  # frames_in, bad_frames, sightings, late_results, unknown_results
+        self.totals: Counter = Counter()  # frames_in, bad_frames, sightings, bad_face_crops, late_results, ...
         self.tracks = Tracks()
         self.encodings = c.encoding.cache()
         self.encode_counts: Counter = Counter({ENCODED: 0, REUSED: 0, TOO_SMALL: 0})  # faces, as Chain.encode_counts
@@ -192,7 +194,7 @@ class Pipeline:
                 wait_p50_ms=w["p50_ms"], wait_p99_ms=w["p99_ms"], busy_p50_ms=b["p50_ms"], busy_p99_ms=b["p99_ms"]))
         t = self.totals
         return codec.PerceptionStats(schema=codec.SCHEMA_VERSION, frames_in=t["frames_in"], sightings=t["sightings"],
-                                     bad_frames=t["bad_frames"], stages=stages)
+                                     bad_frames=t["bad_frames"], stages=stages, bad_face_crops=t["bad_face_crops"])
 
     # ------------------------------------------------------------------ stages
     def _offer(self, stage: str, uav: int, work: _Work, urgent: bool) -> None:
@@ -263,6 +265,11 @@ class Pipeline:
                           suffix="" if f.track_id else f"f{i}")
             s.emotion_scores.extend(d.emotion_scores)
             s.encoding.extend(d.encoding)
+            if d.face_jpeg:  # the face's thumbnail rides along; a bad one is dropped, the sighting still goes
+                if codec.face_jpeg_problem(d.face_jpeg) is None:
+                    s.face_jpeg = d.face_jpeg
+                else:
+                    self.totals["bad_face_crops"] += 1
             out.append(s)
         self.totals["sightings"] += len(out)
         return out

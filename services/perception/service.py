@@ -59,6 +59,7 @@ class Manager:
         self._wake = threading.Event()
         self._sightings: list[codec.Sighting] = []
         self._observed: list[tuple[str, object]] = []  # (key, PersonBoxes | FaceCrops) for observers
+        self._bad_face_crops = 0  # as last reported (each new drop is logged once, with the stats)
 
     def _on_frame(self, key: str, msg: codec.CameraFrame) -> None:
         with self._lock:
@@ -127,6 +128,10 @@ class Manager:
         with self._lock:
             stats = self.pipeline.stats()
         stats.bad_frames += self.bus.counts[f"dropped:{self.bus.keys.uav('*', 'camera')}"]
+        if stats.bad_face_crops > self._bad_face_crops:  # dropped thumbnails: their sightings went without them
+            event(self.bus.log, "dropped malformed or oversized face thumbnails (the sightings were sent)",
+                  new=stats.bad_face_crops - self._bad_face_crops, total=stats.bad_face_crops)
+            self._bad_face_crops = stats.bad_face_crops
         self.bus.publish(self.bus.keys.perception_stats, stats, drop_when_congested=True)
         print(json.dumps({"perception": stats_dict(stats), "outbox_pending": self.outbox.pending()}), flush=True)
 

@@ -12,7 +12,8 @@ the box, so a tight crop would change both results. They travel as PNG, lossless
 the frame's own pixels and its emotion scores and encodings are the chain's (a quality-92 JPEG crop
 moved an encoding by 0.06-0.19; the PNG is ~12 KB a face against ~3 KB). Where fer's crop passes the
 frame's edge it pads with the frame's bottom-row grey, which the crop alone does not have: the face
-stage sends it (``pad_grey``).
+stage sends it (``pad_grey``). Describe also returns each face's small JPEG thumbnail
+(``Described.face_jpeg``, ``thumbnail.py``), cut from that crop, for the sighting and the rescue console.
 """
 
 from __future__ import annotations
@@ -95,6 +96,7 @@ class StageWorker:
 
     def _describe(self, faces: codec.FaceCrops) -> list[codec.Described]:
         from services.perception.emotion import crop_face
+        from services.perception.thumbnail import face_jpeg
 
         crops, boxes = [], []
         for f in faces.faces:
@@ -109,7 +111,7 @@ class StageWorker:
                                        for f, c, b in zip(faces.faces, crops, boxes, strict=True)])
         out = []
         for f, c, b, p in zip(faces.faces, crops, boxes, probs, strict=True):
-            d = codec.Described(track_id=f.track_id, emotion_scores=p.tolist())
+            d = codec.Described(track_id=f.track_id, emotion_scores=p.tolist(), face_jpeg=face_jpeg(c, b) or b"")
             if f.encode:
                 d.encoding.extend(self.encoder.encode(c, b[None])[0].tolist())
             out.append(d)
