@@ -45,7 +45,7 @@ def test_dreus_db_migrate_reports_the_revision(tmp_path):
     out = subprocess.run([sys.executable, "-m", "services.cli", "db", "migrate", "--db",
                           f"sqlite:///{tmp_path / 'x.sqlite'}"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout)["revision"] == "0004"
+    assert json.loads(out.stdout)["revision"] == "0005"
 
 
 def test_0003_moves_existing_face_encodings_into_their_own_table(tmp_path):
@@ -73,4 +73,34 @@ def test_0003_moves_existing_face_encodings_into_their_own_table(tmp_path):
     command.downgrade(alembic_config(url), "0002")
     with engine.connect() as conn:
         assert conn.execute(text("SELECT encoding FROM survivors WHERE id = 1")).scalar() == blob
+    engine.dispose()
+
+
+def test_0005_adds_and_removes_the_survivor_faces_table(tmp_path):
+    from alembic import command
+    from sqlalchemy import create_engine, inspect, text
+
+    url = f"sqlite:///{tmp_path / 'faces.sqlite'}"
+    command.upgrade(alembic_config(url), "0004")
+    engine = create_engine(url)
+    assert "survivor_faces" not in inspect(engine).get_table_names()
+    command.upgrade(alembic_config(url), "0005")
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO missions (id, scenario, size_x, size_y, cell_m, initial_cell_reward, "
+                          "last_tick, last_episode, last_time_s, created_at) "
+                          "VALUES ('m1', '', 4, 4, 10, 10, 0, 0, 0, '2026-01-01')"))
+        conn.execute(text(
+            "INSERT INTO survivors (id, mission, first_seen_s, last_seen_s, last_reacq_s, x, y, first_x, first_y, "
+            "max_disp, sightings, reacquaintances, emotion, priority, status, has_encoding, created_at) VALUES "
+            "(1, 'm1', 0, 0, 0, 1, 1, 1, 1, 0, 1, 0, 'unknown', 0, 'located', 0, '2026-01-01')"))
+        conn.execute(text("INSERT INTO survivor_faces (survivor_id, jpeg, width, height, time_s, uav_id, write_id, "
+                          "updated_at) VALUES (1, :jpeg, 64, 64, 3.0, 2, 'w1', '2026-01-01')"), {"jpeg": b"\xff\xd8"})
+    cols = {c["name"] for c in inspect(engine).get_columns("survivor_faces")}
+    assert cols == {"survivor_id", "jpeg", "width", "height", "time_s", "uav_id", "write_id", "updated_at"}
+    command.downgrade(alembic_config(url), "0004")
+    assert "survivor_faces" not in inspect(engine).get_table_names()
+    with engine.connect() as conn:  # the rest of the data is untouched
+        assert conn.execute(text("SELECT count(*) FROM survivors")).scalar() == 1
+    command.upgrade(alembic_config(url), "head")
+    assert "survivor_faces" in inspect(engine).get_table_names()
     engine.dispose()

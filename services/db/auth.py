@@ -4,7 +4,8 @@ Three roles, ordered, each including the rights of the ones before it:
 
 - ``reader``: rescue teams. Survivors, sightings, coverage, damage, alerts and UAVs, but never a face
   encoding (biometric data stays with the ground station);
-- ``responder``: also acknowledges and resolves alerts;
+- ``responder``: also acknowledges and resolves alerts, and sees a survivor's face thumbnail (a team
+  looking for a person needs the face; faces are personal data, so a ``reader`` does not see them);
 - ``admin``: also uploads and downloads models and may read face encodings.
 
 Tokens come from a YAML file (``tokens: [{name, role, token}]``) or from the environment

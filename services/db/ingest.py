@@ -8,7 +8,8 @@ batches. For a batch, :meth:`Ingestor.apply`:
 2. upserts covered cells (first / last tick, visits), damage assessments and buildings, UAV states
    (the latest tick wins);
 3. hands the sightings to :class:`~services.db.survivors.Survivors` (identification, survivor
-   updates, priority and alerts, see ``survivors.py``);
+   updates, face thumbnails, priority and alerts, see ``survivors.py``); a sighting's malformed or
+   oversized face thumbnail is dropped first and counted, and the sighting taken without it;
 4. records every applied ``write_id`` and commits, all in the same transaction.
 
 Only then are the write ids acked (the caller publishes the acks): a crash before the commit loses
@@ -129,6 +130,7 @@ class Ingestor:
         that one bad write neither blocks the others nor returns forever.
         """
         acks: dict[tuple[str, str], list[str]] = {}
+        self._check_faces(writes)
         writes, refused = self._admit(writes)
         for w in [*writes, *(w for w, _ in refused)]:
             if w.write_id:
@@ -156,6 +158,23 @@ class Ingestor:
         if writes:
             self.clock.advance(self.tick, self.episode, self.survivors.now_s)
         return acks
+
+    def _check_faces(self, writes: list[Write]) -> None:
+        """Drop each sighting's face thumbnail that is malformed or over the cap (``codec.face_jpeg_problem``),
+        counted as ``rejected_face_crop_<tag>`` and logged at most once a minute per tag; the sighting itself
+        goes on without it (a bad thumbnail must not cost the sighting)."""
+        for w in writes:
+            data = getattr(w.msg, "face_jpeg", b"") if w.kind == "sighting" else b""
+            reason = codec.face_jpeg_problem(data) if data else None
+            if reason is None:
+                continue
+            w.msg.face_jpeg = b""
+            tag = admit.tag(reason)
+            self.counts[f"rejected_face_crop_{tag}"] += 1
+            if self._logged.due(f"face_crop_{tag}"):
+                event(log, "dropped a sighting's face thumbnail (the sighting is kept)", level=logging.WARNING,
+                      write_id=w.write_id, sender="/".join(w.sender), reason=reason,
+                      dropped_so_far=self.counts[f"rejected_face_crop_{tag}"])
 
     def _admit(self, writes: list[Write]) -> tuple[list[Write], list[tuple[Write, str]]]:
         """Split off the writes the mission cannot take (``admit.problem``), each with its reason;

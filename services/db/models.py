@@ -10,6 +10,9 @@ One database may hold several missions; every row names its mission. The tables 
 - ``buildings`` + ``damage_assessments``: what was assessed, the latest severity on the building;
 - ``survivors`` + ``sightings``: identified people and every sighting that identified them. The
   face encoding (512 bytes of float32) lives in ``survivor_encodings``, never in a reader's response;
+- ``survivor_faces``: the latest face thumbnail of each survivor (a JPEG of at most 64 px a side and
+  16 KiB, from a sighting's ``face_jpeg``): one row per survivor, replaced by a later sighting's, so it is
+  bounded by the survivors, not the sightings. Personal data, served to responders and admins only;
 - ``alerts``: survivors whose priority crossed the threshold, and who acknowledged / resolved them;
 - ``models``: versioned blobs (face, emotion, DRL models) the ground station shares with the swarm;
 - ``applied_writes``: every outbox ``write_id`` applied, so a resend is acked but not applied twice;
@@ -137,6 +140,21 @@ class SurvivorEncoding(Base):
     __tablename__ = "survivor_encodings"
     survivor_id: Mapped[int] = mapped_column(ForeignKey("survivors.id"), primary_key=True)
     encoding: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class SurvivorFace(Base):
+    """A survivor's latest face thumbnail (JPEG), in its own table like the encoding: lists never touch it, and
+    one row per survivor (the newest by world time wins) keeps it bounded (5,000 survivors: ~10 MB at ~2 KB)."""
+
+    __tablename__ = "survivor_faces"
+    survivor_id: Mapped[int] = mapped_column(ForeignKey("survivors.id"), primary_key=True)
+    jpeg: Mapped[bytes] = mapped_column(LargeBinary)
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    time_s: Mapped[float] = mapped_column(Float)  # world time of the sighting it came with
+    uav_id: Mapped[int] = mapped_column(Integer)
+    write_id: Mapped[str] = mapped_column(String(64))  # that sighting
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class Sighting(Base):

@@ -1,7 +1,9 @@
 """REST routes over the mission's data: survivors, sightings, coverage, damage, alerts, UAVs.
 
 Every route takes ``?mission=`` (default: the app's mission) and a token of at least ``reader``; acking
-and resolving alerts needs ``responder``, and a face encoding needs ``admin``. Lists select columns, not
+and resolving alerts needs ``responder``, a survivor's face thumbnail (``/survivors/{id}/face``) too (faces
+are personal data: the teams on the ground and the ground station see them, a ``reader`` does not), and a face
+encoding needs ``admin``. Lists select columns, not
 ORM objects, never the encoding blob, and count with one ``SELECT count(*)`` over the same filters.
 Sorts always end with the ascending id, so pages are stable and disjoint; SQLite walks its
 ``(mission, priority)`` / ``(mission, last_seen_s)`` indices for the sort key and only orders ties.
@@ -39,6 +41,7 @@ from services.db.models import (
     Sighting,
     Survivor,
     SurvivorEncoding,
+    SurvivorFace,
     Uav,
     utcnow,
 )
@@ -285,6 +288,30 @@ def _priority_terms(session: Session, mission: str, row: Survivor) -> dict[str, 
     still = bool(prio.immobile(np.array([row.first_seen_s]), np.array([row.last_seen_s]),
                                np.array([row.max_disp]), cfg)[0])
     return prio.terms(row.emotion_scores, now - row.last_seen_s, still, d, cfg)
+
+
+FACE_ROLE = "responder"  # who may see a survivor's face: responders (to find the person) and admins
+
+
+@router.get("/survivors/{survivor_id}/face", tags=["survivors"], response_class=Response, responses={
+    **errors(404),
+    200: {"description": "the survivor's latest face thumbnail (at most 64 px a side); not cached by the browser",
+          "content": {"image/jpeg": {"schema": {"type": "string", "format": "binary"}}},
+          "headers": {"X-Face-Time-S": {"description": "world time of the sighting it came with, s",
+                                        "schema": {"type": "number"}},
+                      "X-Face-Uav": {"description": "the UAV that saw it", "schema": {"type": "integer"}}}}},
+            summary="A survivor's latest face thumbnail (JPEG); responders and admins only: faces are personal data")
+def get_face(survivor_id: RowId, principal: Reader, session: Db, mission: MissionId) -> Response:
+    if not principal.can(FACE_ROLE):  # before looking the survivor up: a reader learns nothing of who exists
+        raise HTTPException(403, detail=f"faces need the {FACE_ROLE!r} role: they are personal data (token "
+                                        f"{principal.name!r} is {principal.role!r})")
+    _survivor(session, mission, survivor_id)
+    face = session.get(SurvivorFace, survivor_id)
+    if face is None:
+        raise HTTPException(404, detail=f"no face seen for survivor {survivor_id} (no sighting of it had one)")
+    return Response(face.jpeg, media_type="image/jpeg", headers={
+        "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
+        "X-Face-Time-S": repr(float(face.time_s)), "X-Face-Uav": str(face.uav_id)})
 
 
 @router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],

@@ -175,6 +175,7 @@ class DbService:
         out: dict[str, float | int] = {"perception_age_s": round(time.monotonic() - at, 3),
                                        "perception_frames_in": st.frames_in, "perception_sightings": st.sightings,
                                        "perception_bad_frames": st.bad_frames,
+                                       "perception_bad_face_crops": st.bad_face_crops,
                                        "perception_queue_depth": sum(g.depth for g in st.stages),
                                        "perception_dropped": sum(g.dropped for g in st.stages)}
         for g in st.stages:

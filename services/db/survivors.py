@@ -10,7 +10,8 @@ is the truth). For a batch of sightings, ``apply``:
 2. updates the survivors it touched: ``last_seen`` always; position and emotion (smoothed, see
    ``priority.smooth_emotion``) only on reacquaintance; sightings, reacquaintances, the farthest
    move from the first position (for immobility);
-3. stores new survivors, updated rows, first face encodings and the sightings themselves;
+3. stores new survivors, updated rows, first face encodings, the sightings themselves and each
+   survivor's latest face thumbnail (``survivor_faces``, replaced by a newer one);
 4. re-scores the touched survivors and raises an alert for each that reached the threshold and has
    no open or acknowledged alert and was not resolved.
 
@@ -195,8 +196,40 @@ class Survivors:
             (g.write_id, mission, ids[i], g.uav_id, g.tick, g.time_s, g.x, g.y, g.confidence,
              json.dumps([round(v, 6) for v in g.emotion_scores]) if g.emotion_scores else None, g.track_id, how[i],
              None if math.isnan(dist[i]) else dist[i], reacq[i], stamp) for i, g in enumerate(msgs)])
+        self._faces(s, dialect, msgs, ids, now)
         self._raise_alerts(s, touched)
         return max(g.tick for g in msgs)
+
+    def _faces(self, s: Session, dialect: str, msgs: list, ids: list[int], now) -> None:
+        """Keep each survivor's latest face thumbnail (``survivor_faces``, one row per survivor): of the batch's
+        sightings with one, the newest per survivor by world time (the later in the batch on a tie), replacing the
+        stored one unless that is newer. The ingester has dropped malformed and oversized ones already."""
+        latest: dict[int, tuple[object, tuple[int, int]]] = {}
+        for i, g in enumerate(msgs):
+            if not g.face_jpeg:
+                continue
+            try:
+                size = codec.jpeg_size(g.face_jpeg)
+            except ValueError:  # not through the ingester's check (a direct caller): never stored
+                continue
+            held = latest.get(ids[i])
+            if held is None or g.time_s >= held[0].time_s:
+                latest[ids[i]] = (g, size)
+        if not latest:
+            return
+        rows = [{"survivor_id": sid, "jpeg": g.face_jpeg, "width": w, "height": h, "time_s": g.time_s,
+                 "uav_id": g.uav_id, "write_id": g.write_id, "updated_at": now} for sid, (g, (w, h)) in latest.items()]
+        if dialect == "postgresql":
+            from sqlalchemy.dialects.postgresql import insert as dialect_insert
+        else:
+            from sqlalchemy.dialects.sqlite import insert as dialect_insert
+        T = m.SurvivorFace.__table__
+        stmt = dialect_insert(T)
+        ex = stmt.excluded
+        s.execute(stmt.on_conflict_do_update(
+            index_elements=["survivor_id"], set_={c: getattr(ex, c) for c in rows[0] if c != "survivor_id"},
+            where=ex.time_s >= T.c.time_s), rows)
+        self.counts["faces_stored"] += len(rows)
 
     def _smooth(self, rows: np.ndarray, reacquainted: np.ndarray, msgs: list) -> None:
         """Fold each reacquainted sighting's emotion scores into its survivor's, in arrival order: in
