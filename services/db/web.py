@@ -5,7 +5,8 @@ token, keeps it in the tab's ``sessionStorage`` (never in a URL, never in ``loca
 from the REST API: a canvas map of the grid (cells by how long since they were seen, buildings by
 damage severity, UAVs and their trails, survivors coloured by priority, open alerts ringed), the active
 alerts most urgent first with acknowledge / resolve and a note (disabled, with the reason, for a
-reader), the survivors most urgent first, a survivor's panel with its sightings over time, and the
+reader), the survivors most urgent first, a survivor's panel with its sightings over time and its latest
+face (fetched with the token and shown from a ``blob:`` URL; responders and admins only), and the
 mission's health (``/readyz``, ``/metrics``: ingest queue, rate, refusals). It refetches only when
 ``/events`` (``events.py``) says something changed: no polling loop. Every text from the database
 (alert notes above all) goes into the page by ``textContent``, never as HTML.
@@ -42,9 +43,10 @@ from starlette.types import Scope
 STATIC_DIR = Path(__file__).with_name("static")
 STATIC_URL = "/static"
 
-#: the console's policy: nothing inline at all, nothing from another origin
-CONSOLE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
-               "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+#: the console's policy: nothing inline at all, nothing from another origin; ``blob:`` images are the survivor's
+#: face, which the script fetches with the token (an ``<img src>`` cannot send the header) and shows from memory
+CONSOLE_CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
+               "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
 #: the policy of ``/docs``: Swagger UI's React rendering sets inline styles, nothing else is relaxed
 DOCS_CSP = ("default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
             "font-src 'self'; connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")

@@ -11,6 +11,7 @@
     token: null, me: null, survivors: [], alerts: [], uavs: [], damage: [], coverage: null,
     trails: new Map(), selected: null, stream: null, now: 0, pending: new Set(), timer: null,
     lastMetrics: null, healthAt: 0, byId: new Map(), since: null, fullAt: 0, hinted: false, debris: [],
+    faceUrl: null,
   };
   const FULL_EVERY_MS = 30000; // all survivors re-read this often (priorities are re-scored without a sighting)
   const TRAIL = 40; // positions kept per UAV
@@ -52,6 +53,18 @@
     return body;
   }
 
+  // an image (a face) as a blob: URL, since an <img src> cannot send the Authorization header
+  async function apiBlob(path) {
+    const r = await fetch(path, { headers: { Authorization: "Bearer " + S.token }, cache: "no-store" });
+    if (!r.ok) {
+      const type = r.headers.get("content-type") || "";
+      const err = new ApiError(r.status, detailOf(type.includes("json") ? await r.json() : null) || r.statusText);
+      if (r.status === 401 && S.token) logout("Your token was refused: " + err.detail);
+      throw err;
+    }
+    return { blob: await r.blob(), headers: r.headers };
+  }
+
   // ---------- login ----------
   async function login(token) {
     S.token = token;
@@ -85,6 +98,8 @@
     if (S.stream) { S.stream.abort(); S.stream = null; }
     S.trails.clear();
     S.selected = null;
+    showFace("hidden", "");
+    $("detail").hidden = true;
     S.byId = new Map();
     S.since = null;
     $("app-view").hidden = true;
@@ -379,10 +394,40 @@
     draw();
   }
 
+  // the survivor's face (responders and admins; faces are personal data): fetched with the token, shown from
+  // a blob: URL (the only image source the policy adds to 'self'), the previous one revoked
+  function showFace(state, note, url) {
+    const img = $("d-face");
+    if (S.faceUrl && S.faceUrl !== url) { URL.revokeObjectURL(S.faceUrl); S.faceUrl = null; }
+    $("d-face-box").dataset.face = state;
+    $("d-face-note").textContent = note;
+    if (url) { S.faceUrl = url; img.src = url; img.hidden = false; }
+    else { img.removeAttribute("src"); img.hidden = true; }
+  }
+
+  async function loadFace(id) {
+    if (!S.me || S.me.role === "reader") { showFace("hidden", "faces hidden for your role"); return; }
+    showFace("loading", "");
+    let got;
+    try {
+      got = await apiBlob(`survivors/${id}/face`);
+    } catch (e) {
+      if (S.selected !== id) return;
+      if (e.status === 404) showFace("none", "no face seen");
+      else if (e.status === 403) showFace("hidden", "faces hidden for your role");
+      else showFace("error", `face: ${e.detail || e.message}`);
+      return;
+    }
+    if (S.selected !== id) return;
+    const t = Number(got.headers.get("x-face-time-s")), uav = got.headers.get("x-face-uav");
+    showFace("shown", Number.isFinite(t) ? `seen at t=${t.toFixed(0)} s by UAV ${uav}` : "", URL.createObjectURL(got.blob));
+  }
+
   async function loadDetail(id) {
     const [s, sightings] = await Promise.all([api(`survivors/${id}`), api(`survivors/${id}/sightings?limit=500`)]);
     if (S.selected !== id) return;
     $("detail").hidden = false;
+    loadFace(id).catch((e) => showFace("error", `face: ${e.message}`));
     $("d-id").textContent = `#${s.id}`;
     const dl = $("d-fields");
     clear(dl);
