@@ -89,13 +89,14 @@ SAMPLES: dict[str, Callable[[], Message]] = {
         keep_order=True)]),
     "dreus.v1.WorkerReady": lambda: perception_pb2.WorkerReady(schema=1, stage="detect", replica=1, credits=2),
     "dreus.v1.PerceptionStats": lambda: perception_pb2.PerceptionStats(
-        schema=1, frames_in=10, sightings=4, bad_frames=1, stages=[perception_pb2.PerceptionStats.Stage(
+        schema=1, frames_in=10, sightings=4, bad_frames=1, bad_face_crops=2,
+        stages=[perception_pb2.PerceptionStats.Stage(
             stage="detect", depth=3, replicas=1, in_flight=2, done=8, dropped=1, failed=1, requeued=1,
             wait_p50_ms=1.5, wait_p99_ms=9.0, busy_p50_ms=60.0, busy_p99_ms=90.0)]),
     "dreus.v1.Sighting": lambda: db_pb2.Sighting(
         schema=1, write_id="w-1", uav_id=4, tick=9, time_s=4.5, x=3.25, y=8.75, confidence=0.8,
         emotion_scores=[0.1, 0.0, 0.2, 0.3, 0.2, 0.1, 0.1], encoding=[i / 128 for i in range(128)],
-        track_id=7),
+        track_id=7, face_jpeg=b"\xff\xd8\xff\xe0 a face's JPEG bytes \xff\xd9"),
     "dreus.v1.CoveredCells": lambda: db_pb2.CoveredCells(
         schema=1, write_id="c-1", uav_id=4, tick=9, episode=2, cells=[0, 13, 143, 2**20]),
     "dreus.v1.DamageAssessment": lambda: db_pb2.DamageAssessment(

@@ -112,6 +112,10 @@ def test_frames_through_the_stage_workers_become_sightings_in_the_database(route
     assert len(tracks[0]) >= 4 and len(tracks[1]) >= 4 and len(tracks[2]) >= 1, tracks
     assert any(u == 2 and faced for u, _, faced in got)
     assert rows(dbfile, "SELECT count(*) FROM survivor_encodings")[0][0] >= 1
+    # and each faced survivor's latest face thumbnail, as describe cut it: a whole JPEG of at most 64 px
+    faces = rows(dbfile, "SELECT jpeg, width, height FROM survivor_faces")
+    assert faces and all(codec.face_jpeg_problem(j) is None and codec.jpeg_size(j) == (w, h) and max(w, h) <= 64
+                         for j, w, h in faces), [(len(j), w, h) for j, w, h in faces]
     assert manager.returncode == 0
 
 
