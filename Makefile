@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed-stamp
 OUT     ?= runs/quickstart
 
-.PHONY: install run test test-containers bench lint compose-check docker-base compose-up compose-down clean mutation
+.PHONY: install run test test-containers bench lint locks compose-check docker-base compose-up compose-down clean mutation
 
 install: $(STAMP)
 
@@ -49,12 +49,28 @@ mutation: install
 	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
 	$(BIN)/python tests/mutation_report.py
 
-## lint: ruff; deptry (every import declared in pyproject.toml, every declaration used); the locks current with
-## pyproject.toml and the venv (tests/test_packaging.py)
+## lint: ruff; deptry (every import declared in pyproject.toml, every declaration used); the locks generated from
+## the current inputs and not edited since (deploy/locks/compile.py --check: two digests, offline, well under a
+## second), and current with pyproject.toml and the venv (tests/test_packaging.py)
 lint: install
-	$(BIN)/ruff check services tests bench
+	$(BIN)/ruff check services tests bench deploy/locks
 	$(BIN)/deptry .
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests/test_packaging.py
+	$(BIN)/python deploy/locks/compile.py --check
+	$(BIN)/python -m pytest -q -p no:cacheprovider tests/test_packaging.py tests/test_locks.py
+
+## locks: regenerate requirements.lock, requirements-nodeps.lock and requirements-mutation.lock from pyproject.toml
+## and deploy/locks/*.in with pip-tools' pip-compile (deploy/locks/compile.py; reaches the package index, about a
+## minute), keeping every pin the inputs still allow. After a change to pyproject.toml's dependencies or to
+## deploy/locks/, then `make install`. Re-resolve to the newest: make locks UPGRADE=1, or UPGRADE_PACKAGES="a b"
+LOCKS_VENV ?= runs/locks/venv
+PIP_TOOLS  ?= pip==26.3.1 pip-tools==7.7.0
+UPGRADE ?=
+UPGRADE_PACKAGES ?=
+locks:
+	@test -x $(LOCKS_VENV)/bin/python || $(PY) -m venv $(LOCKS_VENV)
+	$(LOCKS_VENV)/bin/python -m pip install -q --disable-pip-version-check $(PIP_TOOLS)
+	$(LOCKS_VENV)/bin/python deploy/locks/compile.py $(if $(UPGRADE),--upgrade) \
+		$(foreach p,$(UPGRADE_PACKAGES),--upgrade-package $(p))
 
 ## compose-check: validate docker-compose.yml with no Docker engine: compose-go's own binary (its Python
 ## wrapper always exits 0, so the binary inside the installed package is called) and the compose-spec schema
