@@ -32,7 +32,7 @@ from sqlalchemy.orm import sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from services.db import events as events_mod
-from services.db import routes_data, routes_models, routes_webhooks, web
+from services.db import routes_alerts, routes_data, routes_models, routes_webhooks, web
 from services.db.auth import ROLES, AuthConfig
 from services.db.cache import ResponseCache
 from services.db.geo import Georef
@@ -247,6 +247,7 @@ def create_app(sessions: sessionmaker, mission: str, auth: AuthConfig, *,
     app.add_exception_handler(RequestValidationError, _invalid_request)
     app.add_exception_handler(StarletteHTTPException, _not_allowed)
     app.include_router(routes_data.router)
+    app.include_router(routes_alerts.router)
     app.include_router(routes_models.router)
     app.include_router(routes_webhooks.router)
     app.include_router(events_mod.router)

@@ -1,4 +1,4 @@
-"""REST routes over the mission's data: survivors, sightings, coverage, damage, alerts, UAVs.
+"""REST routes over the mission's data: survivors, sightings, coverage, damage, UAVs (alerts: routes_alerts).
 
 Every route takes ``?mission=`` (default: the app's mission) and a token of at least ``reader``; acking
 and resolving alerts needs ``responder``, a survivor's face thumbnail (``/survivors/{id}/face``) too (faces
@@ -8,8 +8,7 @@ ORM objects, never the encoding blob, and count with one ``SELECT count(*)`` ove
 Sorts always end with the ascending id, so pages are stable and disjoint; SQLite walks its
 ``(mission, priority)`` / ``(mission, last_seen_s)`` indices for the sort key and only orders ties.
 
-Alert transitions are conditional ``UPDATE ... WHERE state IN (...)``: two responders acking at once
-cannot both win, and the loser sees the state the winner left (idempotent ack, or 409).
+The helpers here (sessions, the mission, roles, paging, the JSON body) serve the other route modules too.
 """
 
 from __future__ import annotations
@@ -19,10 +18,10 @@ from collections.abc import AsyncIterator, Sequence
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Body, Depends, HTTPException, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, TypeAdapter
-from sqlalchemy import case, func, select, update
+from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
 from services.common.codec import EMOTIONS
@@ -31,10 +30,8 @@ from services.db import priority as prio
 from services.db.auth import Principal, require
 from services.db.coverage import coverage_png, covered_mask, reward_map
 from services.db.models import (
-    ALERT_STATES,
     SEVERITIES,
     SURVIVOR_STATUSES,
-    Alert,
     Building,
     Cell,
     Mission,
@@ -43,17 +40,13 @@ from services.db.models import (
     SurvivorEncoding,
     SurvivorFace,
     Uav,
-    utcnow,
 )
 from services.db.schemas import (
     MAX_ROW_ID,
-    AckBody,
-    AlertOut,
     BuildingOut,
     CoverageOut,
     MeOut,
     Page,
-    ResolveBody,
     SightingOut,
     SurvivorDetailOut,
     SurvivorOut,
@@ -101,10 +94,8 @@ Offset = Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="rows to skip")]
 RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="row id")]
 Emotion = Literal[(*EMOTIONS, "unknown")]
 SurvivorStatus = Literal[SURVIVOR_STATUSES]
-AlertState = Literal[ALERT_STATES]
 Severity = Literal[SEVERITIES]
 SurvivorSort = Literal["priority", "-priority", "last_seen", "-last_seen", "first_seen", "-first_seen", "id", "-id"]
-AlertSort = Literal["priority", "-priority", "id", "-id"]
 
 
 
@@ -117,7 +108,6 @@ _SURVIVOR_FIELDS = tuple(f for f in SurvivorOut.model_fields if f != "encoding")
 _SURVIVOR_COLS = _columns(Survivor, SurvivorOut, skip=("encoding",))
 _SURVIVORS = TypeAdapter(list[SurvivorOut])
 _SIGHTINGS = TypeAdapter(list[SightingOut])
-_ALERTS = TypeAdapter(list[AlertOut])
 _BUILDINGS = TypeAdapter(list[BuildingOut])
 _UAVS = TypeAdapter(list[UavOut])
 _SURVIVOR_KEYS = {"priority": Survivor.priority, "last_seen": Survivor.last_seen_s,
@@ -373,77 +363,6 @@ def list_damage(principal: Reader, session: Db, mission: MissionId,
     items, total = _page(session, Building, select(*_columns(Building, BuildingOut)), conds,
                          (_SEVERITY_RANK, Building.building_id), limit, offset, _BUILDINGS)
     return _json(Page[BuildingOut](items=items, total=total, limit=limit, offset=offset), total)
-
-
-@router.get("/alerts", response_model=Page[AlertOut], tags=["alerts"], summary="Alerts, most urgent first")
-def list_alerts(principal: Reader, session: Db, mission: MissionId,
-                state: Annotated[list[AlertState] | None, Query(description="repeatable")] = None,
-                limit: Limit = 50, offset: Offset = 0, sort: AlertSort = "-priority") -> Response:
-    conds = [Alert.mission == mission]
-    if state:
-        conds.append(Alert.state.in_(state))
-    order = _order(sort, {"priority": Alert.priority, "id": Alert.id}, Alert.id)
-    items, total = _page(session, Alert, select(*_columns(Alert, AlertOut)), conds, order, limit, offset, _ALERTS)
-    return _json(Page[AlertOut](items=items, total=total, limit=limit, offset=offset), total)
-
-
-_TRANSITIONS = {  # target state: (states it may come from, the state that is an idempotent no-op, survivor status)
-    "acknowledged": (("open",), "acknowledged", "responding"),
-    "resolved": (("open", "acknowledged"), None, "resolved"),
-}
-
-
-def _transition(session: Session, mission: str, alert_id: int, principal: Principal, note: str | None,
-                target: str, request: Request) -> Alert:
-    sources, noop, survivor_status = _TRANSITIONS[target]
-    for _ in range(len(ALERT_STATES)):  # states only move forward: a lost race is retried at most twice
-        alert = session.get(Alert, alert_id, populate_existing=True)
-        if alert is None or alert.mission != mission:
-            raise HTTPException(404, detail=f"no alert {alert_id} in mission {mission!r}")
-        if alert.state == noop:
-            if note is not None and note != alert.note:  # a silent 200 would drop the new note
-                raise HTTPException(409, detail=f"alert {alert_id} is already {noop} by {alert.acknowledged_by}"
-                                               f" with note {alert.note!r}: a new note goes with resolve")
-            return alert
-        if alert.state not in sources:
-            raise HTTPException(409, detail=f"alert {alert_id} is {alert.state}: it cannot become {target}")
-        who = "acknowledged" if target == "acknowledged" else "resolved"
-        values = {"state": target, f"{who}_by": principal.name, f"{who}_at": utcnow()}
-        if note is not None:
-            values["note"] = note
-        done = session.execute(update(Alert).where(Alert.id == alert_id, Alert.state.in_(sources))
-                               .values(**values).execution_options(synchronize_session=False))
-        if done.rowcount != 1:
-            session.rollback()
-            continue
-        session.execute(update(Survivor).where(Survivor.id == alert.survivor_id)
-                        .values(status=survivor_status).execution_options(synchronize_session=False))
-        notifier = request.app.state.webhooks
-        if notifier is not None:  # the deliveries commit with the transition, or neither does
-            notifier.enqueue(session, mission, [session.get(Alert, alert_id, populate_existing=True)])
-        session.commit()
-        request.app.state.events.publish("alert", {"id": alert_id, "mission": mission, "state": target,
-                                                   "by": principal.name})
-        return session.get(Alert, alert_id, populate_existing=True)
-    raise HTTPException(409, detail=f"alert {alert_id} changed concurrently; retry")
-
-
-@router.post("/alerts/{alert_id}/ack", response_model=AlertOut, tags=["alerts"], responses=errors(400, 404, 409, 413),
-             summary="Acknowledge an open alert (responder); again without a note or with the same note: "
-                     "a no-op; with a different note: 409")
-def ack_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId, request: Request,
-              body: Annotated[AckBody | None, Body()] = None) -> AlertOut:
-    return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
-                                               "acknowledged", request))
-
-
-@router.post("/alerts/{alert_id}/resolve", response_model=AlertOut, tags=["alerts"],
-             responses=errors(400, 404, 409, 413),
-             summary="Resolve an open or acknowledged alert (responder)")
-def resolve_alert(alert_id: RowId, principal: Responder, session: Db, mission: MissionId, request: Request,
-                  body: Annotated[ResolveBody | None, Body()] = None) -> AlertOut:
-    return AlertOut.model_validate(_transition(session, mission, alert_id, principal, body and body.note,
-                                               "resolved", request))
 
 
 @router.get("/me", response_model=MeOut, tags=["auth"],
