@@ -98,4 +98,11 @@ def looks(ctx: Context) -> Report:
                         "at 2, 73.1 / 91.2 at 4, 72.1 / 89.3 at 8; without the shield 71.3 / 86.1 at 0, 73.1 / 89.2 "
                         "at 1, 72.5 / 89.3 at 2, 70.8 / 89.8 at 4. Weight 1 has the best coverage in both and the "
                         "best sum of the two without the shield (tied with 2 over both).")
+    report.notes.append("A lever measured with the look map and not kept: the survivor reward r_s x 4 (40, with RPR 8 "
+                        "so that a collision still costs 5), seed 0, trained 241 of 500 episodes beside the child's "
+                        "seed 0 on the same training worlds: the training curves stay within half a point of each "
+                        "other on coverage and survivors found in every 25-episode window (episodes 226-241: 73.2 vs "
+                        "72.9 % covered, 86.4 vs 86.4 % found), so it was stopped there. The ground reward map is most "
+                        "of the return (a Q value of about 330 in both), and a larger detection reward does not move "
+                        "where the swarm looks.")
     return report
