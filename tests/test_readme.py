@@ -218,6 +218,7 @@ RUN_BY = {
     "dreus train --scenario": "test_training_block",
     "dreus evaluate --policy": "test_command_line_block",
     "dreus evaluate --checkpoint deploy/models/paper-recipe.pt": "test_shipped_paper_model_block",
+    "dreus evaluate --checkpoint deploy/models/paper-looks.pt": "test_shipped_looks_model_block",
     "dreus experiment NAME": "test_experiment_synopsis",
     "dreus experiment calibrate": "test_experiment_blocks",
 }
@@ -374,6 +375,24 @@ def test_shipped_paper_model_block(tmp_path):
 
     def mean(policy: str, key: str) -> float:
         folder = shell.cwd / "runs" / "recipe" / ("" if policy == "dqn" else policy)
+        return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
+
+    for baseline in ("greedy", "lawnmower"):
+        assert mean("dqn", "coverage_pct") > mean(baseline, "coverage_pct"), baseline
+    assert mean("dqn", "survivors_found_pct") > mean("lawnmower", "survivors_found_pct")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_shipped_looks_model_block(tmp_path):
+    """As written: the look-map swarm with the traffic shield ahead of greedy (given the shield and the
+    same map) and lawnmower on coverage, and of lawnmower on survivors, on the same seeds."""
+    shell = Shell(tmp_path, as_written=True)
+    (command,) = block("dreus evaluate --checkpoint deploy/models/paper-looks.pt").commands
+    shell.run(command + " --out runs/looks")
+
+    def mean(policy: str, key: str) -> float:
+        folder = shell.cwd / "runs" / "looks" / ("" if policy == "dqn" else policy)
         return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
 
     for baseline in ("greedy", "lawnmower"):
