@@ -364,19 +364,26 @@ def test_command_line_block(shell):
     assert (shell.cwd / "deploy" / "mobility" / "fitted.yaml").stat().st_size > 0
 
 
+def fly_shipped_block(tmp_path: Path, first: str):
+    """Run the README block that starts with ``first`` as written; a function of (policy, metric) giving the
+    mean over its episodes."""
+    shell = Shell(tmp_path, as_written=True)
+    (command,) = block(first).commands
+    shell.run(command + " --out runs/shipped")
+
+    def mean(policy: str, key: str) -> float:
+        folder = shell.cwd / "runs" / "shipped" / ("" if policy == "dqn" else policy)
+        return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
+
+    return mean
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_shipped_paper_model_block(tmp_path):
     """As written (the paper preset: the checkpoint is made for it), and what the README says of it:
     ahead of greedy and lawnmower on coverage and of lawnmower on survivors, on the same seeds."""
-    shell = Shell(tmp_path, as_written=True)
-    (command,) = block("dreus evaluate --checkpoint deploy/models/paper-recipe.pt").commands
-    shell.run(command + " --out runs/recipe")
-
-    def mean(policy: str, key: str) -> float:
-        folder = shell.cwd / "runs" / "recipe" / ("" if policy == "dqn" else policy)
-        return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
-
+    mean = fly_shipped_block(tmp_path, "dreus evaluate --checkpoint deploy/models/paper-recipe.pt")
     for baseline in ("greedy", "lawnmower"):
         assert mean("dqn", "coverage_pct") > mean(baseline, "coverage_pct"), baseline
     assert mean("dqn", "survivors_found_pct") > mean("lawnmower", "survivors_found_pct")
@@ -387,14 +394,7 @@ def test_shipped_paper_model_block(tmp_path):
 def test_shipped_looks_model_block(tmp_path):
     """As written: the look-map swarm with the traffic shield ahead of greedy (given the shield and the
     same map) and lawnmower on coverage, and of lawnmower on survivors, on the same seeds."""
-    shell = Shell(tmp_path, as_written=True)
-    (command,) = block("dreus evaluate --checkpoint deploy/models/paper-looks.pt").commands
-    shell.run(command + " --out runs/looks")
-
-    def mean(policy: str, key: str) -> float:
-        folder = shell.cwd / "runs" / "looks" / ("" if policy == "dqn" else policy)
-        return json.loads((folder / "evaluation.json").read_text())["summary"][key]["mean"]
-
+    mean = fly_shipped_block(tmp_path, "dreus evaluate --checkpoint deploy/models/paper-looks.pt")
     for baseline in ("greedy", "lawnmower"):
         assert mean("dqn", "coverage_pct") > mean(baseline, "coverage_pct"), baseline
     assert mean("dqn", "survivors_found_pct") > mean("lawnmower", "survivors_found_pct")
