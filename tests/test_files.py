@@ -18,3 +18,12 @@ def test_a_write_that_fails_leaves_the_old_file_and_no_temp_file(tmp_path):
         a.write_bytes(b"first")
         b.write_bytes(b"second")
     assert target.read_bytes() == b"first" and sorted(p.name for p in target.parent.iterdir()) == ["model.pt"]
+
+
+def test_the_file_gets_its_mode_not_the_temp_files_0600(tmp_path):
+    with atomic_path(tmp_path / "model.pt") as tmp:
+        tmp.write_bytes(b"weights")
+    assert (tmp_path / "model.pt").stat().st_mode & 0o777 == 0o644
+    with atomic_path(tmp_path / "secret", mode=0o600) as tmp:
+        tmp.write_bytes(b"token")
+    assert (tmp_path / "secret").stat().st_mode & 0o777 == 0o600

@@ -16,9 +16,11 @@ from pathlib import Path
 
 
 @contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, mode: int = 0o644) -> Iterator[Path]:
     """A fresh temp path in ``path``'s folder (created if missing) to write to; moved over ``path``
-    when the block ends, removed if the block raises."""
+    when the block ends, removed if the block raises. The file gets ``mode``: ``mkstemp`` makes its
+    temp file 0600, which would leave a model or a state file unreadable to another user (the
+    image's non-root user reading a copied checkpoint)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -28,6 +30,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
