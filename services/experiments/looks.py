@@ -22,10 +22,10 @@ from services.env.config import load_scenario
 from services.experiments import figures
 from services.experiments.base import Context
 from services.experiments.levers import LOOK_WINDOW, kept
-from services.experiments.measure import margin_verdict, spread
 from services.experiments.recipe import TRAFFIC, evaluation_tables
-from services.experiments.report import Claim, Report, pm
+from services.experiments.report import Report
 from services.experiments.swarm import ahead_claims
+from services.experiments.traffic import covers_and_finds_more
 
 LOOKS = {"look_window": LOOK_WINDOW}
 ARMS = {"recipe + traffic shield": {}, "recipe + traffic shield + look map": LOOKS}  # arm -> world overrides
@@ -64,14 +64,9 @@ def looks(ctx: Context) -> Report:
             if len(arms) < len(ARMS):
                 continue
             mine, parent = learned[f"{child}, {which}"], learned[f"{list(ARMS)[0]}, {which}"]
-            verdicts = {key: margin_verdict([e[key] for e in mine], [e[key] for e in parent])
-                        for key in ("coverage_pct", "survivors_found_pct")}
-            report.claims.append(Claim(
+            report.claims.append(covers_and_finds_more(
                 f"(ours) with {n} UAVs the {which} with the look map covers and finds more than without it",
-                ", ".join(f"{k.removesuffix('_pct').replace('_', ' ')}: {pm(spread([e[k] for e in mine]))} vs "
-                          f"{pm(spread([e[k] for e in parent]))}" for k in verdicts),
-                "agrees" if all(v == "agrees" for v in verdicts.values())
-                else "differs" if all(v == "differs" for v in verdicts.values()) else "partly"))
+                mine, parent))
         style = ("-", "--", ":")[size_i % 3]
         for j, arm in enumerate(ARMS):
             if arm not in arms:

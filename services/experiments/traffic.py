@@ -27,6 +27,18 @@ ARMS = ("added at acting time", "learned with")
 FILES = (("swarm", "resume.pt"), ("global model", "model.pt"))  # every UAV's own network; the global one
 
 
+def covers_and_finds_more(claim: str, mine: list[dict], parent: list[dict]) -> Claim:
+    """A variant against the run it changes, on coverage and survivors found (pooled held-out episodes):
+    agrees where both are ahead beyond the spread, differs where neither is."""
+    keys = ("coverage_pct", "survivors_found_pct")
+    verdicts = [margin_verdict([e[k] for e in mine], [e[k] for e in parent]) for k in keys]
+    text = ", ".join(f"{k.removesuffix('_pct').replace('_', ' ')}: {pm(spread([e[k] for e in mine]))} vs "
+                     f"{pm(spread([e[k] for e in parent]))}" for k in keys)
+    verdict = "agrees" if all(v == "agrees" for v in verdicts) else (
+        "differs" if all(v == "differs" for v in verdicts) else "partly")
+    return Claim(claim, text, verdict)
+
+
 def traffic(ctx: Context) -> Report:
     lever = kept(ctx.scale.scenario)
     report = Report("traffic", "The traffic shield: added at acting time or learned with",
@@ -53,16 +65,9 @@ def traffic(ctx: Context) -> Report:
             report.claims.extend(ahead_claims(eps, policies, n, n_surv, f"the recipe's {who}", TRAFFIC))
         for which in ("swarm", "global model"):
             after, during = learned[f"{which}, shield {ARMS[0]}"], learned[f"{which}, shield {ARMS[1]}"]
-            verdicts = {key: margin_verdict([e[key] for e in during], [e[key] for e in after])
-                        for key in ("coverage_pct", "survivors_found_pct")}
-            report.claims.append(Claim(
+            report.claims.append(covers_and_finds_more(
                 f"(ours) with {n} UAVs the {which} that learned with the shield covers more and finds more than the "
-                "one given it at acting time only",
-                ", ".join(f"{k.removesuffix('_pct').replace('_', ' ')}: "
-                          f"{pm(spread([e[k] for e in during]))} vs {pm(spread([e[k] for e in after]))}"
-                          for k in verdicts),
-                "agrees" if all(v == "agrees" for v in verdicts.values())
-                else "differs" if all(v == "differs" for v in verdicts.values()) else "partly"))
+                "one given it at acting time only", during, after))
         style = ("-", "--", ":")[size_i % 3]
         for j, arm in enumerate(ARMS):
             for key, ax in zip(("collisions", "coverage_pct"), axes, strict=True):
