@@ -300,8 +300,8 @@ class World:
             ground = np.empty(A)
             ground[order] = self._cover(below, won_below, t - self.stamp[below], np.arange(A))
         if self.looks is not None:
-            self._update_looks(cells[won & (value >= 0)], z.repeat(count)[won & (value >= 0)],
-                               k[won & (value >= 0)])
+            seen = won & (value >= 0)
+            self._update_looks(cells[seen], z.repeat(count)[seen], k[seen])
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
             return ground, np.zeros(A), roof, roof
