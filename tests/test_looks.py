@@ -62,7 +62,7 @@ def test_without_a_look_window_there_is_no_segment_and_no_map():
     w = empty_world()
     layout = ObsLayout.of(w.cfg)
     assert "looks" not in layout.sizes and w.observe().shape[1] == layout.size
-    with pytest.raises(RuntimeError, match="look_window is 0"):
+    with pytest.raises(RuntimeError, match="look_window and look_reward are 0"):
         w.look_map()
     with_looks = ObsLayout.of(w.cfg.replace(look_window=2))
     assert with_looks.size == layout.size + 25
@@ -113,3 +113,35 @@ def test_greedy_heads_where_the_looks_were_fewest_when_the_reward_map_is_flat():
     assert all(DELTAS[m][1] == 1 for m in moves)  # every seed heads +y
     blind = [GreedyPolicy(cfg, seed=k, look_weight=0.0).act(obs)[0] for k in range(5)]
     assert all(DELTAS[m][1] != 1 for m in blind)  # without the map it goes elsewhere (toward the grid's middle)
+
+
+def test_the_look_reward_pays_each_uav_the_look_map_its_camera_removed():
+    w = empty_world(uavs=2, look_reward=4.0, footprint_slope=0.34)  # 3 x 3 footprints at altitude 3
+    w.place_uavs(np.array([[3, 3, 3], [3, 5, 3]]))  # footprints overlap on row y = 4
+    before = w.look_map()
+    _, rewards, *_, info = w.step(np.array([HOVER, HOVER]))
+    removed = before - w.look_map()
+    paid = info["reward_parts"]["looks"]
+    assert paid.sum() == pytest.approx(4.0 * removed.sum(), rel=1e-5)  # shared cells paid once
+    own = [sum(1.0 - miss(w.cfg, dx, dy, 3) for dx in (-1, 0, 1) for dy in dys) for dys in ((-1, 0, 1), (0, 1))]
+    lone = 4.0 * np.array(own)
+    np.testing.assert_allclose(np.sort(paid), np.sort(lone), rtol=1e-5)  # the other keeps what it won
+    parts = info["reward_parts"]
+    np.testing.assert_allclose(rewards, parts["ground"] + parts["assessment"] + parts["survivor"] + paid
+                               - parts["penalty"])
+    _, _, *_, info = w.step(np.array([HOVER, HOVER]))  # a second look removes less: the map is lower
+    assert info["reward_parts"]["looks"].sum() < paid.sum()
+
+
+def test_without_a_look_reward_nothing_is_paid_and_the_rest_of_the_step_is_unchanged():
+    runs = []
+    for reward in (0.0, 2.0):
+        w = make_world("small", look_window=2, look_reward=reward, seed=4)
+        rng = np.random.default_rng(2)
+        for _ in range(8):
+            obs, rewards, *_, info = w.step(rng.integers(0, 11, w.n_agents))
+        runs.append((obs, rewards, info["reward_parts"]))
+    (obs0, r0, parts0), (obs2, r2, parts2) = runs
+    assert (parts0["looks"] == 0).all() and (parts2["looks"] > 0).any()
+    np.testing.assert_array_equal(obs0, obs2)  # the reward changes what is learned, not the world
+    np.testing.assert_allclose(r2 - parts2["looks"], r0)

@@ -59,6 +59,8 @@ class WorldConfig:
     rpr: float = setting(2.0, 1e-3, 1e6, doc="reward-to-penalty ratio: collision costs r_s / rpr")
     initial_cell_reward: float = setting(10.0, 0.0, 1e6, doc="ground reward map at reset")
     ground_reward_scale: float = setting(0.1, 0.0, 1e6, doc="factor on collected map values")
+    look_reward: float = setting(0.0, 0.0, 1e6, doc="reward per unit of the look map a UAV's camera "
+                                 "removes (the expected share of a survivor its look would detect); 0 = none")
     reacquaintance_s: float = setting(60.0, 0.0, 1e9, doc="a known survivor seen again this long "
                                       "after pays r_s (the world) and updates its record (the database)")
     # camera: half-width of the square footprint = floor(altitude * footprint_slope); the default 1/3

@@ -171,8 +171,9 @@ class World:
         self._stamp_windows = sliding_window_view(self.stamp, (2 * W + 1, 2 * W + 1), axis=(1, 2)
                                                   )[:, q - W:, q - W:]
         self.stamp = self.stamp.ravel()
-        self.looks = None  # the padded look maps, when observed
-        if cfg.look_window:
+        self.looks = None  # the padded look maps, when observed or rewarded
+        self._looked = np.zeros(self.n_agents)  # the look map each UAV removed this step
+        if cfg.look_window or cfg.look_reward:
             self.looks = np.full((E, *geo.ground_shape), -1.0, dtype=np.float32)
             geo.interior_ground(self.looks)[~blocked] = 1.0
             V = cfg.look_window
@@ -215,15 +216,17 @@ class World:
         self.t += 1
 
         ground *= self.cfg.ground_reward_scale
+        looked = self.cfg.look_reward * self._looked if self.cfg.look_reward else np.zeros(self.n_agents)
         penalty = ((kind > 0) + strikes) * self.cfg.collision_penalty
-        rewards = ground + assess + det_reward - penalty
+        rewards = ground + assess + det_reward + looked - penalty
         self.stats.add_step(rewards, kind, strikes, self.survivor_env, detections,
                             self.building_env[ids_assessed])
         self._mark_visited()
         over = self.t >= self.cfg.max_steps
         info = {"t": self.t, "collisions": kind, "strikes": strikes, "detections": detections,
                 "assessed": ids_assessed, "assessed_by": assessed_by,
-                "reward_parts": {"ground": ground, "assessment": assess, "survivor": det_reward, "penalty": penalty}}
+                "reward_parts": {"ground": ground, "assessment": assess, "survivor": det_reward, "looks": looked,
+                                 "penalty": penalty}}
         if over:
             info["metrics"] = self.metrics()
         truncated = np.full(self.n_agents, over)
@@ -301,7 +304,7 @@ class World:
             ground[order] = self._cover(below, won_below, t - self.stamp[below], np.arange(A))
         if self.looks is not None:
             seen = won & (value >= 0)
-            self._update_looks(cells[seen], z.repeat(count)[seen], k[seen])
+            self._looked = self._update_looks(cells[seen], z.repeat(count)[seen], k[seen], uav[seen])
         roof = np.flatnonzero(won & (value < 0))
         if not roof.size:
             return ground, np.zeros(A), roof, roof
@@ -315,12 +318,17 @@ class World:
         rewards = np.asarray(self.cfg.assessment_rewards)[self.severity[bid]]
         return ground, np.bincount(by, weights=rewards, minlength=A), bid, by
 
-    def _update_looks(self, cells: np.ndarray, z: np.ndarray, k: np.ndarray) -> None:
+    def _update_looks(self, cells: np.ndarray, z: np.ndarray, k: np.ndarray, uav: np.ndarray) -> np.ndarray:
         """Multiply the look map of free ground ``cells`` (distinct: one look each) by the chance that
-        the look missed, the camera at altitude ``z`` and the cell at footprint offset ``k``."""
+        the look missed, the camera at altitude ``z`` and the cell at footprint offset ``k``. Returns
+        the map each UAV (``uav`` per cell) removed: what ``look_reward`` pays (else zeros, not computed)."""
         d = np.sqrt(self._foot_h2[k] + z.astype(np.float64) ** 2)
         p = np.minimum(self.cfg.detect_p_max * np.exp(-self.cfg.detect_decay * (d - 1.0)), 1.0)
-        self.looks[cells] *= (1.0 - p).astype(np.float32)
+        before = self.looks[cells]
+        self.looks[cells] = before * (1.0 - p).astype(np.float32)
+        if not self.cfg.look_reward:
+            return self._looked
+        return np.bincount(uav, weights=before * p, minlength=self.n_agents)
 
     def _cover(self, cells: np.ndarray, won: np.ndarray, value: np.ndarray, first: np.ndarray) -> np.ndarray:
         """Cover ground ``cells`` (grouped by UAV, group g starting at ``first[g]``): each free cell's
@@ -419,7 +427,7 @@ class World:
                                   self.pos, self.t, self.value_scale,
                                   summary[0] if self.n_envs == 1 else summary[self.agent_env],
                                   self.pos * self._pos_scale, out=self._obs_buffer,
-                                  look_windows=self._look_windows if self.looks is not None else None)
+                                  look_windows=self._look_windows if self.cfg.look_window else None)
 
     # ------------------------------------------------------------------ per-world views
     def env(self, e: int) -> WorldView:
@@ -458,7 +466,7 @@ class World:
     def look_map(self, e: int = 0) -> np.ndarray:
         """(X, Y) world e's look map: the chance a survivor in each cell is still missed (-1: building)."""
         if self.looks is None:
-            raise RuntimeError("look_map: this world's look_window is 0 (no look map is kept)")
+            raise RuntimeError("look_map: this world's look_window and look_reward are 0 (no look map is kept)")
         return self.geo.interior_ground(self.looks)[e].copy()
 
     def covered_map(self, e: int = 0) -> np.ndarray:
