@@ -169,6 +169,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
         ["experiment", "nope"],
         ["experiment", "detection", "--quick", "--episodes", "3", "4", "5"],
         ["experiment", "rpr", "--seeds", "0"],
+        ["experiment", "looks", "--quick", "--seeds", "2", "1", "1"],  # three counts for two sizes
     ):
         proc = subprocess.run(
             [sys.executable, "-m", "services.cli", *args, "--runs", str(tmp_path)],
@@ -232,3 +233,17 @@ def test_a_verdict_agrees_only_beyond_the_seed_spread():
     assert chain_verdict([[10, 11], [5, 6], [1, 2]]) == "agrees"
     assert chain_verdict([[10, 11], [5, 6], [5.5, 6.5]]) == "partly"
     assert chain_verdict([[1, 2], [5, 6], [9, 10]]) == "differs"
+
+
+def test_seeds_per_swarm_size_train_that_many_runs_at_each_size(tmp_path):
+    from services.experiments.base import Scale
+
+    scale = Scale("tiny", (2, 3), (4,)).override(seeds=(2, 1))
+    assert (scale.seeds_for(2), scale.seeds_for(3)) == (2, 1)
+    assert scale.override(seeds=(4,)).seeds_for(3) == 4  # one count holds for every size
+    assert scale.override(uavs=(5,)).seeds_for(5) == 2  # new sizes: the first size's count
+    paths = run_experiment("looks", tmp_path / "out", tmp_path / "runs", quick=True, seeds=(2, 1))
+    doc = json.loads(paths["json"].read_text())
+    trained = sorted((r["uavs"], r["seed"]) for r in doc["runs"].values())
+    assert trained == [(2, 0), (2, 0), (2, 1), (2, 1), (3, 0)]  # two arms at the first size, the child after
+    assert doc["scale"]["seeds"] == "2, 1"

@@ -26,12 +26,14 @@ EVAL_SEED = 10_000  # evaluation episodes use seeds EVAL_SEED + i, never met in 
 
 @dataclass(frozen=True)
 class Scale:
-    """How big an experiment runs. ``episodes`` has one entry per swarm size (or one for all)."""
+    """How big an experiment runs. ``episodes`` has one entry per swarm size (or one for all), and so
+    may ``seeds_by_size`` (read by ``seeds_for``; the experiments that train one size read ``seeds``)."""
 
     scenario: str
     uavs: tuple[int, ...]
     episodes: tuple[int, ...]
     seeds: int = 1
+    seeds_by_size: tuple[int, ...] = ()  # training seeds per swarm size, where they differ
     eval_episodes: int = 5
     tail: int = 50  # episodes averaged for "where a run ended up"
     values: tuple = ()  # the values an experiment sweeps (RPR, phi, K, ...)
@@ -43,8 +45,14 @@ class Scale:
             raise ConfigError(
                 f"episodes: give one count >= 1, or one per swarm size ({len(self.uavs)}), got {self.episodes}"
             )
-        if self.seeds < 1 or self.eval_episodes < 1:
+        if self.seeds < 1 or self.eval_episodes < 1 or min(self.seeds_by_size, default=1) < 1:
             raise ConfigError("seeds, eval-episodes: must be at least 1")
+        if self.seeds_by_size and len(self.seeds_by_size) != len(self.uavs):
+            raise ConfigError(f"seeds: give one count, or one per swarm size ({len(self.uavs)}), "
+                              f"got {self.seeds_by_size}")
+
+    def seeds_for(self, uavs: int) -> int:
+        return self.seeds_by_size[self.uavs.index(uavs)] if self.seeds_by_size else self.seeds
 
     def episodes_for(self, uavs: int) -> int:
         return self.episodes[0] if len(self.episodes) == 1 else self.episodes[self.uavs.index(uavs)]
@@ -56,7 +64,7 @@ class Scale:
             "scenario": self.scenario,
             "UAVs": sizes,
             "training episodes": eps,
-            "seeds": self.seeds,
+            "seeds": ", ".join(str(s) for s in self.seeds_by_size) or self.seeds,
             "evaluation episodes": f"{self.eval_episodes} (epsilon 0, seeds {EVAL_SEED}+)",
         }
         if self.values:
@@ -67,16 +75,21 @@ class Scale:
         self,
         uavs: tuple[int, ...] | None = None,
         episodes: tuple[int, ...] | None = None,
-        seeds: int | None = None,
+        seeds: tuple[int, ...] | None = None,
         eval_episodes: int | None = None,
     ) -> Scale:
+        """The scale with what is given replaced; ``seeds`` is one count, or one per swarm size."""
         changes = {
             k: v
-            for k, v in (("uavs", uavs), ("episodes", episodes), ("seeds", seeds), ("eval_episodes", eval_episodes))
+            for k, v in (("uavs", uavs), ("episodes", episodes), ("eval_episodes", eval_episodes))
             if v
         }
+        if seeds:
+            changes["seeds"], changes["seeds_by_size"] = seeds[0], (tuple(seeds) if len(seeds) > 1 else ())
         if "uavs" in changes and "episodes" not in changes and len(self.episodes) > 1:
             changes["episodes"] = (max(self.episodes),)
+        if "uavs" in changes and "seeds_by_size" not in changes and self.seeds_by_size:
+            changes["seeds_by_size"] = ()
         scale = dataclasses.replace(self, **changes)
         return dataclasses.replace(scale, tail=max(1, min(scale.tail, min(scale.episodes) // 4 or 1)))
 

@@ -51,7 +51,8 @@ EXPERIMENTS = {
     "levers": (levers.experiment, Scale("paper", (50,), (200,), eval_episodes=5), Scale(**QUICK)),
     "recipe": (recipe.recipe, Scale("paper", (50,), (500,), seeds=3, eval_episodes=5), Scale(**{**QUICK, "seeds": 2})),
     "traffic": (traffic.traffic, Scale("paper", (50,), (500,), seeds=2, eval_episodes=5), Scale(**QUICK)),
-    "looks": (looks.looks, Scale("paper", (50,), (500,), seeds=3, eval_episodes=5), Scale(**QUICK)),
+    "looks": (looks.looks, Scale("paper", (50, 100, 150), (500,), seeds=3, seeds_by_size=(3, 2, 2), eval_episodes=5),
+              Scale(**{**QUICK, "uavs": (2, 3), "seeds_by_size": (2, 1)})),
     "baselines": (swarm.baselines, Scale("paper", (50, 100, 150), (1000,), eval_episodes=5), Scale(**QUICK)),
     "rpr": (sweeps.rpr, Scale(**SMALL, seeds=2, values=(0.5, 1, 2, 5, 10)), Scale(**QUICK, values=(0.5, 2))),
     "improved": (sweeps.improved, Scale(**SMALL, seeds=3), Scale(**{**QUICK, "seeds": 2})),
@@ -75,7 +76,7 @@ def run_experiment(
     quick: bool = False,
     uavs: tuple[int, ...] | None = None,
     episodes: tuple[int, ...] | None = None,
-    seeds: int | None = None,
+    seeds: tuple[int, ...] | None = None,
     eval_episodes: int | None = None,
     threads: int = 1,
     command: str = "",
@@ -106,7 +107,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="a seconds-long smoke test on the tiny preset")
     p.add_argument("--uavs", type=positive_int, nargs="+", help="swarm sizes (default: the experiment's)")
     p.add_argument("--episodes", type=positive_int, nargs="+", help="training episodes: one count, or one per size")
-    p.add_argument("--seeds", type=positive_int, help="training seeds per configuration")
+    p.add_argument("--seeds", type=positive_int, nargs="+",
+                   help="training seeds per configuration: one count, or one per size (looks)")
     p.add_argument("--eval-episodes", type=positive_int, help="epsilon-0 episodes per evaluated policy")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads of each training run")
     p.add_argument("--out", help="report folder (default runs/reports/NAME)")
@@ -126,7 +128,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
             a.quick,
             tuple(a.uavs) if a.uavs else None,
             tuple(a.episodes) if a.episodes else None,
-            a.seeds,
+            tuple(a.seeds) if a.seeds else None,
             a.eval_episodes,
             a.threads,
             command,

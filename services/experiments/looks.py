@@ -42,8 +42,9 @@ def looks(ctx: Context) -> Report:
         learned: dict[str, list[dict]] = {}
         arms = ARMS if size_i == 0 else dict(list(ARMS.items())[1:])
         curves: dict[str, list[list[dict]]] = {arm: [] for arm in arms}
+        seeds = ctx.scale.seeds_for(n)
         for arm, world in arms.items():
-            for seed in range(ctx.scale.seeds):
+            for seed in range(seeds):
                 folder, rows = ctx.train(ctx.config(n, seed, world=world, dqn=dqn))
                 curves[arm].append(rows)
                 for which, file in FILES:
@@ -55,7 +56,7 @@ def looks(ctx: Context) -> Report:
         policies["lawnmower" + TRAFFIC] = ctx.evaluate(n, "lawnmower", traffic=True)
         pairs = [(who, eps, name + TRAFFIC) for who, eps in learned.items() for name in ("greedy", "lawnmower")]
         evaluation_tables(report, n, f"held-out seeds (epsilon 0), every policy with the traffic shield, "
-                          f"{ctx.scale.seeds} training seeds; greedy reads the look map where the row does not "
+                          f"{seeds} training seeds; greedy reads the look map where the row does not "
                           "say otherwise", policies, pairs)
         child = list(ARMS)[1]
         for which, _ in FILES:
@@ -80,7 +81,7 @@ def looks(ctx: Context) -> Report:
         ax.set(xlabel="training episode", ylabel=label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
-    axes[0].set_title(f"training curves, mean of {ctx.scale.seeds} seeds")
+    axes[0].set_title("training curves, mean of the seeds")
     report.figures.append(figures.save(fig, ctx.out / "looks.png"))
     report.notes.append(f"Both arms are the recipe (SRMB-FDRL, FedAvg every 6 episodes, the shield, the survey "
                         f"altitude only) trained and flown with the traffic shield; the child adds look_window "
