@@ -16,6 +16,7 @@ from rich.console import Console
 from services.common.config import ConfigError
 from services.env.config import load_scenario
 from services.env.world import World
+from services.experiments import eval_cache
 from services.experiments.measure import trace_episode
 from services.experiments.runs import ensure_run, finished, read_rows, run_key, train_config
 from services.train.trainer import TrainConfig
@@ -156,13 +157,18 @@ class Context:
     def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None,
                  traffic: bool = False) -> list[dict]:
         """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint),
-        with the traffic shield when ``traffic``."""
+        with the traffic shield when ``traffic``; reused from the store when nothing they depend on
+        changed (``eval_cache``)."""
         cfg = load_scenario(self.scale.scenario, uavs=uavs, **(world or {}))
-        env = World(cfg, seed=EVAL_SEED)
-        agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None, traffic)
-        out = []
-        for i in range(self.scale.eval_episodes):
-            out.append(trace_episode(env, agent, EVAL_SEED + i))
-        self.console.log(f"{self.name}: evaluated {policy}{' + traffic shield' if traffic else ''} on {uavs} UAVs, "
-                         f"{len(out)} episodes")
+        n = self.scale.eval_episodes
+
+        def run() -> list[dict]:
+            env = World(cfg, seed=EVAL_SEED)
+            agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None, traffic)
+            return [trace_episode(env, agent, EVAL_SEED + i) for i in range(n)]
+
+        name = eval_cache.key(cfg, policy, checkpoint, traffic, EVAL_SEED, n)
+        out, reused = eval_cache.cached(self.runs, name, run)
+        self.console.log(f"{self.name}: {'reused the evaluation of' if reused else 'evaluated'} {policy}"
+                         f"{' + traffic shield' if traffic else ''} on {uavs} UAVs, {len(out)} episodes")
         return out
