@@ -101,4 +101,22 @@ def looks(ctx: Context) -> Report:
                         "72.9 % covered, 86.4 vs 86.4 % found), so it was stopped there. The ground reward map is most "
                         "of the return (a Q value of about 330 in both), and a larger detection reward does not move "
                         "where the swarm looks.")
+    report.notes.append("Levers measured on the child and not kept (50 UAVs, seed 0, the same training worlds; "
+                        "held-out figures are the global model's over the 5 held-out episodes, against the child's "
+                        "seed 0 at 78.9 ± 1.4 % covered, 89.1 ± 0.8 % found, 20 collisions): "
+                        "(1) a look reward (`look_reward`, a reward per unit of the look map a camera removes, so "
+                        "that a look pays what it is expected to detect before it detects): at 5, 77.4 ± 1.4 % "
+                        "covered, 88.2 ± 1.7 % found, 28 collisions; at 15, stopped at episode 213 with its training "
+                        "curve 4.7 points behind on coverage and 0.3 ahead on survivors found (episodes 201-213); "
+                        "(2) double DQN: 79.6 ± 0.7 % covered, 88.8 ± 0.8 % found, 18 collisions, a tie; "
+                        "(3) gamma 0.99 (0.95 in the recipe): stopped at episode 94, its training curve 6.6 points "
+                        "behind on coverage and 4.9 on survivors found (episodes 76-94).")
+    report.notes.append("Where the learned swarm is behind (50 UAVs, the child's seed 0 against greedy with the map, "
+                        "held-out episodes 0-2): it finds more slowly in mid-episode and catches up at the end, "
+                        "survivors found 48.0 against 52.4 % at step 100, 63.4 against 68.1 % at step 150, 82.8 "
+                        "against 83.6 % at step 250 and 88.5 against 88.0 % at step 300; it covers less until step "
+                        "about 150 and more after. Every collision of the shielded policies there is a debris strike "
+                        "(a debris cube moving into a UAV's), at the same exposure: 0.27 debris cubes next to a UAV "
+                        "per UAV-step for both the learned swarm and lawnmower (0.28 for greedy); over 2 episodes, "
+                        "23 strikes an episode for the learned swarm against 15.5 for lawnmower.")
     return report
