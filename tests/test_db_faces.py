@@ -6,6 +6,7 @@ own thumbnail function."""
 from __future__ import annotations
 
 import importlib.util
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import cv2
@@ -15,7 +16,7 @@ import pytest
 from browser import console_login, policy
 from conftest import subscribed, wait_for
 from db_fixtures import ADMIN_TOKEN, AUTH, READER_TOKEN, RESPONDER_TOKEN, bearer, serve
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from test_db_service import client, committed, metrics, start_db, stop
 
 from services.common import codec
@@ -23,6 +24,7 @@ from services.db.api import create_app
 from services.db.engine import open_db
 from services.db.ingest import Ingestor, MissionInfo, Write
 from services.db.models import Sighting, SurvivorFace
+from services.db.retention import purge_faces
 from services.perception.thumbnail import face_jpeg
 
 ASSETS = Path(importlib.util.find_spec("ultralytics").submodule_search_locations[0]) / "assets"
@@ -163,6 +165,82 @@ def test_a_bad_face_on_the_bus_is_dropped_and_counted_and_its_sighting_stored(ro
         assert sorted(r.status_code for r in faces.values()) == [200, 404, 404]
         assert next(r for r in faces.values() if r.status_code == 200).content == jpegs[0]
         assert "dropped a sighting's face thumbnail" in (tmp_path / "db.log").read_text()
+        assert db.poll() is None
+    finally:
+        stop(db)
+    assert db.returncode == 0
+
+
+# ---------------------------------------------------------------- retention: faces are personal data
+
+
+def test_the_retention_rule_deletes_the_faces_stored_before_the_cutoff_and_keeps_the_rest(tmp_path, jpegs):
+    engine, sessions = open_db(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    ing = Ingestor(sessions, MissionInfo("m1", 64, 64))
+    ing.apply([Write("sighting", ("uav", "1"), sighting(0, 10.0, jpegs[0], track=3)),
+               Write("sighting", ("uav", "2"), sighting(1, 10.0, jpegs[1], track=1, x=40.0, uav=2))])
+    with sessions() as s:
+        old, new = s.execute(select(SurvivorFace.survivor_id).order_by(SurvivorFace.survivor_id)).scalars().all()
+        stored = s.get(SurvivorFace, new).updated_at
+        s.execute(update(SurvivorFace).where(SurvivorFace.survivor_id == old)
+                  .values(updated_at=datetime.now(UTC) - timedelta(hours=2)))
+        s.commit()
+    assert purge_faces(sessions, 3 * 3600) == 0  # both younger than three hours
+    assert purge_faces(sessions, 3600) == 1  # the one stored two hours ago
+    with sessions() as s:
+        assert s.scalars(select(SurvivorFace.survivor_id)).all() == [new]
+        assert s.scalar(select(func.count()).select_from(Sighting)) == 2  # the sightings stay
+    later = (stored if stored.tzinfo else stored.replace(tzinfo=UTC)) + timedelta(seconds=61)
+    assert purge_faces(sessions, 60, now=later) == 1  # the other one, a minute after it was stored
+    ing.apply([Write("sighting", ("uav", "1"), sighting(2, 20.0, jpegs[0], track=3))])  # seen again with a face
+    with sessions() as s:
+        assert s.get(SurvivorFace, old).write_id == "w2"  # stored afresh
+    engine.dispose()
+
+
+def test_an_admin_deletes_a_face_now_and_nobody_else_may(tmp_path, jpegs):
+    engine, sessions = open_db(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    Ingestor(sessions, MissionInfo("m1", 20, 15)).apply(
+        [Write("sighting", ("perception", "0"), sighting(0, 30.0, jpegs[0], track=4, x=3.0))])
+    with sessions() as s:
+        sid = s.scalar(select(Sighting.survivor_id))
+    with serve(create_app(sessions, "m1", AUTH, cache_s=0)) as url:
+        for token in (READER_TOKEN, RESPONDER_TOKEN):
+            r = httpx.delete(f"{url}/survivors/{sid}/face", headers=bearer(token))
+            assert r.status_code == 403 and "'admin'" in r.json()["detail"]
+        assert httpx.get(f"{url}/survivors/{sid}/face", headers=bearer(RESPONDER_TOKEN)).status_code == 200
+        r = httpx.delete(f"{url}/survivors/{sid}/face", headers=bearer(ADMIN_TOKEN))
+        assert r.status_code == 204 and not r.content
+        r = httpx.get(f"{url}/survivors/{sid}/face", headers=bearer(RESPONDER_TOKEN))
+        assert r.status_code == 404 and "no face seen" in r.json()["detail"]
+        r = httpx.delete(f"{url}/survivors/{sid}/face", headers=bearer(ADMIN_TOKEN))
+        assert r.status_code == 404 and "no face stored" in r.json()["detail"]
+        assert httpx.delete(f"{url}/survivors/999999/face", headers=bearer(ADMIN_TOKEN)).status_code == 404
+        assert httpx.delete(f"{url}/survivors/abc/face", headers=bearer(ADMIN_TOKEN)).status_code == 422
+        assert httpx.get(f"{url}/survivors/{sid}", headers=bearer(READER_TOKEN)).status_code == 200  # still there
+    engine.dispose()
+
+
+def test_db_serve_deletes_faces_past_their_retention_and_counts_them(router, tmp_path, jpegs):
+    """A real `dreus db serve --face-retention-s 1` on a real router: the face is stored, then deleted by the
+    writer's retention check, counted on /metrics and logged; the sighting stays."""
+    tokens = {"DREUS_DB_TOKENS": f"medic:responder:{RESPONDER_TOKEN}"}
+    db, url = start_db(router, "mr", tmp_path / "db.sqlite", tmp_path / "db.log", "--face-retention-s", "1",
+                       "--refresh-s", "0.2", env=tokens)
+    try:
+        with client(router, "mr") as bus:
+            key = bus.keys.sightings("perception", 0)
+            assert subscribed(bus.session, key)
+            bus.publish(key, codec.Sighting(write_id="f1", uav_id=0, tick=1, time_s=1.0, x=2.0, y=2.0,
+                                            confidence=0.8, track_id=0, face_jpeg=jpegs[0]))
+            assert wait_for(lambda: committed(tmp_path / "db.sqlite") == ["f1"], timeout=20)
+        auth = bearer(RESPONDER_TOKEN)
+        sid = httpx.get(f"{url}/survivors", headers=auth).json()["items"][0]["id"]
+        assert wait_for(lambda: metrics(url).get("dreus_db_faces_purged") == 1, timeout=30), metrics(url)
+        assert metrics(url).get("dreus_db_faces_stored") == 1
+        assert httpx.get(f"{url}/survivors/{sid}/face", headers=auth).status_code == 404
+        assert committed(tmp_path / "db.sqlite") == ["f1"]
+        assert "deleted face thumbnails past their retention" in (tmp_path / "db.log").read_text()
         assert db.poll() is None
     finally:
         stop(db)

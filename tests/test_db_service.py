@@ -236,6 +236,7 @@ def test_the_env_reports_cells_and_damage_to_the_real_database(router, tmp_path)
 @pytest.mark.parametrize("args, needle", [
     (["db", "serve", "--db", "nosuch://x", "--no-bus"], "not supported"),
     (["db", "serve", "--db", "sqlite:///x.sqlite", "--no-bus", "--port", "70000"], "port"),
+    (["db", "serve", "--db", "sqlite:///x.sqlite", "--no-bus", "--face-retention-s", "-1"], "face_retention_s"),
     (["router", "--listen", "tcp/127.0.0.1:0", "--swarm-users", "a"], "needs --credentials"),
     (["db", "feed", "--count", "0", "--outbox", "o.sqlite"], "count"),
     (["db", "feed", "--scenario", "tiny", "--size", "13", "--outbox", "o.sqlite"], "size: 13 does not fit"),

@@ -41,6 +41,7 @@ from services.db.models import (
     SurvivorFace,
     Uav,
 )
+from services.db.retention import forget_face
 from services.db.schemas import (
     MAX_ROW_ID,
     BuildingOut,
@@ -88,6 +89,7 @@ Db = Annotated[Session, Depends(get_session)]
 MissionId = Annotated[str, Depends(mission_of)]
 Reader = Annotated[Principal, Depends(require("reader"))]
 Responder = Annotated[Principal, Depends(require("responder"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
 Limit = Annotated[int, Query(ge=1, le=500, description="page size")]
 Offset = Annotated[int, Query(ge=0, le=MAX_ROW_ID, description="rows to skip")]
 #: a row id in a path: bounded by SQLite's INTEGER, so a huge one is a 422, never an OverflowError
@@ -302,6 +304,17 @@ def get_face(survivor_id: RowId, principal: Reader, session: Db, mission: Missio
     return Response(face.jpeg, media_type="image/jpeg", headers={
         "Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
         "X-Face-Time-S": repr(float(face.time_s)), "X-Face-Uav": str(face.uav_id)})
+
+
+@router.delete("/survivors/{survivor_id}/face", status_code=204, response_class=Response, tags=["survivors"],
+               responses=errors(404),
+               summary="Delete a survivor's face thumbnail now (admins only); `--face-retention-s` deletes them by age")
+def delete_face(survivor_id: RowId, principal: Admin, session: Db, mission: MissionId) -> Response:
+    _survivor(session, mission, survivor_id)
+    if not forget_face(session, survivor_id):
+        raise HTTPException(404, detail=f"no face stored for survivor {survivor_id}")
+    session.commit()
+    return Response(status_code=204)
 
 
 @router.get("/survivors/{survivor_id}/sightings", response_model=Page[SightingOut], tags=["survivors"],

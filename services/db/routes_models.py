@@ -20,9 +20,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import load_only
 
 from services.common.memory import release_freed_memory
-from services.db.auth import Principal, require
+from services.db.auth import Principal
 from services.db.models import Model
-from services.db.routes_data import Db
+from services.db.routes_data import Admin, Db
 from services.db.schemas import MAX_ROW_ID, ModelOut, errors
 
 MAX_MODEL_BYTES = 256 * 1024 * 1024
@@ -30,7 +30,6 @@ NAME_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 _RETRIES = 5
 
 router = APIRouter(tags=["models"], responses=errors(401, 403, 422, 503))
-Admin = Annotated[Principal, Depends(require("admin"))]
 ModelName = Annotated[str, Path(pattern=NAME_PATTERN, description="1-64 of A-Z a-z 0-9 _ . -")]
 _META = load_only(Model.name, Model.version, Model.sha256, Model.size, Model.created_at, Model.created_by)
 

@@ -14,14 +14,13 @@ from datetime import datetime
 from typing import Annotated
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from services.db.auth import Principal, require
 from services.db.models import Webhook, WebhookFailed, WebhookLedger, WebhookOutbox
-from services.db.routes_data import Db, RowId
+from services.db.routes_data import Admin, Db, RowId
 from services.db.schemas import errors
 from services.db.webhooks import hook_key
 
@@ -32,7 +31,6 @@ _PORT = r"(6553[0-5]|655[0-2][0-9]|65[0-4][0-9]{2}|6[0-4][0-9]{3}|[1-5][0-9]{4}|
 URL_PATTERN = rf"^https?://[A-Za-z0-9][A-Za-z0-9.-]{{0,252}}(:{_PORT})?(/[!-\"$-~]*)?$"
 
 router = APIRouter(tags=["webhooks"], responses=errors(401, 403, 422, 503))
-Admin = Annotated[Principal, Depends(require("admin"))]
 
 
 def _check_url(url: str) -> str:

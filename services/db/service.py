@@ -35,6 +35,7 @@ from services.db.geo import Georef
 from services.db.http_guard import ConnectionLimits
 from services.db.identify import MatchConfig
 from services.db.ingest import _STATUS, Ingestor, MissionInfo, Write
+from services.db.retention import purge_faces
 from services.db.webhooks import Dispatcher, Notifier, WebhookConfig, sqlite_path
 
 ACK_CHUNK = 1000  # write ids per Ack message
@@ -59,6 +60,8 @@ class DbServiceConfig:
     refresh_s: float = setting(2.0, 0.05, 3600.0, doc="re-score priorities this often")
     announce_s: float = setting(1.0, 0.0, 60.0, doc="tell /events streams what changed at most this often")
     cache_ms: int = setting(500, 0, 60_000, doc="list responses may be this old (0: no cache)")
+    face_retention_s: float = setting(0.0, 0.0, 1e10, doc="delete a face thumbnail this long after it was "
+                                      "stored (faces are personal data; 0: keep them)")
     connections: ConnectionLimits = field(default_factory=ConnectionLimits)  # slow and greedy clients shed
     georef: Georef = field(default_factory=Georef)  # where the grid lies on Earth (the WGS84 exports)
     webhooks: WebhookConfig = field(default_factory=WebhookConfig)  # alert deliveries: timeout and retries
@@ -97,6 +100,7 @@ class DbService:
         self._debris: tuple[int, list[list[int]]] | None = None  # (tick, cells) from the latest Tick
         self._debris_told = -1  # the tick of the debris last announced
         self._alerts_raised = 0  # the ingester's alerts_raised when last looked at
+        self.faces_purged = 0  # face thumbnails deleted by the retention rule
 
     def start(self, bus: Bus | None, mission: str) -> None:
         """With ``bus``: load the mission's state, start the writer, subscribe and serve the queryables.
@@ -209,9 +213,23 @@ class DbService:
                         self._changed.add("survivors")  # priorities re-scored (time since last seen grew)
                     if raised:
                         self._changed.add("alerts")
+                self._purge_faces()
             self._announce()
             if self._stop.is_set() and self.queue.empty():
                 return
+
+    def _purge_faces(self) -> None:
+        if not self.cfg.face_retention_s:
+            return
+        try:
+            n = purge_faces(self.sessions, self.cfg.face_retention_s)
+        except Exception as exc:  # noqa: BLE001 - tried again at the next refresh
+            event(self.log, "face retention purge failed", error=f"{type(exc).__name__}: {exc}")
+            return
+        if n:
+            self.faces_purged += n
+            event(self.log, "deleted face thumbnails past their retention", deleted=n,
+                  retention_s=self.cfg.face_retention_s)
 
     def _note_changes(self, batch: list[Write]) -> None:
         """Remember what an applied batch changed, for the next announcement."""
@@ -319,7 +337,7 @@ class DbService:
 
     def stats(self) -> dict[str, float | int]:
         out: dict[str, float | int] = dict(self.ingest.stats()) if self.ingest else {}
-        out.update(queue_depth=self.queue.qsize(), refused_queue_full=self.refused)
+        out.update(queue_depth=self.queue.qsize(), refused_queue_full=self.refused, faces_purged=self.faces_purged)
         out.update({f"http_refused_{k}": v for k, v in self.http_refused.items()})
         if self.webhooks is not None:
             out.update(self.webhooks.stats())
@@ -436,7 +454,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     option("tokens", metavar="FILE", help="API tokens (YAML); default: DREUS_DB_TOKENS")
     option("cors", nargs="+", type=str, metavar="ORIGIN", help="browser origins allowed (none by default)")
     s.add_argument("--no-bus", action="store_true", help="serve REST only, no ingestion")
-    for name in ("batch_max", "batch_wait_ms", "queue_max", "refresh_s", "announce_s", "cache_ms"):
+    for name in ("batch_max", "batch_wait_ms", "queue_max", "refresh_s", "announce_s", "cache_ms", "face_retention_s"):
         option(name)
     limit = functools.partial(add_field_option, s, ConnectionLimits)
     limit("header_timeout_s", "--header-timeout", metavar="S",
