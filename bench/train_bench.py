@@ -41,10 +41,13 @@ PEER_TARGET = 15.0  # issue 15: at least 15x SB3's agent-steps/s, learning inclu
 log = Console(stderr=True, log_path=False)
 
 
-def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict:
-    """One warm-up episode, then ``episodes`` measured ones; train_step timed by a wrapper."""
-    dqn = DQNConfig(hidden=(64, 64), batch_size=64, train_freq=4)
-    cfg = TrainConfig(scenario=scenario, overrides={"uavs": uavs} if uavs else {}, episodes=episodes + 1,
+def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0, world: dict | None = None,
+          dqn_fields: dict | None = None) -> dict:
+    """One warm-up episode, then ``episodes`` measured ones; train_step timed by a wrapper. ``world`` and
+    ``dqn_fields`` add scenario and DQN fields (the recipe's look map, survey band and traffic shield)."""
+    dqn = DQNConfig(hidden=(64, 64), batch_size=64, train_freq=4, **(dqn_fields or {}))
+    overrides = {**({"uavs": uavs} if uavs else {}), **(world or {})}
+    cfg = TrainConfig(scenario=scenario, overrides=overrides, episodes=episodes + 1,
                       seed=seed, threads=THREADS, dqn=dqn, aggregator=AggregatorConfig(name="fedavg", k=6))
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -100,6 +103,8 @@ def train(scenario: str, uavs: int | None, episodes: int, seed: int = 0) -> dict
     full = {k: float(statistics.median(r[k] for r in full_runs))
             for k in ("agent_steps_per_s", "train_gflops")}
     return {"config": {"scenario": scenario, "uavs": A, "episodes_measured": episodes, "warmup_episodes": 1,
+                       "world": dict(world or {}), "learner": {k: list(v) if isinstance(v, tuple) else v
+                                                              for k, v in (dqn_fields or {}).items()},
                        "threads": THREADS, "hidden": list(dqn.hidden), "batch_size": B,
                        "train_freq": dqn.train_freq, "double": dqn.double, "layer_sizes": sizes,
                        "aggregator": "fedavg, k 6", "includes": "acting, env steps, replay, gradient steps"},
@@ -170,6 +175,14 @@ def peer(obs: int, steps: int) -> dict:
     return run_peer(venv, pins, "stable_baselines3, torch", shared_dir() / "bench" / "peer_sb3.py",
                     ["--obs", str(obs), "--hidden", "64", "64", "--batch", "64", "--train-freq", "4",
                      "--threads", str(THREADS), "--steps", str(steps)], 1800)
+
+
+def recipe(scenario: str) -> tuple[dict, dict]:
+    """The shipped recipe's additions to the paper's method: the look map, the survey altitude only
+    and the traffic shield (``dreus experiment looks``), as world and learner fields."""
+    from services.experiments.levers import LOOK_WINDOW, kept
+
+    return {"look_window": LOOK_WINDOW}, {**kept(scenario).dqn, "traffic": True}
 
 
 def obs_size(scenario: str, uavs: int | None) -> int:
@@ -258,6 +271,13 @@ def summary(report: dict) -> Table:
     table.add_row("process RSS", f"{h['process']['rss_mb']:,.0f} MB",
                   f"peak {h['process']['peak_rss_mb']:,.0f} MB")
     table.add_row("projected paper run", f"{pr['hours']:.2f} h", "projection, not measured: " + pr["formula"])
+    r = report.get("recipe")
+    if r:
+        rp = r.get("peer", {})
+        table.add_row("the recipe (look map, survey band, traffic shield)", f"{r['agent_steps_per_s']:,.0f}",
+                      f"{r['config']['layer_sizes'][0]} inputs; "
+                      + (f"ratio ours/SB3 = {rp['ratio']:.1f} (SB3 at {rp['result']['agent_steps_per_s']:,.0f})"
+                         if "ratio" in rp else "no peer"))
     for name, ok in report["targets"].items():
         table.add_row(f"target {name}", "", {True: "met", False: "NOT met", None: "not measured"}[ok])
     return table
@@ -300,7 +320,13 @@ def main(argv: list[str] | None = None) -> int:
         report["peer"] = bracket(peers, h["agent_steps_per_s"])
         if "error" in report["peer"]:
             log.log(f"[yellow]peer not measured: {report['peer']['error'][:200]}")
+    world, dqn_fields = recipe(scenario)
+    log.log(f"recipe: the same with {world} and {dqn_fields}")
+    r = report["recipe"] = train(scenario, uavs, episodes, world=world, dqn_fields=dqn_fields)
+    if with_peer:  # the peer again, on the recipe's longer observation
+        report["recipe"]["peer"] = bracket([peer(r["config"]["layer_sizes"][0], a.peer_steps)], r["agent_steps_per_s"])
     ratio = report["peer"].get("ratio")
+    recipe_ratio = report["recipe"].get("peer", {}).get("ratio")
     report["targets"] = {
         "agent_steps_per_s >= 25,000": h["agent_steps_per_s"] >= 25_000,
         "agent_steps_per_s >= 25,000 with a full replay": h["full_replay"]["agent_steps_per_s"] >= 25_000,
@@ -309,6 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         "projected paper run < 1 h": seconds < 3600,
         "faster than SB3 (ratio >= 1)": None if ratio is None else ratio >= 1.0,
         f"at least {PEER_TARGET:.0f}x SB3's agent-steps/s": None if ratio is None else ratio >= PEER_TARGET,
+        f"the recipe at least {PEER_TARGET:.0f}x SB3's agent-steps/s":
+            None if recipe_ratio is None else recipe_ratio >= PEER_TARGET,
     }
     report["targets_note"] = ("targets from the issue; in --quick mode they are judged on the small preset "
                               "and mean little")

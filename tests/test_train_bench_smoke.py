@@ -26,4 +26,8 @@ def test_train_bench_quick(tmp_path: Path) -> None:
     assert report["projection"]["seconds"] > 0
     assert report["peer"] == {"skipped": "--quick"}
     assert "replay < 4 GB" in report["targets"]
+    r = report["recipe"]  # the shipped recipe measured beside the paper's method: the look map's inputs too
+    assert r["config"]["world"] == {"look_window": 3} and r["config"]["learner"]["traffic"] is True
+    assert r["config"]["layer_sizes"][0] == h["config"]["layer_sizes"][0] + 49 and r["agent_steps_per_s"] > 0
+    assert sum(e["updates"] for e in r["episodes"] if not e["warmup"]) > 0
     assert (tmp_path / "train.png").stat().st_size > 0
