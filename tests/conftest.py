@@ -20,6 +20,19 @@ from services.env.mobility import load_mobility_params
 from services.env.world import World
 
 
+def skip_unless_required(need: str, reason: str) -> None:
+    """Skip with ``reason``; but fail where the run was told this machine has ``need``.
+
+    ``.ci/run`` installs what the README's claims rest on (PostgreSQL, Chromium, iptables, wrk, a
+    Docker engine) and lists in ``DREUS_REQUIRE`` what it then finds; a test that would skip for one of
+    those fails instead, so a green CI cannot hide a claim that was never exercised."""
+    import os
+
+    if need in os.environ.get("DREUS_REQUIRE", "").split():
+        pytest.fail(f"{reason}; but DREUS_REQUIRE says this machine has {need}", pytrace=False)
+    pytest.skip(reason)
+
+
 def make_world(preset: str = "tiny", seed: int = 0, **overrides) -> World:
     world = World(load_scenario(preset, **overrides), seed=seed)
     world.reset(seed)
@@ -132,14 +145,14 @@ def postgres() -> Iterator[str]:
 
     bindir = _pg_bin()
     if bindir is None:
-        pytest.skip("no PostgreSQL server binaries (initdb) on this machine")
+        skip_unless_required("postgresql", "no PostgreSQL server binaries (initdb) on this machine")
     import tempfile
 
     data = Path(tempfile.mkdtemp(prefix="dreus-pg-"))  # not under pytest's 0700 tmp: the postgres user must reach it
     as_user: list[str] = []
     if os.geteuid() == 0:  # PostgreSQL refuses to run as root
         if shutil.which("runuser") is None:
-            pytest.skip("running as root without runuser: cannot start PostgreSQL")
+            skip_unless_required("postgresql", "running as root without runuser: cannot start PostgreSQL")
         shutil.chown(data, "postgres")
         as_user = ["runuser", "-u", "postgres", "--"]
     with socket.socket() as s:
@@ -181,6 +194,6 @@ def browser(tmp_path):
 
     for found, why in (chromium(), chromedriver()):
         if found is None:
-            pytest.skip(why)
+            skip_unless_required("chromium", why)
     with WebDriver(tmp_path / "profile") as wd:
         yield wd

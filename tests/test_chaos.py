@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import skip_unless_required
 
 from services.chaos.profile import Fault, load_profile
 from services.common.config import ConfigError
@@ -96,7 +97,7 @@ def test_real_packet_loss_in_a_network_namespace(tmp_path) -> None:
 
     ok, why = netns_support()
     if not ok:
-        pytest.skip(f"network namespaces + iptables unavailable here: {why}")
+        skip_unless_required("iptables", f"network namespaces + iptables unavailable here: {why}")
     result, report = chaos(tmp_path, "packet-loss", "--no-baseline", "--episodes", "12")
     run = report["run"]
     assert_all_hold(result, run)

@@ -21,14 +21,22 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from conftest import wait_for
+from conftest import skip_unless_required, wait_for
 
 from services.chaos.netloss import LossyLink, NetnsError, netns_support
 from services.common import codec
 from services.common.bus import Bus, BusConfig
 
 SUPPORTED, WHY = netns_support()
-needs_netns = pytest.mark.skipif(not SUPPORTED, reason=WHY or "supported")
+
+
+@pytest.fixture
+def netns() -> None:
+    if not SUPPORTED:
+        skip_unless_required("iptables", f"network namespaces + iptables unavailable here: {WHY}")
+
+
+needs_netns = pytest.mark.usefixtures("netns")
 KEY = "dreus/chaos/test/lossy"
 
 

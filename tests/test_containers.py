@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import wait_for
+from conftest import skip_unless_required, wait_for
 
 from services.chaos.invariants import writes
 from services.common.bus import Bus, BusConfig
@@ -52,13 +52,13 @@ def run(*argv: str, timeout: float = 120, check: bool = True, env: dict | None =
 
 def engine_or_skip() -> None:
     if shutil.which("docker") is None:
-        pytest.skip("no docker CLI (deploy/docker/engine.sh installs Debian's docker.io as root)")
+        skip_unless_required("docker", "no docker CLI (deploy/docker/engine.sh installs Debian's docker.io as root)")
     for argv, what in ((["docker", "info"], "no Docker engine answers"),
                        (["docker", "compose", "version"], "no docker compose plugin")):
         result = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         if result.returncode != 0:
             reason = (result.stderr.strip().splitlines() or [""])[-1]
-            pytest.skip(f"{what} (run deploy/docker/engine.sh as root): {reason}")
+            skip_unless_required("docker", f"{what} (run deploy/docker/engine.sh as root): {reason}")
 
 
 def base_image() -> tuple[str, float | None]:

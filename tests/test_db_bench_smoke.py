@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
+from conftest import skip_unless_required
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,7 @@ def test_db_bench_quick(tmp_path: Path) -> None:
     assert (tmp_path / "db.png").stat().st_size > 10_000
     if shutil.which("wrk") is None:  # .ci/run installs it; by hand: apt-get install wrk
         assert all("skipped" in run_ for run_ in report["rest"].values())
-        pytest.skip("the REST half needs wrk (apt-get install wrk); the ingest half was checked")
+        skip_unless_required("wrk", "the REST half needs wrk (apt-get install wrk); the ingest half was checked")
     assert report["rest"]
     for run_ in report["rest"].values():
         assert run_["requests"] > 0 and run_["p99_ms"] >= run_["p50_ms"] > 0 and run_["non2xx"] == 0, run_

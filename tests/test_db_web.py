@@ -7,6 +7,7 @@ from urllib.parse import urljoin, urlsplit
 import httpx
 import pytest
 from browser import PageRefs, chromium, dump_dom, policy
+from conftest import skip_unless_required
 from db_fixtures import AUTH, READER_TOKEN, bearer, populate, serve
 
 from services.db.api import create_app
@@ -87,7 +88,7 @@ def test_openapi_declares_the_bearer_scheme_the_authorize_button_uses(server):
 def test_docs_renders_the_routes_in_chromium_with_the_network_cut_off(server, tmp_path):
     exe, why = chromium()
     if exe is None:
-        pytest.skip(why)
+        skip_unless_required("chromium", why)
     dom, log = dump_dom(server + "/docs", tmp_path / "profile")
     for path in ("/survivors", "/alerts/{alert_id}/ack", "/coverage", "/healthz"):
         assert f'data-path="{path}"' in dom, path  # Swagger UI ran and drew the operations from openapi.json
