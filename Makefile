@@ -24,9 +24,14 @@ run: install
 		--out $(OUT) --picture
 	$(BIN)/dreus up --scenario small --episodes 2 --checkpoint deploy/models/small-fedavg.pt --out $(OUT)/up
 
+# the tests run in a random order (pytest-randomly); `make test TEST_SEED=N` replays the order of a run
+ifeq ($(TEST_SEED),)
+TEST_SEED := $(shell $(PY) -c "import random; print(random.randrange(1, 10**6))")
+endif
 test: install
-	$(BIN)/python -m pytest -q -rs -n 2 --durations=10 -m "not chaos and not containers"
-	$(BIN)/python -m pytest -q -rs --durations=5 -m chaos  # alone on the machine: restart times are measured
+	@echo "test order: --randomly-seed=$(TEST_SEED) (replay it with make test TEST_SEED=$(TEST_SEED))"
+	$(BIN)/python -m pytest -q -rs -n 2 --durations=10 --randomly-seed=$(TEST_SEED) -m "not chaos and not containers"
+	$(BIN)/python -m pytest -q -rs --durations=5 --randomly-seed=$(TEST_SEED) -m chaos  # alone: restart times are measured
 
 ## test-containers: the swarm built and run by a real Docker engine (tests/test_containers.py; .ci/run runs it
 ## after the rest, with deploy/docker/engine.sh first); skips with the reason where no engine answers
