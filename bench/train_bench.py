@@ -205,8 +205,9 @@ def bracket(peers: list[dict], ours: float) -> dict:
             "result": {**done[-1], "agent_steps_per_s": mean}, "runs": rates,
             "ratio": ours / mean, "ratio_range": [ours / max(rates), ours / min(rates)],
             "ratio_note": "ours (150 agents, real env, learning) / SB3 (1 agent, stub env, learning) "
-                          "agent-steps/s, same MLP, B and train_freq; SB3 run before and after ours, "
-                          "its rate the mean of the two"}
+                          "agent-steps/s, same MLP, B and train_freq; "
+                          + ("SB3 run before and after ours, its rate the mean of the two" if len(rates) > 1
+                             else "SB3 run once, right after ours")}
 
 
 def plot(report: dict, path: Path) -> None:

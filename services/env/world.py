@@ -216,7 +216,7 @@ class World:
         self.t += 1
 
         ground *= self.cfg.ground_reward_scale
-        looked = self.cfg.look_reward * self._looked if self.cfg.look_reward else np.zeros(self.n_agents)
+        looked = self.cfg.look_reward * self._looked  # zeros without a look reward
         penalty = ((kind > 0) + strikes) * self.cfg.collision_penalty
         rewards = ground + assess + det_reward + looked - penalty
         self.stats.add_step(rewards, kind, strikes, self.survivor_env, detections,
