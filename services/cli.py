@@ -196,7 +196,8 @@ def _train_parser(tr: argparse.ArgumentParser) -> None:
     for name, text in (("phi", ""), ("phi_every", ""), ("sigma", ""), ("lr", "Adam's learning rate"),
                        ("gamma", "discount"), ("batch_size", "samples per gradient step"),
                        ("train_freq", "environment steps between gradient steps"), ("target_update", ""),
-                       ("eps_decay_steps", ""), ("buffer_size", ""), ("srmb_size", "")):
+                       ("eps_decay_steps", ""), ("buffer_size", ""), ("srmb_size", ""),
+                       ("n_step", "n-step returns: each target sums the next n rewards (1: one-step)")):
         add_field_option(tr, DQNConfig, name, help=text)
     tr.add_argument("--hidden", type=int, nargs="+", default=list(DQNConfig.hidden),
                     help=f"hidden layer widths (default {' '.join(map(str, DQNConfig.hidden))})")

@@ -82,7 +82,7 @@ def run_key(cfg: TrainConfig) -> str:
     for volatile in ("threads", "checkpoint_every"):
         doc.pop(volatile)
     # a learner field added after runs were stored is left out at its default: those runs keep their keys
-    for added, default in (("traffic", False),):
+    for added, default in (("traffic", False), ("n_step", 1)):
         if doc["dqn"].get(added) == default:
             doc["dqn"].pop(added)
     digest = hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:8]

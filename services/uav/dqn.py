@@ -24,6 +24,7 @@ from services.common.actions import N_ACTIONS
 from services.common.config import check, setting
 from services.env.observe import ObsLayout, forbidden_moves
 from services.uav import qnet
+from services.uav.nstep import NStep
 from services.uav.replay import Replay, SignificanceSorter
 from services.uav.traffic import contested_moves
 from services.uav.unstick import Unstick
@@ -57,6 +58,7 @@ class DQNConfig:
     common_init: bool = True  # every agent starts from one network (the paper's global model at episode 0)
     altitude_band: tuple = ()  # (lo, hi): head for the band, then stay in it (the camera's survey band)
     traffic: bool = False  # the traffic shield while acting (services/uav/traffic.py); not in the targets
+    n_step: int = setting(1, 1, 100, doc="n-step returns (services/uav/nstep.py); 1 = the paper's one-step target")
 
     def __post_init__(self) -> None:
         check(self)
@@ -103,6 +105,7 @@ class BatchedDQN:
         self.sigma = cfg.sigma if cfg.srmb else 0.0
         self.sorter = SignificanceSorter(layout, size_z, cfg.phi)
         self.unstick = Unstick(layout, self.generator)
+        self.nstep = NStep(cfg.n_step, cfg.gamma) if cfg.n_step > 1 else None
         self.steps = 0  # environment steps seen
         self.updates = 0  # gradient steps taken
         self.experience = torch.zeros(n_agents)  # transitions seen per agent (FedAvg weights)
@@ -153,9 +156,15 @@ class BatchedDQN:
     # ------------------------------------------------------------------ learning
     def observe(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor, done: Tensor,
                 encounter: Tensor) -> dict[str, float]:
-        """Store one transition per agent, then train if it is time. Returns training stats."""
-        significant = self.sorter.significant(obs, encounter) if self.cfg.srmb else torch.zeros_like(encounter)
-        self.replay.add(significant, obs, action, reward, next_obs, done)
+        """Store one transition per agent (with ``n_step``, the n-step one that ends here), then train if
+        it is time. Returns training stats."""
+        stored = (obs, action, reward, next_obs, done, encounter)
+        if self.nstep is not None:
+            stored = self.nstep.push(*stored)
+        if stored is not None:
+            obs, action, reward, next_obs, done, encounter = stored
+            significant = self.sorter.significant(obs, encounter) if self.cfg.srmb else torch.zeros_like(encounter)
+            self.replay.add(significant, obs, action, reward, next_obs, done)
         self.experience += 1
         self.steps += 1
         stats = {}
@@ -169,6 +178,8 @@ class BatchedDQN:
         """The end-of-episode training pass, and phi raised on schedule."""
         stats = {}
         self.unstick.reset()
+        if self.nstep is not None:
+            self.nstep.reset()
         for _ in range(self.cfg.episode_updates if self.local_training else 0):
             stats = self.train_step()
         if self.cfg.phi_every and (episode + 1) % self.cfg.phi_every == 0:
@@ -205,7 +216,7 @@ class BatchedDQN:
         obs, action, reward, next_obs, done, from_srmb = self.replay.sample(c.batch_size, self.sigma, self.generator)
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
-            y = reward + c.gamma * (~done) * self.next_values(next_obs)
+            y = reward + c.gamma ** c.n_step * (~done) * self.next_values(next_obs)
         per_agent = torch.nn.functional.huber_loss(q, y, reduction="none", delta=c.huber_delta).mean(dim=1)
         return per_agent, live, q, from_srmb
 
