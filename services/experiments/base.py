@@ -107,6 +107,7 @@ class Context:
     threads: int = 1
     quick: bool = False
     console: Console = field(default_factory=Console)
+    archive: Path | None = None  # finished runs restored from and saved to (services.experiments.archive)
     used: dict = field(default_factory=dict)  # run key -> episode rows of every training run asked for
     described: dict = field(default_factory=dict)  # run key -> what it trained (method, seed, world)
 
@@ -138,13 +139,13 @@ class Context:
 
     def train(self, cfg: TrainConfig) -> tuple[Path, list[dict]]:
         """The run of ``cfg`` (trained now unless the store has it) and its episode rows."""
-        reused = finished(cfg, self.runs)
+        reused = finished(cfg, self.runs, self.archive)
         self.console.log(
             f"[bold]{self.name}[/]: {'reusing the finished' if reused else 'training the'} run of "
             f"{cfg.world_config().uavs} UAVs, {cfg.aggregator.name} k {cfg.aggregator.k}, seed {cfg.seed}, "
             f"{cfg.episodes} episodes ({run_key(cfg)})"
         )
-        folder = ensure_run(cfg, self.runs, self.console)
+        folder = ensure_run(cfg, self.runs, self.console, self.archive)
         rows = read_rows(folder)[: cfg.episodes]
         self.used[folder.name] = rows
         d, a = cfg.dqn, cfg.aggregator
@@ -159,6 +160,9 @@ class Context:
         """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint),
         with the traffic shield when ``traffic``; reused from the store when nothing they depend on
         changed (``eval_cache``)."""
+        if checkpoint is not None and not Path(checkpoint).exists():
+            raise ConfigError(f"{checkpoint}: not in the run store (a run restored from the archive keeps its "
+                              "global model, not resume.pt): delete the run's folder there to train it again")
         cfg = load_scenario(self.scale.scenario, uavs=uavs, **(world or {}))
         n = self.scale.eval_episodes
 

@@ -21,6 +21,7 @@ from services.common.config import ConfigError, positive_int
 from services.env.config import DISASTERS
 from services.experiments import algorithms, calibrate, levers, looks, recipe, swarm, sweeps, traffic
 from services.experiments import report as rep
+from services.experiments.archive import ARCHIVE
 from services.experiments.base import Context, Scale
 
 SMALL = dict(scenario="small", uavs=(10,), episodes=(200,), eval_episodes=5, tail=50)
@@ -81,14 +82,17 @@ def run_experiment(
     threads: int = 1,
     command: str = "",
     console: Console | None = None,
+    archive: Path | None = None,
 ) -> dict[str, Path]:
-    """Run one experiment and write its report into ``out``; the written files."""
+    """Run one experiment and write its report into ``out``; the written files. With ``archive``,
+    finished runs are restored from it and new ones saved to it (``services.experiments.archive``)."""
     if name not in EXPERIMENTS:
         raise ConfigError(f"experiment: unknown {name!r} (known: {', '.join(EXPERIMENTS)})")
     func, full, small = EXPERIMENTS[name]
     scale = (small if quick else full).override(uavs, episodes, seeds, eval_episodes)
     console = console or Console()
-    ctx = Context(name, scale, Path(out), Path(runs), command or f"dreus experiment {name}", threads, quick, console)
+    ctx = Context(name, scale, Path(out), Path(runs), command or f"dreus experiment {name}", threads, quick, console,
+                  archive=Path(archive) if archive else None)
     t0 = time.perf_counter()
     report = func(ctx)
     report.episodes, report.runs = ctx.used, ctx.described
@@ -113,6 +117,10 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads of each training run")
     p.add_argument("--out", help="report folder (default runs/reports/NAME)")
     p.add_argument("--runs", default="runs/experiments", help="the store of training runs (shared, resumable)")
+    p.add_argument("--archive", default=str(ARCHIVE),
+                   help="where finished runs are kept in the repository (config, rows, global model) and restored "
+                        "from; default docs/results/runs (not with --quick)")
+    p.add_argument("--no-archive", action="store_true", help="neither restore runs from the archive nor save them")
 
     def run(a: argparse.Namespace) -> int:
         console = Console(width=None if sys.stdout.isatty() else 120)
@@ -133,6 +141,7 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
             a.threads,
             command,
             console,
+            None if a.quick or a.no_archive else Path(a.archive),
         )
         sections = paths["md"].read_text().split("## ", 2)
         if len(sections) > 1:  # the claims table, as text: no image links, no rich markup in it

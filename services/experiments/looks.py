@@ -20,6 +20,7 @@ import numpy as np
 
 from services.env.config import load_scenario
 from services.experiments import figures
+from services.experiments.archive import has_swarm
 from services.experiments.base import Context
 from services.experiments.levers import LOOK_WINDOW, kept
 from services.experiments.recipe import TRAFFIC, evaluation_tables
@@ -37,6 +38,7 @@ def looks(ctx: Context) -> Report:
     report = Report("looks", "The look map: how well the cameras saw, beside where the UAVs have been",
                     "(none: ours, beyond the paper)", ctx.scale.describe(), ctx.command)
     fig, axes = figures.figure(2)
+    left_out: set[str] = set()  # arms whose runs came from the archive, without the swarm's own networks
     for size_i, n in enumerate(ctx.scale.uavs):
         n_surv = max(1, load_scenario(ctx.scale.scenario, uavs=n).survivors)
         learned: dict[str, list[dict]] = {}
@@ -44,10 +46,13 @@ def looks(ctx: Context) -> Report:
         curves: dict[str, list[list[dict]]] = {arm: [] for arm in arms}
         seeds = ctx.scale.seeds_for(n)
         for arm, world in arms.items():
-            for seed in range(seeds):
-                folder, rows = ctx.train(ctx.config(n, seed, world=world, dqn=dqn))
-                curves[arm].append(rows)
-                for which, file in FILES:
+            runs = [ctx.train(ctx.config(n, seed, world=world, dqn=dqn)) for seed in range(seeds)]
+            curves[arm] = [rows for _, rows in runs]
+            swarm = all(has_swarm(folder) for folder, _ in runs)
+            if not swarm:
+                left_out.add(f"{arm} at {n} UAVs")
+            for which, file in FILES if swarm else FILES[1:]:
+                for folder, _ in runs:
                     learned.setdefault(f"{arm}, {which}", []).extend(
                         ctx.evaluate(n, "dqn", folder / file, world=world, traffic=True))
         policies = dict(learned)
@@ -60,9 +65,11 @@ def looks(ctx: Context) -> Report:
                           "say otherwise", policies, pairs)
         child = list(ARMS)[1]
         for which, _ in FILES:
+            if f"{child}, {which}" not in learned:
+                continue
             report.claims.extend(ahead_claims(learned[f"{child}, {which}"], policies, n, n_surv,
                                               f"the {which} with the look map", TRAFFIC))
-            if len(arms) < len(ARMS):
+            if len(arms) < len(ARMS) or f"{list(ARMS)[0]}, {which}" not in learned:
                 continue
             mine, parent = learned[f"{child}, {which}"], learned[f"{list(ARMS)[0]}, {which}"]
             report.claims.append(covers_and_finds_more(
@@ -83,6 +90,10 @@ def looks(ctx: Context) -> Report:
         ax.legend(fontsize=6)
     axes[0].set_title("training curves, mean of the seeds")
     report.figures.append(figures.save(fig, ctx.out / "looks.png"))
+    if left_out:
+        report.notes.append("No swarm rows (each UAV its own network) for " + ", ".join(sorted(left_out)) + ": those "
+                            "runs were restored from the run archive (`docs/results/runs`), which keeps the global "
+                            "model and the episode rows but not the swarm's networks (`resume.pt`).")
     report.notes.append(f"Both arms are the recipe (SRMB-FDRL, FedAvg every 6 episodes, the shield, the survey "
                         f"altitude only) trained and flown with the traffic shield; the child adds look_window "
                         f"{LOOK_WINDOW} (a {2 * LOOK_WINDOW + 1} x {2 * LOOK_WINDOW + 1} window of the look map). "

@@ -20,6 +20,7 @@ import torch
 from rich.console import Console
 
 from services.aggregator.federated import AggregatorConfig
+from services.experiments.archive import restore, save
 from services.train.trainer import TrainConfig, Trainer
 from services.uav.dqn import DQNConfig
 
@@ -126,13 +127,17 @@ def _finished(folder: Path, cfg: TrainConfig) -> bool:
     return len(read_rows(folder)) >= cfg.episodes and (folder / "model.pt").exists()
 
 
-def finished(cfg: TrainConfig, root: Path) -> bool:
-    """Whether the store under ``root`` already holds a finished run of ``cfg`` (nothing to train)."""
-    return _finished(Path(root) / run_key(cfg), cfg)
+def finished(cfg: TrainConfig, root: Path, archive: Path | None = None) -> bool:
+    """Whether the store under ``root`` (or the ``archive``) already holds a finished run of ``cfg``
+    (nothing to train)."""
+    key = run_key(cfg)
+    return _finished(Path(root) / key, cfg) or bool(archive and (Path(archive) / key / "model.pt").exists())
 
 
-def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None) -> Path:
-    """The folder of a finished run of ``cfg`` under ``root``: reused, resumed or trained from scratch.
+def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None, archive: Path | None = None) -> Path:
+    """The folder of a finished run of ``cfg`` under ``root``: reused, restored from ``archive``
+    (``services.experiments.archive``), resumed or trained from scratch; a run trained here is
+    archived there too.
 
     A lock on the folder (``flock``, released by the kernel if the process dies) lets several
     experiments share one store: a second process that needs the same run waits for it.
@@ -143,8 +148,11 @@ def ensure_run(cfg: TrainConfig, root: Path, console: Console | None = None) -> 
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not _finished(folder, cfg):
+        if not _finished(folder, cfg) and not (archive and restore(folder.name, root, archive)
+                                               and _finished(folder, cfg)):
             _train(cfg, folder, console)
+            if archive:
+                save(folder, archive)
     return folder
 
 
