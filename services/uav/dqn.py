@@ -101,7 +101,11 @@ class BatchedDQN:
         self.optimizer = torch.optim.Adam(self.params.values(), lr=cfg.lr, fused=True)
         # without the SRMB the regular buffer gets the SRMB's memory too, so both variants hold as much
         regular, srmb = (cfg.buffer_size, cfg.srmb_size) if cfg.srmb else (cfg.buffer_size + cfg.srmb_size, 1)
-        self.replay = Replay(n_agents, regular, srmb, layout.size, getattr(torch, cfg.replay_dtype))
+        # the forbidden moves of each next state are kept with it: computed once, not at every draw
+        masked = cfg.shield or bool(cfg.altitude_band)
+        self.replay = Replay(n_agents, regular, srmb, layout.size, getattr(torch, cfg.replay_dtype),
+                             mask_width=N_ACTIONS if masked else 0)
+        self._next_blocked: tuple[Tensor, Tensor] | None = None  # (the last next_obs seen, its mask)
         self.sigma = cfg.sigma if cfg.srmb else 0.0
         self.sorter = SignificanceSorter(layout, size_z, cfg.phi)
         self.unstick = Unstick(layout, self.generator)
@@ -140,7 +144,9 @@ class BatchedDQN:
         """
         eps = self.epsilon if epsilon is None else epsilon
         q = qnet.forward(self.params, obs.unsqueeze(1)).squeeze(1)
-        blocked = self.blocked(obs)
+        cached = self._next_blocked
+        # the trainer acts on the very tensor it passed to observe() as next_obs: its mask is known
+        blocked = cached[1] if cached is not None and cached[0] is obs else self.blocked(obs)
         if self.cfg.traffic:  # acting only: a target's next state is judged without the others' positions
             blocked = self._traffic(obs) if blocked is None else blocked | self._traffic(obs)
         greedy = q.argmax(dim=1) if blocked is None else self.unstick.greedy(q, obs, blocked)
@@ -158,13 +164,15 @@ class BatchedDQN:
                 encounter: Tensor) -> dict[str, float]:
         """Store one transition per agent (with ``n_step``, the n-step one that ends here), then train if
         it is time. Returns training stats."""
+        next_blocked = self.blocked(next_obs)
+        self._next_blocked = None if next_blocked is None else (next_obs, next_blocked)
         stored = (obs, action, reward, next_obs, done, encounter)
         if self.nstep is not None:
-            stored = self.nstep.push(*stored)
+            stored = self.nstep.push(*stored)  # an n-step transition ends at this next_obs too
         if stored is not None:
             obs, action, reward, next_obs, done, encounter = stored
             significant = self.sorter.significant(obs, encounter) if self.cfg.srmb else torch.zeros_like(encounter)
-            self.replay.add(significant, obs, action, reward, next_obs, done)
+            self.replay.add(significant, obs, action, reward, next_obs, done, next_blocked)
         self.experience += 1
         self.steps += 1
         stats = {}
@@ -192,12 +200,14 @@ class BatchedDQN:
                 self.target[k].copy_(v)
 
     @torch.no_grad()
-    def next_values(self, next_obs: Tensor) -> Tensor:
+    def next_values(self, next_obs: Tensor, blocked: Tensor | None = None) -> Tensor:
         """The bootstrap value [A, B] of next states [A, B, D]: the target network's value of the move
         the policy would take there, so with the shield (or a band) the max is over allowed moves
-        only (Double DQN: the online network picks the move, the target values it)."""
+        only (Double DQN: the online network picks the move, the target values it). ``blocked``: the
+        next states' forbidden moves where they are known (the replay keeps them), else computed."""
         next_target = qnet.forward(self.target, next_obs)
-        blocked = self.blocked(next_obs)
+        if blocked is None:
+            blocked = self.blocked(next_obs)
         if blocked is not None:  # the value of the next state is that of a move it would take
             next_target = next_target.masked_fill(blocked, -torch.inf)
         if not self.cfg.double:
@@ -213,10 +223,11 @@ class BatchedDQN:
         live = self.replay.ready(c.batch_size)
         if not live.any():
             return None
-        obs, action, reward, next_obs, done, from_srmb = self.replay.sample(c.batch_size, self.sigma, self.generator)
+        obs, action, reward, next_obs, done, from_srmb, next_blocked = self.replay.sample_with_masks(
+            c.batch_size, self.sigma, self.generator)
         q = qnet.forward(self.params, obs).gather(2, action.unsqueeze(2)).squeeze(2)
         with torch.no_grad():
-            y = reward + c.gamma ** c.n_step * (~done) * self.next_values(next_obs)
+            y = reward + c.gamma ** c.n_step * (~done) * self.next_values(next_obs, next_blocked)
         per_agent = torch.nn.functional.huber_loss(q, y, reduction="none", delta=c.huber_delta).mean(dim=1)
         return per_agent, live, q, from_srmb
 
@@ -292,3 +303,5 @@ class BatchedDQN:
         self.sorter.phi = state["phi"]
         if "replay" in state:
             self.replay.load_state(state["replay"])
+            if self.replay.next_blocked is not None and "next_blocked" not in state["replay"]:
+                self.replay.next_blocked = self.blocked(self.replay.next_obs)  # saved before masks were kept

@@ -40,13 +40,16 @@ class Replay:
     """
 
     def __init__(self, n_agents: int, regular: int, srmb: int, obs_dim: int,
-                 dtype: torch.dtype = torch.float32) -> None:
+                 dtype: torch.dtype = torch.float32, mask_width: int = 0) -> None:
+        """``mask_width`` > 0 also keeps, per transition, the moves forbidden in its next state (the
+        learner computes them once, when the transition arrives, instead of at every draw)."""
         self.n_agents, self.regular_capacity, self.srmb_capacity = n_agents, regular, srmb
         slots = regular + srmb
         self.pair = _store(n_agents, slots, 2 * obs_dim, dtype).view(n_agents, slots, 2, obs_dim)
         self.action = torch.zeros(n_agents, slots, dtype=torch.int64)
         self.reward = torch.zeros(n_agents, slots)
         self.done = torch.zeros(n_agents, slots, dtype=torch.bool)
+        self.next_blocked = torch.zeros(n_agents, slots, mask_width, dtype=torch.bool) if mask_width else None
         self.regular_size = torch.zeros(n_agents, dtype=torch.int64)
         self.srmb_size = torch.zeros(n_agents, dtype=torch.int64)
         self._regular_head = torch.zeros(n_agents, dtype=torch.int64)
@@ -54,8 +57,9 @@ class Replay:
         self._row = torch.arange(n_agents) * slots
 
     def add(self, significant: Tensor, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor,
-            done: Tensor) -> None:
-        """One transition per agent: into its SRMB where ``significant``, else its regular buffer."""
+            done: Tensor, next_blocked: Tensor | None = None) -> None:
+        """One transition per agent: into its SRMB where ``significant``, else its regular buffer;
+        ``next_blocked`` [A, mask_width] is required when the store keeps masks."""
         slot = torch.where(significant, self.regular_capacity + self._srmb_head, self._regular_head)
         flat = self._row + slot
         pair = torch.stack([obs, next_obs], dim=1).to(self.pair.dtype)  # [A, 2, D]
@@ -63,6 +67,8 @@ class Replay:
         self.action.view(-1).index_copy_(0, flat, action)
         self.reward.view(-1).index_copy_(0, flat, reward)
         self.done.view(-1).index_copy_(0, flat, done)
+        if self.next_blocked is not None:
+            self.next_blocked.view(-1, self.next_blocked.shape[2]).index_copy_(0, flat, next_blocked)
         s = significant.long()
         self._srmb_head = (self._srmb_head + s) % self.srmb_capacity
         self._regular_head = (self._regular_head + 1 - s) % self.regular_capacity
@@ -75,6 +81,11 @@ class Replay:
 
     def sample(self, batch: int, sigma: float, generator: torch.Generator) -> tuple[Tensor, ...]:
         """(obs, action, reward, next_obs, done, from_srmb) for every agent, [A, B, ...] each."""
+        return self.sample_with_masks(batch, sigma, generator)[:6]
+
+    def sample_with_masks(self, batch: int, sigma: float, generator: torch.Generator) -> tuple[Tensor, ...]:
+        """``sample``'s six, then the drawn transitions' ``next_blocked`` [A, B, W] (None when the
+        store keeps no masks)."""
         from_srmb, i_regular, i_srmb = sample_indices(self.regular_size, self.srmb_size, batch, sigma,
                                                       generator)
         flat = (self._row.unsqueeze(1) + torch.where(from_srmb, self.regular_capacity + i_srmb, i_regular))
@@ -83,8 +94,9 @@ class Replay:
         take = lambda t: t.view(-1, *t.shape[2:]).index_select(0, flat)  # noqa: E731
         pair = take(self.pair).view(A, batch, 2, -1).float()
         obs, next_obs = pair[:, :, 0], pair[:, :, 1]  # strided views: baddbmm reads them as they are
+        masks = None if self.next_blocked is None else take(self.next_blocked).view(A, batch, -1)
         return (obs, take(self.action).view(A, batch),
-                take(self.reward).view(A, batch), next_obs, take(self.done).view(A, batch), from_srmb)
+                take(self.reward).view(A, batch), next_obs, take(self.done).view(A, batch), from_srmb, masks)
 
     @property
     def obs(self) -> Tensor:
