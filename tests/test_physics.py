@@ -11,7 +11,7 @@ import pytest
 from services.physics.config import PhysicsConfig
 from services.physics.control import Cascade, Quintic, ViaQuintic
 from services.physics.disturbance import dryden_low_altitude
-from services.physics.quadrotor import IRIS
+from services.physics.quadrotor import HUMMINGBIRD, IRIS
 from services.physics.seam import Layout, cube_centres, cubes_of
 
 pytest.importorskip("mujoco")
@@ -71,6 +71,27 @@ def test_platform_is_the_cited_iris():
     assert d["max_thrust_per_rotor_n"] == pytest.approx(5.84e-6 * 1100**2, rel=1e-3)
     assert 1.8 < d["thrust_to_weight"] < 1.9
     assert "iris.sdf" in d["source"]
+
+
+def test_the_second_platform_is_the_cited_hummingbird():
+    d = HUMMINGBIRD.describe()
+    assert d["mass_kg"] == pytest.approx(0.716)
+    assert d["max_thrust_per_rotor_n"] == pytest.approx(8.54858e-6 * 838**2, rel=1e-3)
+    assert d["thrust_to_weight"] == pytest.approx(3.42, abs=0.01)
+    assert d["arm_m"] == pytest.approx(0.17) and "hummingbird.xacro" in d["source"]
+    thrust = Cascade(HUMMINGBIRD, 1).mix(np.array([10.0]), np.array([[0.1, 0.0, 0.0]]))[0]
+    assert thrust[1] > thrust[3] and thrust[0] == pytest.approx(thrust[2])  # a roll: left rotor up, right down
+
+
+def test_a_diagonal_in_two_seconds_is_flown_by_the_hummingbird_and_not_by_the_iris():
+    """14.1 m from rest to rest in 2 s needs more than 14 m/s^2 sideways: the Iris (thrust-to-weight
+    1.86) falls behind; the Hummingbird (3.42) with a 70 degree tilt limit arrives in time."""
+    moves = [(1, 1, 0), (1, 1, 0), (-1, 1, 0)]
+    agile = PhysicsConfig(platform="hummingbird", tilt_max_deg=70.0, max_speed_mps=15.0)
+    _, _, fast = _fly(agile, moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))
+    _, _, slow = _fly(PhysicsConfig(), moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))
+    assert all(log.arrival_s[0] <= 2.0 for log in fast)
+    assert not all(log.arrival_s[0] <= 2.0 for log in slow)
 
 
 def test_controller_reaches_a_waypoint_in_calm_air():
@@ -175,8 +196,9 @@ def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
     from services.physics.report import write
 
     text = write(tmp_path, "# preface").read_text()  # the report's tables over the runs below tmp_path
-    assert text.startswith("# preface") and "| v | 3 s | 0 m/s | 0 m |" in text
-    assert (tmp_path / "summary.csv").read_text().startswith("run,step_s")
+    assert text.startswith("# preface") and "| v | 3DR Iris | 3 s | 0 m/s | 0 m |" in text
+    assert (tmp_path / "summary.csv").read_text().startswith("run,platform,step_s")
+    assert 0 <= f["collision_uav_steps"] <= f["collisions_continuous"]  # onsets, at most all in separate steps
 
 
 def test_physics_bench_quick_writes_its_ratios(tmp_path):
@@ -197,12 +219,19 @@ def test_physics_bench_quick_writes_its_ratios(tmp_path):
     (["--episodes", "0"], "episodes"),
     (["--steps", "101"], "steps"),
     (["--scenario", "tiny"], "does not fit"),
+    (["--platform", "crazyflie"], "platform"),
+    (["--tilt-max-deg", "85"], "tilt_max_deg"),
+    (["--reference-share", "0"], "reference_share"),
 ])
 def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys):
     from services.cli import main
 
     quick = [] if "--steps" in args else ["--quick"]  # --quick stands for 8 steps
-    assert main(["validate", "physics", *quick, "--out", str(tmp_path), *args]) == 2
+    try:
+        code = main(["validate", "physics", *quick, "--out", str(tmp_path), *args])
+    except SystemExit as e:  # argparse's own refusals (a value not among the choices) exit from parsing
+        code = e.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
 

@@ -23,8 +23,9 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
         add_field_option(ph, ValidateConfig, name)
     add_field_option(ph, PhysicsConfig, "wind_mps", "--wind")
     add_field_option(ph, PhysicsConfig, "gps_sigma_m", "--gps-sigma")
-    for name in ("wind_dir_deg", "gust_scale", "debris_motion", "baro_sigma_m", "gps_tau_s", "gps_rate_hz",
-                 "physics_dt", "control_hz", "pass_speed", "arrive_m"):
+    for name in ("platform", "wind_dir_deg", "gust_scale", "debris_motion", "baro_sigma_m", "gps_tau_s",
+                 "gps_rate_hz", "physics_dt", "control_hz", "tilt_max_deg", "max_speed_mps", "reference_share",
+                 "pass_speed", "arrive_m"):
         add_field_option(ph, PhysicsConfig, name)
     ph.set_defaults(func=_run)
 
@@ -52,6 +53,7 @@ def _run(args: argparse.Namespace) -> int:
               f"{f['tracking_p50_m']:.2f} / {f['tracking_p95_m']:.2f} / {f['tracking_max_m']:.2f} m", "0")
     t.add_row("collisions an episode", f"{f['collisions_continuous'] / r['episodes']:.1f} (continuous)",
               f"{m['grid_collisions']:.1f}")
+    t.add_row("UAV-steps with a collision", f"{f['collision_uav_steps'] / r['episodes']:.1f}", "")
     t.add_row("coverage", f"{m['flown_coverage_pct']:.1f} %", f"{m['grid_coverage_pct']:.1f} %")
     t.add_row("survivors found", f"{m['flown_survivors_found_pct']:.1f} %", f"{m['grid_survivors_found_pct']:.1f} %")
     t.add_row("thrust integral per UAV", f"{f['thrust_ns_per_uav_episode']:,.0f} N s",

@@ -16,9 +16,9 @@ import numpy as np
 
 from services.physics import picture
 from services.physics.config import PhysicsConfig
-from services.physics.control import Cascade, Quintic, ViaQuintic, rotation_matrices
+from services.physics.control import Cascade, Gains, Quintic, ViaQuintic, rotation_matrices
 from services.physics.disturbance import Gps, Wind, rotor_drag
-from services.physics.quadrotor import IRIS, Platform, mjcf
+from services.physics.quadrotor import PLATFORMS, Platform, mjcf
 from services.physics.seam import Layout, StepLog
 
 KINDS = ("building", "debris", "ground", "uav", "boundary")
@@ -27,10 +27,11 @@ KINDS = ("building", "debris", "ground", "uav", "boundary")
 class MujocoSim:
     """``Simulator`` over MuJoCo for one world of A quadrotors."""
 
-    def __init__(self, cfg: PhysicsConfig, platform: Platform = IRIS) -> None:
+    def __init__(self, cfg: PhysicsConfig, platform: Platform | None = None) -> None:
+        """``platform``: the quadrotor flown (by default the one ``cfg.platform`` names)."""
         import mujoco
 
-        self.mj, self.cfg, self.platform = mujoco, cfg, platform
+        self.mj, self.cfg, self.platform = mujoco, cfg, platform or PLATFORMS[cfg.platform]
         self.layout: Layout | None = None
 
     # ------------------------------------------------------------------ the seam
@@ -58,7 +59,7 @@ class MujocoSim:
         self.wind = Wind(A, cfg.wind_mps, cfg.wind_dir_deg, cfg.gust_scale, np.random.default_rng(streams[0]))
         self.gps = Gps(A, cfg.gps_sigma_m, cfg.gps_tau_s, cfg.gps_rate_hz, np.random.default_rng(streams[1]),
                        cfg.baro_sigma_m)
-        self.ctrl = Cascade(self.platform, A)
+        self.ctrl = Cascade(self.platform, A, Gains(tilt_max_deg=cfg.tilt_max_deg, v_horizontal=cfg.max_speed_mps))
         hover = self.platform.mass_kg * 9.81 / 4
         self.data.ctrl[:] = hover
         self.data.act[:] = hover
@@ -80,20 +81,22 @@ class MujocoSim:
         self._debris_to = self.layout.centres(cells)
         self._debris_s, self._debris_t = float(duration_s), 0.0
 
-    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None) -> None:
+    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None,
+                within_s: float | None = None) -> None:
         """Start a reference from its state now to the waypoints (through ``via_m`` where not NaN, at the
-        move's mean velocity), over the next ``advance``."""
+        move's mean velocity), over the next ``advance`` (or its first ``within_s``, then held there)."""
         p0, v0, a0 = self._ref.at(self._ref_t)
         wp = np.asarray(waypoints_m, float)
         via = np.full_like(wp, np.nan) if via_m is None else np.asarray(via_m, float)
-        self._pending = (p0, v0, a0, wp, np.asarray(end_velocity, float), via)
+        self._pending = (p0, v0, a0, wp, np.asarray(end_velocity, float), via, within_s)
         self._target = np.asarray(waypoints_m, float)
 
     def advance(self, duration_s: float, keep_frames: int = 0) -> StepLog:
         mj, cfg, d = self.mj, self.cfg, self.data
         if getattr(self, "_pending", None) is not None:
-            p0, v0, a0, wp, v1, via = self._pending
-            self._ref = ViaQuintic(p0, v0, a0, wp, v1, duration_s, via, (wp - p0) / duration_s)
+            p0, v0, a0, wp, v1, via, within_s = self._pending
+            T = min(within_s or duration_s, duration_s)
+            self._ref = ViaQuintic(p0, v0, a0, wp, v1, T, via, (wp - p0) / T)
             self._ref_t, self._pending = 0.0, None
         A, dt = self.n, cfg.control_dt
         ticks = max(1, int(round(duration_s / dt)))

@@ -8,6 +8,15 @@ gives thrust ``motorConstant * w^2`` with motorConstant 5.84e-6 N s^2 and w up t
 constants 0.0125 / 0.025 s (one 0.02 s first-order lag here), and rotor drag of rotorDragCoefficient
 1.75e-4 N per (m/s of airspeed across the disc) per (rad/s). Its collision box is 0.47 x 0.47 x 0.11 m.
 Thrust-to-weight is 28.3 N / (1.545 kg g) = 1.86: at most about 57 degrees of tilt while holding height.
+
+A second platform, for the grid's shorter steps: the AscTec Hummingbird as ETH Zurich's RotorS simulator
+models it (ethz-asl/rotors_simulator, ``rotors_description/urdf/hummingbird.xacro``, its properties
+"taken from Novel Dynamic Inversion Architecture Design for Quadrocopter Control", Wang et al.): body
+0.68 kg with inertia diag(0.007, 0.007, 0.012) kg m^2, four 9 g rotors in a "+" at 0.17 m (front and
+back clockwise, left and right counter-clockwise), motor constant 8.54858e-6 N s^2 up to 838 rad/s
+(6.0 N each), moment constant 0.016 m, time constants 0.0125 / 0.025 s, rotor drag coefficient
+8.06428e-5. Thrust-to-weight 24.0 N / (0.716 kg g) = 3.42. Its collision box is the rotor discs'
+extent (0.1 m radius beyond the arms: 0.54 x 0.54 m) by the body's 0.12 m height.
 """
 
 from __future__ import annotations
@@ -69,6 +78,24 @@ class Platform:
 
 
 IRIS = Platform()
+
+HUMMINGBIRD = Platform(
+    name="AscTec Hummingbird (RotorS model)",
+    source="ethz-asl/rotors_simulator rotors_description/urdf/hummingbird.xacro",
+    mass_kg=0.68 + 4 * 0.009,
+    inertia=(0.007, 0.007, 0.012),
+    rotors=((0.17, 0.0, 0.01), (0.0, 0.17, 0.01), (-0.17, 0.0, 0.01), (0.0, -0.17, 0.01)),  # front, left, back, right
+    spin=(-1, 1, -1, 1),  # front and back cw, left and right ccw
+    motor_constant=8.54858e-6,
+    max_rot_velocity=838.0,
+    moment_constant=0.016,
+    motor_tau_s=0.02,
+    rotor_drag=8.06428e-5,
+    box=(0.54, 0.54, 0.12),
+)
+
+#: the platforms ``dreus validate physics --platform`` flies
+PLATFORMS = {"iris": IRIS, "hummingbird": HUMMINGBIRD}
 
 _SEVERITY_RGBA = ("0.85 0.75 0.35 1", "0.9 0.5 0.2 1", "0.8 0.2 0.15 1", "0.6 0.6 0.6 1")
 

@@ -13,9 +13,10 @@ import json
 import sys
 from pathlib import Path
 
-COLUMNS = ("run", "step_s", "wind_mps", "gps_sigma_m", "moves", "moves_completed_pct", "moves_late",
+COLUMNS = ("run", "platform", "step_s", "wind_mps", "gps_sigma_m", "moves", "moves_completed_pct", "moves_late",
            "move_time_p50_s", "move_time_p95_s", "tracking_p50_m", "tracking_p95_m", "tracking_max_m",
-           "collisions_continuous_per_episode", "grid_collisions_per_episode", "flown_grid_refusals_per_episode",
+           "collisions_continuous_per_episode", "collision_uav_steps_per_episode", "grid_collisions_per_episode",
+           "flown_grid_refusals_per_episode",
            "coverage_flown_pct", "coverage_grid_pct", "found_flown_pct", "found_grid_pct", "thrust_ns_per_uav",
            "hover_thrust_ns_per_uav", "desynced_uav_steps", "lost", "real_time_ratio")
 
@@ -23,11 +24,14 @@ COLUMNS = ("run", "step_s", "wind_mps", "gps_sigma_m", "moves", "moves_completed
 def row(name: str, r: dict) -> dict:
     """The summary row of one run's results.json."""
     f, m, p, e = r["flown"], r["mean"], r["physics"], r["episodes"]
-    return {"run": name, "step_s": r["step_s"], "wind_mps": p["wind_mps"], "gps_sigma_m": p["gps_sigma_m"],
+    steps = f.get("collision_uav_steps")  # runs made before it was counted have none
+    return {"run": name, "platform": r["platform"]["platform"].split(" (")[0], "step_s": r["step_s"],
+            "wind_mps": p["wind_mps"], "gps_sigma_m": p["gps_sigma_m"],
             "moves": f["moves"], "moves_completed_pct": f["moves_completed_pct"], "moves_late": f["moves_late"],
             "move_time_p50_s": f["move_time_p50_s"], "move_time_p95_s": f["move_time_p95_s"],
             "tracking_p50_m": f["tracking_p50_m"], "tracking_p95_m": f["tracking_p95_m"],
             "tracking_max_m": f["tracking_max_m"], "collisions_continuous_per_episode": f["collisions_continuous"] / e,
+            "collision_uav_steps_per_episode": float("nan") if steps is None else steps / e,
             "grid_collisions_per_episode": m["grid_collisions"],
             "flown_grid_refusals_per_episode": m["flown_collisions"],
             "coverage_flown_pct": m["flown_coverage_pct"], "coverage_grid_pct": m["grid_coverage_pct"],
@@ -52,17 +56,17 @@ def lost_uavs(moves_csv: Path, cell_m: float) -> int:
 
 def tables(rows: list[dict]) -> str:
     """The markdown tables: the main one, collisions by kind, completion by kind of move."""
-    head = ("| run | step | wind | GPS | moves done in a step | time per move p50 / p95 | tracking p50 / p95 / max | "
-            "collisions / episode: flown (grid) | coverage flown (grid) | found flown (grid) | thrust / UAV-episode "
-            "(hover) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    head = ("| run | platform | step | wind | GPS | moves done in a step | time per move p50 / p95 | tracking p50 / "
+            "p95 / max | collisions / episode: contact onsets, UAV-steps with one (grid) | coverage flown (grid) | "
+            "found flown (grid) | thrust / UAV-episode (hover) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         lines.append(
-            f"| {r['run']} | {r['step_s']:g} s | {r['wind_mps']:g} m/s | {r['gps_sigma_m']:g} m | "
+            f"| {r['run']} | {r['platform']} | {r['step_s']:g} s | {r['wind_mps']:g} m/s | {r['gps_sigma_m']:g} m | "
             f"{r['moves_completed_pct']:.1f} % ({r['moves_late']} of {r['moves']} late) | "
             f"{r['move_time_p50_s']:.2f} / {r['move_time_p95_s']:.2f} s | "
             f"{r['tracking_p50_m']:.2f} / {r['tracking_p95_m']:.2f} / {r['tracking_max_m']:.1f} m | "
-            f"{r['collisions_continuous_per_episode']:.1f} ({r['grid_collisions_per_episode']:.1f}) | "
+            f"{r['collisions_continuous_per_episode']:.1f}, {_steps(r)} ({r['grid_collisions_per_episode']:.1f}) | "
             f"{r['coverage_flown_pct']:.1f} ({r['coverage_grid_pct']:.1f}) % | "
             f"{r['found_flown_pct']:.1f} ({r['found_grid_pct']:.1f}) % | "
             f"{r['thrust_ns_per_uav']:,.0f} ({r['hover_thrust_ns_per_uav']:,.0f}) N s |")
@@ -86,16 +90,21 @@ def tables(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _steps(r: dict) -> str:
+    v = r["collision_uav_steps_per_episode"]
+    return "-" if v != v else f"{v:.1f}"
+
+
 def costs(rows: list[dict]) -> str:
     """What wind and GPS error cost against calm air at the same step duration, one line each."""
     out = []
     for r in rows:
-        calm = next((c for c in rows if c["step_s"] == r["step_s"] and c["wind_mps"] == 0 and c["gps_sigma_m"] == 0),
-                    None)
+        calm = next((c for c in rows if c["step_s"] == r["step_s"] and c["platform"] == r["platform"]
+                     and c["wind_mps"] == 0 and c["gps_sigma_m"] == 0), None)
         if calm is None or r is calm:
             continue
         out.append(
-            f"- **{r['run']}** against calm air at {r['step_s']:g} s: moves done in a step "
+            f"- **{r['run']}** against calm air ({r['platform']}, {r['step_s']:g} s): moves done in a step "
             f"{r['moves_completed_pct'] - calm['moves_completed_pct']:+.1f} points, tracking p95 "
             f"{r['tracking_p95_m']:.2f} m against {calm['tracking_p95_m']:.2f}, collisions "
             f"{r['collisions_continuous_per_episode']:.1f} against {calm['collisions_continuous_per_episode']:.1f} an "
@@ -106,12 +115,12 @@ def costs(rows: list[dict]) -> str:
 
 
 def collect(folder: Path) -> list[dict]:
-    runs = sorted(folder.glob("*/results.json"), key=lambda p: (json.loads(p.read_text())["step_s"],
-                                                                 json.loads(p.read_text())["physics"]["gps_sigma_m"],
-                                                                 json.loads(p.read_text())["physics"]["wind_mps"]))
+    def order(r: dict) -> tuple:
+        return (r["platform"]["platform"], r["step_s"], r["physics"]["gps_sigma_m"], r["physics"]["wind_mps"])
+
+    runs = sorted(((p, json.loads(p.read_text())) for p in folder.glob("*/results.json")), key=lambda pr: order(pr[1]))
     out = []
-    for p in runs:
-        r = json.loads(p.read_text())
+    for p, r in runs:
         if (p.parent / "moves.csv").exists():
             r["lost_uavs"] = lost_uavs(p.parent / "moves.csv", r["cell_m"])
         out.append(row(p.parent.name, r))

@@ -19,14 +19,15 @@ from services.env.config import REPO_ROOT, WorldConfig, load_scenario
 from services.physics import picture
 from services.physics.config import PhysicsConfig, ValidateConfig
 from services.physics.mujoco_sim import MujocoSim
-from services.physics.quadrotor import IRIS
 from services.physics.validate import MOVE_KINDS, Flight, flown_episode, grid_episode
 
 GRID_KEYS = ("coverage_pct", "survivors_found_pct", "collisions")
 
 
 def default_out(v: ValidateConfig, p: PhysicsConfig, cfg: WorldConfig) -> Path:
-    return Path(v.out or f"runs/physics-{cfg.name}-t{cfg.step_s:g}-w{p.wind_mps:g}-g{p.gps_sigma_m:g}-s{v.seed}")
+    platform = "" if p.platform == "iris" else f"-{p.platform}"
+    return Path(v.out or f"runs/physics-{cfg.name}{platform}-t{cfg.step_s:g}-w{p.wind_mps:g}-g{p.gps_sigma_m:g}"
+                         f"-s{v.seed}")
 
 
 def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> dict:
@@ -60,6 +61,7 @@ def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> di
             seed = v.seed + e
             grid = grid_episode(cfg, policy, seed, steps)
             before = {k: flight.contacts[k] for k in flight.contacts}
+            steps_before = flight.collision_steps
             n_moves = len(flight.arrival)
             flown, a = flown_episode(cfg, policy, sim, phys, seed, steps, flight,
                                      frames=v.gif_frames if e == 0 and v.gif_uavs else 0,
@@ -72,6 +74,7 @@ def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> di
                          **{f"grid_{k}": grid[k] for k in GRID_KEYS},
                          **{f"flown_{k}": flown[k] for k in GRID_KEYS},
                          "collisions_continuous": sum(flight.contacts[k] - before[k] for k in flight.contacts),
+                         "collision_uav_steps": flight.collision_steps - steps_before,
                          "moves": int(moves.sum()),
                          "moves_completed_pct": 100.0 * float((arrival[moves] <= cfg.step_s).mean()) if moves.any()
                          else float("nan"),
@@ -80,9 +83,9 @@ def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> di
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("episode", "seed")}
     result = {"command": "dreus validate physics", "scenario": cfg.name, "checkpoint": v.checkpoint,
               "episodes": v.episodes, "steps": steps, "seed": v.seed, "step_s": cfg.step_s, "cell_m": cfg.cell_m,
-              "uavs": cfg.uavs, "physics": phys.__dict__, "platform": IRIS.describe(),
+              "uavs": cfg.uavs, "physics": phys.__dict__, "platform": sim.platform.describe(),
               "flown": summary, "mean": mean, "episodes_rows": rows,
-              "hover_thrust_ns_per_uav_episode": IRIS.mass_kg * 9.81 * steps * cfg.step_s,
+              "hover_thrust_ns_per_uav_episode": sim.platform.mass_kg * 9.81 * steps * cfg.step_s,
               "seconds": round(time.perf_counter() - t0, 1)}
     (out / "results.json").write_text(json.dumps(result, indent=1, default=float))
     with open(out / "episodes.csv", "w", newline="") as f:

@@ -135,6 +135,7 @@ class Flight:
     contacts: dict = field(default_factory=lambda: {k: 0 for k in KINDS})
     thrust_ns: list = field(default_factory=list)  # per episode: (A,) thrust integral
     desynced: int = 0  # UAV-steps that ended in another cube than the grid's
+    collision_steps: int = 0  # UAV-steps with at least one contact onset (the grid counts per UAV-step too)
     detours: dict = field(default_factory=dict)  # diagonal moves past a corner, crossing, squeezed between two
     sim_s: float = 0.0
     wall_s: float = 0.0
@@ -157,6 +158,7 @@ class Flight:
             "tracking_p50_m": _pct(track, 50), "tracking_p95_m": _pct(track, 95), "tracking_max_m": _pct(track, 100),
             "collisions_continuous": int(sum(self.contacts.values())),
             "collisions_by_kind": dict(self.contacts),
+            "collision_uav_steps": self.collision_steps,
             "desynced_uav_steps": self.desynced,
             "diagonal_detours": dict(self.detours),
             "thrust_ns_per_uav_episode": float(thrust.mean()),
@@ -197,7 +199,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         target = cube_centres(world.pos, c)
         sim.set_debris(world.debris_positions, step_s)
         via = detour_vias(world, before, delta, counts=flight.detours)
-        sim.command(target, phys.pass_speed * delta * c / step_s, via)
+        sim.command(target, phys.pass_speed * delta * c / step_s, via, within_s=phys.reference_share * step_s)
         log = sim.advance(step_s, per_step)
         flight.arrival.append(log.arrival_s)
         flight.kinds.append(move_kind(delta))
@@ -206,6 +208,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         thrust += log.thrust_ns
         for k, v in log.contacts.items():
             flight.contacts[k] += int(v.sum())
+        flight.collision_steps += int((sum(log.contacts.values()) > 0).sum())
         if log.trail is not None and frames:
             trail.append(log.trail)
             debris.append(np.repeat(cube_centres(world.debris_positions, c)[None], len(log.trail), 0))
