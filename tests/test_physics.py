@@ -135,6 +135,26 @@ def test_flying_into_a_building_is_a_continuous_collision():
     assert logs[0].contacts["building"][0] >= 1
 
 
+def test_debris_landing_on_a_hovering_quadrotor_is_one_collision_and_does_not_throw_it():
+    """Debris is a hazard volume, as in the grid (a strike counts, the UAV flies on): a 10 m cube jumping
+    onto a quadrotor's cube once launched it out of the grid's top (MuJoCo resolving a 5 m penetration)."""
+    from services.physics.mujoco_sim import MujocoSim
+
+    layout = _layout(uavs=((1, 1, 2),), debris=((4, 4, 2),))
+    sim = MujocoSim(PhysicsConfig())
+    sim.reset(layout, 0)
+    hits = []
+    for step in range(3):
+        if step == 1:
+            sim.set_debris(np.array([(1, 1, 2)]), 3.0)  # onto the UAV's cube at the end of this step
+        sim.command(cube_centres(layout.uav_cells, 10.0), np.zeros((1, 3)))
+        hits.append({k: int(v.sum()) for k, v in sim.advance(3.0).contacts.items()})
+    assert [h["debris"] for h in hits] == [0, 1, 0]  # one onset: it stays inside, touching
+    assert sum(h[k] for h in hits for k in ("boundary", "ground", "building")) == 0
+    pos, _, _ = sim.poses()
+    assert np.linalg.norm(pos[0] - cube_centres(layout.uav_cells, 10.0)[0]) < 0.3
+
+
 def test_dryden_intensities_follow_mil_f_8785c():
     s_uv, s_w, l_uv, l_w = dryden_low_altitude(np.array([30.0]), 10.0)
     h = 30.0 / 0.3048

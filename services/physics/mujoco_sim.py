@@ -158,8 +158,21 @@ class MujocoSim:
 
     # ------------------------------------------------------------------ contacts
     def _contacts(self) -> np.ndarray:
-        """(A, kinds) bool: which kinds of thing each quadrotor's box touches now."""
+        """(A, kinds) bool: which kinds of thing each quadrotor's box touches now.
+
+        Debris is not a rigid body here but a hazard volume, as in the grid, where a strike is counted
+        and the UAV flies on: a whole 10 m cube of debris jumping onto a quadrotor's cube would otherwise
+        be a 5 m penetration that MuJoCo resolves by ejecting the quadrotor at tens of m/s (it was: out of
+        the grid's top in one step). A quadrotor touches debris where its box's axis-aligned bounds
+        (rotation included) overlap a debris cube."""
         touching = np.zeros((self.n, len(KINDS)), dtype=bool)
+        debris = self.data.mocap_pos
+        if len(debris):
+            pos = self.data.qpos.reshape(self.n, 7)[:, :3]
+            R = rotation_matrices(self.data.qpos.reshape(self.n, 7)[:, 3:])
+            half = np.abs(R) @ (np.asarray(self.platform.box) / 2)  # (A, 3) bounds of the rotated box
+            gap = np.abs(pos[:, None, :] - debris[None, :, :]) - self.layout.cell_m / 2 - half[:, None, :]
+            touching[:, KINDS.index("debris")] = (gap < 0).all(2).any(1)
         n = self.data.ncon
         if n:
             geom = np.stack([self.data.contact.geom1[:n], self.data.contact.geom2[:n]], 1)

@@ -103,7 +103,8 @@ _SEVERITY_RGBA = ("0.85 0.75 0.35 1", "0.9 0.5 0.2 1", "0.8 0.2 0.15 1", "0.6 0.
 def mjcf(layout: Layout, platform: Platform = IRIS, dt: float = 0.002) -> str:
     """The MJCF of a world: ground, one box per building cell (coloured by severity), one mocap box per
     debris cube (moved by ``set_debris``), one free-flying quadrotor per UAV with four filtered thrust
-    actuators. Only quadrotors collide with anything (contype 1 vs the obstacles' 2)."""
+    actuators. Only quadrotors collide with anything (contype 1 vs the obstacles' 2); debris is a hazard volume
+    that no quadrotor bounces off (contype 4), its contacts found by overlap."""
     c = layout.cell_m
     X, Y, _ = layout.size
     parts = [f'<mujoco model="dreus-physics"><option timestep="{dt}" gravity="0 0 {-G}"/>',
@@ -119,8 +120,9 @@ def mjcf(layout: Layout, platform: Platform = IRIS, dt: float = 0.002) -> str:
                      f'size="{c / 2} {c / 2} {h / 2}" contype="2" conaffinity="0" rgba="{rgba}"/>')
     debris = layout.centres(layout.debris_cells)
     for i, p in enumerate(debris):
+        # contype 4: no quadrotor collides with it physically (see ``MujocoSim._contacts``)
         parts.append(f'<body name="debris{i}" mocap="true" pos="{p[0]} {p[1]} {p[2]}"><geom name="debris{i}" '
-                     f'type="box" size="{c / 2} {c / 2} {c / 2}" contype="2" conaffinity="0" rgba="0.5 0.4 0.3 1"/>'
+                     f'type="box" size="{c / 2} {c / 2} {c / 2}" contype="4" conaffinity="0" rgba="0.5 0.4 0.3 1"/>'
                      "</body>")
     bx, by, bz = (v / 2 for v in platform.box)
     ixx, iyy, izz = platform.inertia
