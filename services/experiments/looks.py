@@ -121,7 +121,10 @@ def looks(ctx: Context) -> Report:
                         "curve 4.7 points behind on coverage and 0.3 ahead on survivors found (episodes 201-213); "
                         "(2) double DQN: 79.6 ± 0.7 % covered, 88.8 ± 0.8 % found, 18 collisions, a tie; "
                         "(3) gamma 0.99 (0.95 in the recipe): stopped at episode 94, its training curve 6.6 points "
-                        "behind on coverage and 4.9 on survivors found (episodes 76-94).")
+                        "behind on coverage and 4.9 on survivors found (episodes 76-94); "
+                        "(4) n-step returns, n = 3 (`--n-step 3`, `services/uav/nstep.py`): stopped at episode 147, "
+                        "its training curve 7.3 points behind on coverage and 3.8 on survivors found (episodes "
+                        "125-146) and falling further behind in every 25-episode window after the first.")
     report.notes.append("Where the learned swarm is behind (50 UAVs, the child's seed 0 against greedy with the map, "
                         "held-out episodes 0-2): it finds more slowly in mid-episode and catches up at the end, "
                         "survivors found 48.0 against 52.4 % at step 100, 63.4 against 68.1 % at step 150, 82.8 "
