@@ -128,7 +128,7 @@ def looks(ctx: Context) -> Report:
                         "(5) gamma 0.9: trained to 500 episodes (archived: `docs/results/runs/"
                         "paper-u50-fedavg-k6-s0-e500-526a78a6`), ahead on coverage early in training (4.6 points at "
                         "episodes 125-149) and 0.6 ahead, 1.9 behind on survivors found at episodes 450-499; held "
-                        "out 79.8 ± 1.9 % covered, 88.2 ± 1.7 % found, 16 collisions, finding faster in mid-episode "
+                        "out 79.8 ± 1.7 % covered, 88.2 ± 1.5 % found, 16 collisions, finding faster in mid-episode "
                         "(255 survivors by step 100 against the child's 243 and greedy's 259) and fewer by the end "
                         "(441 against 446): a tie within the spread on every measure.")
     report.notes.append("Where the learned swarm is behind (50 UAVs, the child's seed 0 against greedy with the map, "
