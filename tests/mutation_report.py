@@ -54,6 +54,17 @@ def parse(results: str) -> dict[str, dict]:
     return out
 
 
+def merge(fresh: dict[str, dict], previous: dict[str, dict]) -> dict[str, dict]:
+    """The fresh results, except that a module with no mutant run this time keeps its previous
+    measured entry (a subset run, ``make mutation MUTANTS=...``, updates only what it ran; mutmut's
+    own results live in ``mutants/``, which a new checkout does not have)."""
+    out = dict(previous)
+    for module, m in fresh.items():
+        if m["detected"] + m["missed"] or module not in previous:
+            out[module] = m
+    return dict(sorted(out.items()))
+
+
 def table(modules: dict[str, dict]) -> str:
     rows = ["| module | mutants run | killed | survived | score |", "|---|---|---|---|---|"]
     for module, m in modules.items():
@@ -89,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     if not modules:
         print("mutation_report: no mutant results (run `mutmut run` first)", file=sys.stderr)
         return 2
+    if args.json.exists():
+        modules = merge(modules, json.loads(args.json.read_text()))
     write(modules, args.json, args.doc)
     print(table(modules))
     return 0

@@ -37,3 +37,12 @@ def test_the_table_replaces_only_the_marked_section(tmp_path: Path) -> None:
     text = doc.read_text()
     assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
     assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % |" in text
+
+
+def test_a_subset_run_updates_only_the_modules_it_ran() -> None:
+    previous = mutation_report.parse(RESULTS)
+    fresh = mutation_report.parse("    services.db.priority.x_alerts_due__mutmut_1: killed\n"
+                                  "    services.common.outbox.xǁOutboxǁsend__mutmut_1: not checked\n")
+    merged = mutation_report.merge(fresh, previous)
+    assert merged["services.db.priority"]["score"] == 1.0  # ran now: the fresh figure
+    assert merged["services.common.outbox"] == previous["services.common.outbox"]  # not run now: kept
