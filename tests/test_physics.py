@@ -241,7 +241,6 @@ def test_physics_bench_quick_writes_its_ratios(tmp_path):
     (["--scenario", "tiny"], "does not fit"),
     (["--platform", "crazyflie"], "platform"),
     (["--tilt-max-deg", "85"], "tilt_max_deg"),
-    (["--reference-share", "0"], "reference_share"),
 ])
 def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys):
     from services.cli import main

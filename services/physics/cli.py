@@ -24,8 +24,8 @@ def add_cli(sub: argparse._SubParsersAction) -> None:
     add_field_option(ph, PhysicsConfig, "wind_mps", "--wind")
     add_field_option(ph, PhysicsConfig, "gps_sigma_m", "--gps-sigma")
     for name in ("platform", "wind_dir_deg", "gust_scale", "debris_motion", "baro_sigma_m", "gps_tau_s",
-                 "gps_rate_hz", "physics_dt", "control_hz", "tilt_max_deg", "max_speed_mps", "reference_share",
-                 "pass_speed", "arrive_m"):
+                 "gps_rate_hz", "physics_dt", "control_hz", "tilt_max_deg", "max_speed_mps", "pass_speed",
+                 "arrive_m"):
         add_field_option(ph, PhysicsConfig, name)
     ph.set_defaults(func=_run)
 

@@ -10,6 +10,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from services.common.config import ConfigError, check, setting
+from services.physics.quadrotor import PLATFORMS
 
 DEFAULT_CHECKPOINT = "deploy/models/small-fedavg.pt"
 
@@ -31,7 +32,7 @@ class PhysicsConfig:
     debris_motion: str = setting("step_end", choices=("step_end", "linear"), doc="debris cubes jump to their next "
                                  "cube at the end of the step, after the UAVs moved (the grid's order), or glide "
                                  "there over the step (a cube a step: 5 m/s on small, ten times the mean drift)")
-    platform: str = setting("iris", choices=("iris", "hummingbird"), doc="the quadrotor flown: the 3DR Iris "
+    platform: str = setting("iris", choices=tuple(PLATFORMS), doc="the quadrotor flown: the 3DR Iris "
                             "(PX4 SITL model, thrust-to-weight 1.86) or the AscTec Hummingbird (RotorS model, 3.42)")
     physics_dt: float = setting(0.005, 1e-4, 0.01, doc="MuJoCo time step in s")
     control_hz: float = setting(100.0, 10.0, 1000.0, doc="rate of the position and attitude loops")
@@ -39,9 +40,6 @@ class PhysicsConfig:
                                   "what a platform can use holding its height is acos(1 / (0.85 thrust-to-weight))")
     max_speed_mps: float = setting(12.0, 1.0, 40.0, doc="the flight controller's horizontal speed limit "
                                    "(PX4's MPC_XY_VEL_MAX)")
-    reference_share: float = setting(1.0, 0.05, 1.0, doc="share of the step in which the reference reaches the "
-                                     "target centre; the rest is left for the controller to catch up (1: the "
-                                     "whole step)")
     pass_speed: float = setting(0.0, 0.0, 1.0, doc="share of a move's mean speed at which the reference passes "
                                 "the target centre (0: stop at every centre)")
     arrive_m: float = setting(1.0, 0.01, 100.0, doc="a move is complete once the UAV is this close to its "

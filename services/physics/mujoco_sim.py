@@ -81,22 +81,20 @@ class MujocoSim:
         self._debris_to = self.layout.centres(cells)
         self._debris_s, self._debris_t = float(duration_s), 0.0
 
-    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None,
-                within_s: float | None = None) -> None:
+    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None) -> None:
         """Start a reference from its state now to the waypoints (through ``via_m`` where not NaN, at the
-        move's mean velocity), over the next ``advance`` (or its first ``within_s``, then held there)."""
+        move's mean velocity), over the next ``advance``."""
         p0, v0, a0 = self._ref.at(self._ref_t)
         wp = np.asarray(waypoints_m, float)
         via = np.full_like(wp, np.nan) if via_m is None else np.asarray(via_m, float)
-        self._pending = (p0, v0, a0, wp, np.asarray(end_velocity, float), via, within_s)
+        self._pending = (p0, v0, a0, wp, np.asarray(end_velocity, float), via)
         self._target = np.asarray(waypoints_m, float)
 
     def advance(self, duration_s: float, keep_frames: int = 0) -> StepLog:
         mj, cfg, d = self.mj, self.cfg, self.data
         if getattr(self, "_pending", None) is not None:
-            p0, v0, a0, wp, v1, via, within_s = self._pending
-            T = min(within_s or duration_s, duration_s)
-            self._ref = ViaQuintic(p0, v0, a0, wp, v1, T, via, (wp - p0) / T)
+            p0, v0, a0, wp, v1, via = self._pending
+            self._ref = ViaQuintic(p0, v0, a0, wp, v1, duration_s, via, (wp - p0) / duration_s)
             self._ref_t, self._pending = 0.0, None
         A, dt = self.n, cfg.control_dt
         ticks = max(1, int(round(duration_s / dt)))
@@ -168,8 +166,8 @@ class MujocoSim:
         touching = np.zeros((self.n, len(KINDS)), dtype=bool)
         debris = self.data.mocap_pos
         if len(debris):
-            pos = self.data.qpos.reshape(self.n, 7)[:, :3]
-            R = rotation_matrices(self.data.qpos.reshape(self.n, 7)[:, 3:])
+            q = self.data.qpos.reshape(self.n, 7)
+            pos, R = q[:, :3], rotation_matrices(q[:, 3:])
             half = np.abs(R) @ (np.asarray(self.platform.box) / 2)  # (A, 3) bounds of the rotated box
             gap = np.abs(pos[:, None, :] - debris[None, :, :]) - self.layout.cell_m / 2 - half[:, None, :]
             touching[:, KINDS.index("debris")] = (gap < 0).all(2).any(1)

@@ -24,14 +24,13 @@ COLUMNS = ("run", "platform", "step_s", "wind_mps", "gps_sigma_m", "moves", "mov
 def row(name: str, r: dict) -> dict:
     """The summary row of one run's results.json."""
     f, m, p, e = r["flown"], r["mean"], r["physics"], r["episodes"]
-    steps = f.get("collision_uav_steps")  # runs made before it was counted have none
     return {"run": name, "platform": r["platform"]["platform"].split(" (")[0], "step_s": r["step_s"],
             "wind_mps": p["wind_mps"], "gps_sigma_m": p["gps_sigma_m"],
             "moves": f["moves"], "moves_completed_pct": f["moves_completed_pct"], "moves_late": f["moves_late"],
             "move_time_p50_s": f["move_time_p50_s"], "move_time_p95_s": f["move_time_p95_s"],
             "tracking_p50_m": f["tracking_p50_m"], "tracking_p95_m": f["tracking_p95_m"],
             "tracking_max_m": f["tracking_max_m"], "collisions_continuous_per_episode": f["collisions_continuous"] / e,
-            "collision_uav_steps_per_episode": float("nan") if steps is None else steps / e,
+            "collision_uav_steps_per_episode": f["collision_uav_steps"] / e,
             "grid_collisions_per_episode": m["grid_collisions"],
             "flown_grid_refusals_per_episode": m["flown_collisions"],
             "coverage_flown_pct": m["flown_coverage_pct"], "coverage_grid_pct": m["grid_coverage_pct"],
@@ -66,7 +65,8 @@ def tables(rows: list[dict]) -> str:
             f"{r['moves_completed_pct']:.1f} % ({r['moves_late']} of {r['moves']} late) | "
             f"{r['move_time_p50_s']:.2f} / {r['move_time_p95_s']:.2f} s | "
             f"{r['tracking_p50_m']:.2f} / {r['tracking_p95_m']:.2f} / {r['tracking_max_m']:.1f} m | "
-            f"{r['collisions_continuous_per_episode']:.1f}, {_steps(r)} ({r['grid_collisions_per_episode']:.1f}) | "
+            f"{r['collisions_continuous_per_episode']:.1f}, {r['collision_uav_steps_per_episode']:.1f} "
+            f"({r['grid_collisions_per_episode']:.1f}) | "
             f"{r['coverage_flown_pct']:.1f} ({r['coverage_grid_pct']:.1f}) % | "
             f"{r['found_flown_pct']:.1f} ({r['found_grid_pct']:.1f}) % | "
             f"{r['thrust_ns_per_uav']:,.0f} ({r['hover_thrust_ns_per_uav']:,.0f}) N s |")
@@ -88,11 +88,6 @@ def tables(rows: list[dict]) -> str:
                  else "-" for k in moves]
         lines.append(f"| {r['run']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def _steps(r: dict) -> str:
-    v = r["collision_uav_steps_per_episode"]
-    return "-" if v != v else f"{v:.1f}"
 
 
 def costs(rows: list[dict]) -> str:

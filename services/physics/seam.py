@@ -67,11 +67,9 @@ class Simulator(Protocol):
     def set_debris(self, cells: np.ndarray, duration_s: float) -> None:
         """Move the debris to these (D, 3) cubes, linearly over the next ``duration_s`` of sim time."""
 
-    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None,
-                within_s: float | None = None) -> None:
+    def command(self, waypoints_m: np.ndarray, end_velocity: np.ndarray, via_m: np.ndarray | None = None) -> None:
         """Fly each UAV to its (A, 3) waypoint over the next step, passing it with ``end_velocity``, through its
-        (A, 3) ``via_m`` point halfway where that is not NaN (a diagonal past an obstacle's corner); the
-        reference reaches the waypoint ``within_s`` into the next ``advance`` (None: at its end)."""
+        (A, 3) ``via_m`` point halfway where that is not NaN (a diagonal past an obstacle's corner)."""
 
     def advance(self, duration_s: float, keep_frames: int = 0) -> StepLog:
         """Simulate ``duration_s`` seconds (flying the commanded waypoints) and say what happened."""

@@ -199,7 +199,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         target = cube_centres(world.pos, c)
         sim.set_debris(world.debris_positions, step_s)
         via = detour_vias(world, before, delta, counts=flight.detours)
-        sim.command(target, phys.pass_speed * delta * c / step_s, via, within_s=phys.reference_share * step_s)
+        sim.command(target, phys.pass_speed * delta * c / step_s, via)
         log = sim.advance(step_s, per_step)
         flight.arrival.append(log.arrival_s)
         flight.kinds.append(move_kind(delta))
