@@ -30,6 +30,10 @@ from services.physics.validate import Flight, flown_episode, layout_of
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = 10.0
+#: the settings the physics report flies the Hummingbird with (``--platform hummingbird --tilt-max-deg 70
+#: --max-speed-mps 15``)
+HUMMINGBIRD = {"platform": "hummingbird", "tilt_max_deg": 70.0, "max_speed_mps": 15.0}
+HEADLINE = "flown episode, Hummingbird, 2 s steps"
 
 
 def simulator_only(steps: int, phys: PhysicsConfig, step_s: float = 2.0) -> dict:
@@ -121,10 +125,13 @@ def main(argv: list[str] | None = None) -> int:
         report["runs"][f"flown episode, {step_s:g} s steps"] = flown(steps, phys, step_s)
     log.log("flown episode with the controllers at 50 Hz")
     report["runs"]["flown episode, 2 s steps, 50 Hz control"] = flown(steps, phys.replace(control_hz=50.0), 2.0)
-    run = report["runs"]["flown episode, 2 s steps"]
+    # the platform and limits the physics report flies at the preset's 2 s step (where the targets hold)
+    log.log("flown episode: the Hummingbird, 2 s steps")
+    report["runs"][HEADLINE] = flown(steps, phys.replace(**HUMMINGBIRD), 2.0)
+    run = report["runs"][HEADLINE]
     report["headline"] = {"real_time_ratio": run["real_time_ratio"],
                           "real_time_ratio_per_cpu_s": run["real_time_ratio_per_cpu_s"],
-                          "what": "flown episode, 10 UAVs, small, 2 s steps, control at 100 Hz",
+                          "what": f"{HEADLINE}, 10 UAVs, small, control at 100 Hz",
                           "load_average": list(os.getloadavg())}
     report["targets"] = {f"real_time_ratio >= {TARGET:g}": run["real_time_ratio"] >= TARGET,
                          f"real_time_ratio_per_cpu_s >= {TARGET:g}": run["real_time_ratio_per_cpu_s"] >= TARGET}

@@ -219,6 +219,8 @@ def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
     assert text.startswith("# preface") and "| v | 3DR Iris | 3 s | 0 m/s | 0 m |" in text
     assert (tmp_path / "summary.csv").read_text().startswith("run,platform,step_s")
     assert 0 <= f["collision_uav_steps"] <= f["collisions_continuous"]  # onsets, at most all in separate steps
+    assert f["losses_of_control"] == len(f["losses_of_control_at"])
+    assert "losses of control" in text
 
 
 def test_physics_bench_quick_writes_its_ratios(tmp_path):
@@ -272,3 +274,19 @@ def test_sync_moves_a_uav_to_its_flown_cube_even_beside_a_struck_one():
     assert (cells[1] == actual[1]).all() and (cells[2] == world.pos[2]).all()
     place(world, cells)
     assert (world.pos == cells).all()
+
+
+def test_a_quadrotor_turned_over_is_one_loss_of_control_and_a_hovering_one_none():
+    """A loss of control (turned past 90 degrees, or on the ground) is counted once, at its onset: in
+    flight a collision can flip a quadrotor, which the simulation lets fly on and a real one would not."""
+    from services.physics.mujoco_sim import MujocoSim
+
+    layout = _layout(uavs=((1, 1, 2), (4, 4, 2)))
+    sim = MujocoSim(PhysicsConfig())
+    sim.reset(layout, 0)
+    sim.command(cube_centres(layout.uav_cells, 10.0), np.zeros((2, 3)))
+    assert sim.advance(1.0).upsets.tolist() == [0, 0]
+    sim.data.qpos[3:7] = (0.0, 1.0, 0.0, 0.0)  # UAV 0 upside down
+    first = sim.advance(0.1).upsets.tolist()
+    assert first == [1, 0]
+    assert sim.advance(0.05).upsets.tolist() == [0, 0]  # still over after 50 ms: the same loss, not a new one

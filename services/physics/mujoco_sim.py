@@ -71,6 +71,7 @@ class MujocoSim:
         self._debris_from = layout.centres(layout.debris_cells)
         self._debris_to, self._debris_s, self._debris_t = self._debris_from, 1.0, 1.0
         self._touching = np.zeros((A, len(KINDS)), dtype=bool)
+        self._upset = np.zeros(A, dtype=bool)
         self.t = 0.0
         lo = np.zeros(3)
         X, Y, Z = layout.size
@@ -102,6 +103,7 @@ class MujocoSim:
         arrival = np.full(A, np.inf)
         thrust_ns = np.zeros(A)
         onsets = np.zeros((A, len(KINDS)), dtype=np.int64)
+        upsets = np.zeros(A, dtype=np.int64)
         keep = set(np.linspace(0, ticks - 1, keep_frames).round().astype(int)) if keep_frames else set()
         trail = []
         qpos = d.qpos.reshape(A, 7)
@@ -140,11 +142,15 @@ class MujocoSim:
             now[:, KINDS.index("boundary")] = ((qpos[:, :3] < lo) | (qpos[:, :3] > hi)).any(1)
             onsets += now & ~self._touching
             self._touching = now
+            # a loss of control: turned past 90 degrees, or on the ground (it never lands in flight)
+            upset = (rotation_matrices(qpos[:, 3:])[:, 2, 2] < 0) | now[:, KINDS.index("ground")]
+            upsets += upset & ~self._upset
+            self._upset = upset
             if k in keep:
                 trail.append(qpos[:, :3].copy())
         end = np.linalg.norm(qpos[:, :3] - self._target, axis=1)
         return StepLog(arrival, end, tracking, thrust_ns, {name: onsets[:, i] for i, name in enumerate(KINDS)},
-                       np.stack(trail) if trail else None)
+                       np.stack(trail) if trail else None, upsets)
 
     def poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         q = self.data.qpos.reshape(self.n, 7)

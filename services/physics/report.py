@@ -18,7 +18,7 @@ COLUMNS = ("run", "platform", "step_s", "wind_mps", "gps_sigma_m", "moves", "mov
            "collisions_continuous_per_episode", "collision_uav_steps_per_episode", "grid_collisions_per_episode",
            "flown_grid_refusals_per_episode",
            "coverage_flown_pct", "coverage_grid_pct", "found_flown_pct", "found_grid_pct", "thrust_ns_per_uav",
-           "hover_thrust_ns_per_uav", "desynced_uav_steps", "lost", "real_time_ratio")
+           "hover_thrust_ns_per_uav", "desynced_uav_steps", "lost", "losses_of_control", "real_time_ratio")
 
 
 def row(name: str, r: dict) -> dict:
@@ -40,6 +40,8 @@ def row(name: str, r: dict) -> dict:
             "desynced_uav_steps": f["desynced_uav_steps"], "real_time_ratio": f["real_time_ratio"], "uavs": r["uavs"],
             "detours": f.get("diagonal_detours", {}),
             "lost": r.get("lost_uavs", 0),
+            "losses_of_control": f.get("losses_of_control", ""),  # "": a run made before they were counted
+            "uavs_losing_control": len({(e, u) for e, _, u in f.get("losses_of_control_at", [])}),
             "by_kind": f["collisions_by_kind"], "by_move": f["by_move"], "episodes": e}
 
 
@@ -73,13 +75,16 @@ def tables(rows: list[dict]) -> str:
     kinds = list(rows[0]["by_kind"])
     lines += ["", "Continuous collisions by kind (all episodes together; contact onsets):", "",
               "| run | " + " | ".join(kinds) + " | UAV-steps moved to another cube than the grid's | diagonals past "
-              "a corner / crossing / squeezed between two obstacles | UAVs lost (more than a cube off at the end) |",
-              "|---|" + "---|" * (len(kinds) + 3)]
+              "a corner / crossing / squeezed between two obstacles | UAVs lost (more than a cube off at the end) | "
+              "losses of control, turned over or on the ground: onsets (UAVs) |",
+              "|---|" + "---|" * (len(kinds) + 4)]
     for r in rows:
         d = r["detours"]
         lines.append(f"| {r['run']} | " + " | ".join(str(r["by_kind"][k]) for k in kinds)
                      + f" | {r['desynced_uav_steps']} | {d.get('corner', 0)} / {d.get('crossing', 0)} / "
-                     f"{d.get('squeeze', 0)} | {r['lost']} of {r['episodes'] * r['uavs']} |")
+                     f"{d.get('squeeze', 0)} | {r['lost']} of {r['episodes'] * r['uavs']} | "
+                     + ("not counted |" if r["losses_of_control"] == "" else
+                        f"{r['losses_of_control']} ({r['uavs_losing_control']}) |"))
     moves = [k for k in rows[0]["by_move"] if k != "hold"]
     lines += ["", "Moves completed within the step, by kind of move (n in brackets):", "",
               "| run | " + " | ".join(moves) + " |", "|---|" + "---|" * len(moves)]

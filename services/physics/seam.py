@@ -56,6 +56,7 @@ class StepLog:
     thrust_ns: np.ndarray  # (A,) integral of the summed rotor thrusts over the step, N s
     contacts: dict = field(default_factory=dict)  # kind -> (A,) contact onsets (collisions) in the step
     trail: np.ndarray | None = None  # (F, A, 3) positions at the frames kept for an animation
+    upsets: np.ndarray | None = None  # (A,) onsets of a loss of control in the step: turned over or hit the ground
 
 
 class Simulator(Protocol):

@@ -136,6 +136,7 @@ class Flight:
     thrust_ns: list = field(default_factory=list)  # per episode: (A,) thrust integral
     desynced: int = 0  # UAV-steps that ended in another cube than the grid's
     collision_steps: int = 0  # UAV-steps with at least one contact onset (the grid counts per UAV-step too)
+    upsets: list = field(default_factory=list)  # (episode, step, uav) of each loss of control's onset
     detours: dict = field(default_factory=dict)  # diagonal moves past a corner, crossing, squeezed between two
     sim_s: float = 0.0
     wall_s: float = 0.0
@@ -159,6 +160,7 @@ class Flight:
             "collisions_continuous": int(sum(self.contacts.values())),
             "collisions_by_kind": dict(self.contacts),
             "collision_uav_steps": self.collision_steps,
+            "losses_of_control": len(self.upsets), "losses_of_control_at": [list(u) for u in self.upsets],
             "desynced_uav_steps": self.desynced,
             "diagonal_detours": dict(self.detours),
             "thrust_ns_per_uav_episode": float(thrust.mean()),
@@ -192,7 +194,7 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
     per_step = max(1, int(np.ceil(frames / max(steps, 1)))) if frames else 0
     tracking, thrust, trail, debris = [], np.zeros(cfg.uavs), [], []
     t0 = time.perf_counter()
-    for _ in range(steps):
+    for t in range(steps):
         before = world.pos.copy()
         obs, *_ = world.step(policy.act(obs))
         delta = world.pos - before
@@ -209,6 +211,8 @@ def flown_episode(cfg: WorldConfig, policy, sim: Simulator, phys: PhysicsConfig,
         for k, v in log.contacts.items():
             flight.contacts[k] += int(v.sum())
         flight.collision_steps += int((sum(log.contacts.values()) > 0).sum())
+        if log.upsets is not None:
+            flight.upsets += [(len(flight.tracking), t, int(u)) for u in np.flatnonzero(log.upsets)]
         if log.trail is not None and frames:
             trail.append(log.trail)
             debris.append(np.repeat(cube_centres(world.debris_positions, c)[None], len(log.trail), 0))
