@@ -7,6 +7,11 @@ killed / (killed + survived + no tests): a timeout counts as killed (the change 
 hang, which a test noticed), and mutants never run (``not checked``, e.g. a run cut short) are left
 out and counted apart, so a partial run reports what it measured and says how much it left.
 
+Survivors triaged as *equivalent* (no input can tell them from the code: ``docs/TESTING.md`` says
+why, group by group) are listed by name in ``tests/mutation_equivalent.txt``; the table shows the
+score both with them and without them, and a listed name that is no longer a survivor is reported
+(the code changed under it, or a new test killed it) so that the list cannot go stale silently.
+
 Writes ``docs/mutation.json`` (per module: counts per status and the score, and the surviving
 mutants' names so that each can be shown with ``mutmut show NAME``) and rewrites the table between
 the ``mutation`` markers in ``docs/TESTING.md``. Not a test: pytest collects only ``test_*.py``.
@@ -29,6 +34,30 @@ MISSED = ("survived", "no tests")
 LINE = re.compile(r"^\s*(?P<name>\S+): (?P<status>.+?)\s*$")
 # a mutant is named <module>.x_<function>__mutmut_<n> or <module>.xǁ<Class>ǁ<method>__mutmut_<n>
 MODULE = re.compile(r"^(?P<module>.+?)\.x[_ǁ]")
+EQUIVALENT = ROOT / "tests" / "mutation_equivalent.txt"
+
+
+def equivalents(path: Path = EQUIVALENT) -> set[str]:
+    """The mutant names triaged as equivalent: the first word of each line; ``#`` starts a comment."""
+    if not path.exists():
+        return set()
+    return {line.split("#", 1)[0].split()[0] for line in path.read_text().splitlines()
+            if line.split("#", 1)[0].strip()}
+
+
+def annotate(modules: dict[str, dict], equivalent: set[str]) -> list[str]:
+    """Add each module's equivalent survivors and its score without them; return the listed names
+    that are no longer survivors of a module that was run (stale entries)."""
+    stale = []
+    for module, m in modules.items():
+        eq = [s for s in m["survivors"] if s in equivalent]
+        real = m["detected"] + m["missed"] - len(eq)
+        m["equivalent"] = len(eq)
+        m["score_without_equivalent"] = m["detected"] / real if real else None
+        if m["detected"] + m["missed"]:
+            stale += sorted(n for n in equivalent if MODULE.match(n) and MODULE.match(n)["module"] == module
+                            and n not in m["survivors"])
+    return stale
 
 
 def parse(results: str) -> dict[str, dict]:
@@ -66,12 +95,14 @@ def merge(fresh: dict[str, dict], previous: dict[str, dict]) -> dict[str, dict]:
 
 
 def table(modules: dict[str, dict]) -> str:
-    rows = ["| module | mutants run | killed | survived | score |", "|---|---|---|---|---|"]
+    rows = ["| module | mutants run | killed | survived | score | of the survivors, equivalent (triaged) | "
+            "score without them |", "|---|---|---|---|---|---|---|"]
+    pct = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"  # noqa: E731
     for module, m in modules.items():
         run = m["detected"] + m["missed"]
-        score = "n/a" if m["score"] is None else f"{100 * m['score']:.1f} %"
         left = f" ({m['not_run']} not run)" if m["not_run"] else ""
-        rows.append(f"| `{module}` | {run}{left} | {m['detected']} | {m['missed']} | {score} |")
+        rows.append(f"| `{module}` | {run}{left} | {m['detected']} | {m['missed']} | {pct(m['score'])} | "
+                    f"{m.get('equivalent', 0)} | {pct(m.get('score_without_equivalent', m['score']))} |")
     return "\n".join(rows)
 
 
@@ -102,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.json.exists():
         modules = merge(modules, json.loads(args.json.read_text()))
+    for name in annotate(modules, equivalents()):
+        print(f"mutation_report: {name} is listed as equivalent but is no longer a survivor", file=sys.stderr)
     write(modules, args.json, args.doc)
     print(table(modules))
     return 0

@@ -36,7 +36,7 @@ def test_the_table_replaces_only_the_marked_section(tmp_path: Path) -> None:
     mutation_report.write(mutation_report.parse(RESULTS), tmp_path / "m.json", doc)
     text = doc.read_text()
     assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
-    assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % |" in text
+    assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % | 0 | 66.7 % |" in text
 
 
 def test_a_subset_run_updates_only_the_modules_it_ran() -> None:
@@ -46,3 +46,20 @@ def test_a_subset_run_updates_only_the_modules_it_ran() -> None:
     merged = mutation_report.merge(fresh, previous)
     assert merged["services.db.priority"]["score"] == 1.0  # ran now: the fresh figure
     assert merged["services.common.outbox"] == previous["services.common.outbox"]  # not run now: kept
+
+
+def test_equivalent_survivors_are_scored_apart_and_a_stale_entry_is_reported(tmp_path: Path) -> None:
+    listed = tmp_path / "equivalent.txt"
+    listed.write_text("# a comment line\n"
+                      "services.db.priority.x_alerts_due__mutmut_2   # a reason\n"
+                      "services.db.priority.x_immobile__mutmut_1\n")  # a timeout now: stale
+    modules = mutation_report.parse(RESULTS)
+    stale = mutation_report.annotate(modules, mutation_report.equivalents(listed))
+    prio = modules["services.db.priority"]
+    assert prio["equivalent"] == 1 and prio["score_without_equivalent"] == 1.0 and prio["score"] == pytest.approx(2 / 3)
+    assert modules["services.common.outbox"]["score_without_equivalent"] == 0.5  # nothing listed there
+    assert stale == ["services.db.priority.x_immobile__mutmut_1"]
+    doc = tmp_path / "TESTING.md"
+    doc.write_text(f"{mutation_report.BEGIN}\n{mutation_report.END}\n")
+    mutation_report.write(modules, tmp_path / "m.json", doc)
+    assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % | 1 | 100.0 % |" in doc.read_text()
