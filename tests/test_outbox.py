@@ -459,3 +459,98 @@ def test_a_pump_at_a_given_time_sends_what_is_due_then_and_counts_each_resend(tm
     stats = box.stats()
     assert (stats["sent"], stats["resent"], stats["send_errors"]) == (3, 2, 2)
     box.close()
+
+
+# ---------------------------------------------------------------- pinned by the second mutation run
+
+def test_counters_add_up_over_calls(tmp_path: Path) -> None:
+    """Each counter is a running total since the outbox opened, not the last call's figure."""
+    clock = FakeClock()
+    failing = {"a", "b"}
+
+    def send(w: str, k: str, p: bytes) -> None:
+        if w in failing:
+            raise OSError("down")
+
+    box = Outbox(tmp_path / "o.sqlite", send, clock=clock, base_delay=1.0, max_delay=1.0, jitter=0.0)
+    assert box.put_many([("a", "k", b"p"), ("b", "k", b"p")]) == 2
+    assert box.put_many([("c", "k", b"p")]) == 1
+    assert box.stats()["put"] == 3
+    box.pump()  # a and b fail, c goes
+    box.ack(["c"])
+    failing.discard("a")
+    clock.t += 1.0
+    box.pump()  # a resent, b fails again
+    box.ack(["a"])
+    failing.clear()
+    clock.t += 1.0
+    box.pump()  # b resent
+    assert (box.stats()["resent"], box.stats()["sent"], box.stats()["send_errors"]) == (2, 3, 3)
+    box.close()
+    refusing = Outbox(tmp_path / "r.sqlite", lambda *a: (_ for _ in ()).throw(OSError("down")), max_attempts=1)
+    for w in ("x", "y"):
+        refusing.put("k", b"p", write_id=w)
+        refusing.pump()
+    assert (refusing.stats()["gave_up"], refusing.failed()) == (2, 2)
+    refusing.close()
+
+
+def test_a_given_up_entry_keeps_the_first_1000_characters_of_its_error(tmp_path: Path) -> None:
+    long = "x" * 5000
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: (_ for _ in ()).throw(OSError(long)), max_attempts=1)
+    box.put("k", b"p", write_id="w")
+    box.pump()
+    (error,) = box._db().execute("SELECT error FROM outbox_failed").fetchone()
+    assert error == ("OSError: " + long)[:1000] and len(error) == 1000
+    box.close()
+
+
+def test_acking_nothing_or_unknown_ids_removes_nothing(tmp_path: Path) -> None:
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    box.put("k", b"p", write_id="w")
+    assert box.ack([]) == 0 and box.ack("unknown") == 0 and box.pending() == 1
+    box.close()
+
+
+def test_a_closed_outbox_or_receiver_refuses_with_a_clear_error_and_closes_twice(tmp_path: Path) -> None:
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    box.close()
+    box.close()  # idempotent
+    with pytest.raises(RuntimeError, match=r"^outbox .*o\.sqlite is closed$"):
+        box.put("k", b"p")
+    receiver = IdempotentReceiver(tmp_path / "r.sqlite")
+    receiver.close()
+    receiver.close()
+    with pytest.raises(RuntimeError, match=r"^receiver .*r\.sqlite is closed$"):
+        receiver.seen("w")
+
+
+@pytest.mark.parametrize("payload, name", [("text", "str"), (None, "NoneType"), (3, "int")])
+def test_a_payload_that_is_not_bytes_is_refused_with_its_type(tmp_path: Path, payload: object, name: str) -> None:
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    with pytest.raises(TypeError, match=rf"^payload: must be bytes, got {name}$"):
+        box.put("k", payload)  # type: ignore[arg-type]
+    assert box.pending() == 0
+    box.close()
+
+
+@pytest.mark.parametrize("value", [True, "1"])
+def test_a_retry_setting_that_is_not_a_number_is_refused(value: object) -> None:
+    with pytest.raises(ValueError, match=rf"^base_delay: must be a finite number, got {value!r}$"):
+        RetryPolicy(base_delay=value)  # type: ignore[arg-type]
+
+
+def test_the_backoff_stops_doubling_after_64_attempts_without_overflow() -> None:
+    policy = RetryPolicy(base_delay=1.0, max_delay=1e300, jitter=0.0)
+    assert policy.delay(63) == 2.0**63 and policy.delay(64) == 2.0**64
+    assert policy.delay(65) == 2.0**64 and policy.delay(10**6) == 2.0**64
+
+
+def test_outbox_and_receiver_wait_10_s_for_a_lock(tmp_path: Path) -> None:
+    """The documented busy timeout (``_open_db``): a writer waits for a reader's lock instead of failing."""
+    box = Outbox(tmp_path / "o.sqlite", lambda *a: None)
+    receiver = IdempotentReceiver(tmp_path / "r.sqlite")
+    assert box._db().execute("PRAGMA busy_timeout").fetchone()[0] == 10_000
+    assert receiver.connection.execute("PRAGMA busy_timeout").fetchone()[0] == 10_000
+    box.close()
+    receiver.close()

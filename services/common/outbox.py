@@ -81,7 +81,8 @@ def _ledger_table(table: str) -> str:
 
 
 def _open_db(path: str | Path) -> sqlite3.Connection:
-    """A WAL + synchronous=FULL connection usable from several threads (callers hold a lock).
+    """A WAL + synchronous=FULL connection usable from several threads (callers hold a lock), which
+    waits up to 10 s for a lock another connection to the file holds (e.g. a reader of the ledger).
 
     ``isolation_level=None`` turns off the sqlite3 module's implicit transactions so that every
     transaction here is explicit (``BEGIN IMMEDIATE`` ... ``COMMIT``) and short.
@@ -302,7 +303,8 @@ class Outbox:
             return int(self._db().execute(f"SELECT COUNT(*) FROM {self.table}").fetchone()[0])
 
     def failed(self) -> int:
-        """Entries given up after ``max_attempts`` failed sends (kept, with their last error)."""
+        """Entries given up after ``max_attempts`` failed sends (kept, with their last error: its first
+        1,000 characters)."""
         with self._lock:
             return int(self._db().execute(f"SELECT COUNT(*) FROM {self.table}_failed").fetchone()[0])
 
