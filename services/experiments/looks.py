@@ -131,6 +131,13 @@ def looks(ctx: Context) -> Report:
                         "out 79.8 ± 1.7 % covered, 88.2 ± 1.5 % found, 16 collisions, finding faster in mid-episode "
                         "(255 survivors by step 100 against the child's 243 and greedy's 259) and fewer by the end "
                         "(441 against 446): a tie within the spread on every measure.")
+    report.notes.append("A lever measured at acting time only, not kept: a heuristic prior, the swarm acting on Q + "
+                        "lambda x greedy's move scores (normalised to [0, 1] over the allowed moves), with the "
+                        "gamma 0.9 run's global model, 50 UAVs, traffic shield, on seeds 0-4 (not the held-out "
+                        "ones): greedy 74.6 % covered / 90.3 % found; lambda 0 79.0 / 86.4, 1 78.2 / 87.2, 4 "
+                        "79.4 / 87.4, 20 80.1 / 88.1, 50 79.4 / 89.1, 200 77.5 / 89.2. Even where greedy's "
+                        "scores decide every horizontal move the swarm finds no more than greedy, so the prior "
+                        "buys coverage, not survivors, and the policy it gives is no longer the learned one.")
     report.notes.append("Where the learned swarm is behind (50 UAVs, the child's seed 0 against greedy with the map, "
                         "held-out episodes 0-2): it finds more slowly in mid-episode and catches up at the end, "
                         "survivors found 48.0 against 52.4 % at step 100, 63.4 against 68.1 % at step 150, 82.8 "
