@@ -30,10 +30,7 @@ from services.physics.validate import Flight, flown_episode, layout_of
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET = 10.0
-#: the settings the physics report flies the Hummingbird with (``--platform hummingbird --tilt-max-deg 70
-#: --max-speed-mps 15``)
-HUMMINGBIRD = {"platform": "hummingbird", "tilt_max_deg": 70.0, "max_speed_mps": 15.0}
-HEADLINE = "flown episode, Hummingbird, 2 s steps"
+HEADLINE = "flown episode, Hummingbird, 2 s steps"  # the default platform, at the preset's step
 
 
 def simulator_only(steps: int, phys: PhysicsConfig, step_s: float = 2.0) -> dict:
@@ -115,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     steps = 5 if a.quick else a.steps
     t_start = time.perf_counter()
-    phys = PhysicsConfig()
+    phys = PhysicsConfig(platform="iris")  # the other runs fly the Iris, as they always have
     report: dict = {"date": datetime.now(UTC).isoformat(timespec="seconds"), "machine": machine(), "quick": a.quick,
                     "physics": phys.__dict__, "runs": {}}
     log.log(f"simulator alone: 10 quadrotors, {steps} moves of 2 s")
@@ -125,9 +122,8 @@ def main(argv: list[str] | None = None) -> int:
         report["runs"][f"flown episode, {step_s:g} s steps"] = flown(steps, phys, step_s)
     log.log("flown episode with the controllers at 50 Hz")
     report["runs"]["flown episode, 2 s steps, 50 Hz control"] = flown(steps, phys.replace(control_hz=50.0), 2.0)
-    # the platform and limits the physics report flies at the preset's 2 s step (where the targets hold)
     log.log("flown episode: the Hummingbird, 2 s steps")
-    report["runs"][HEADLINE] = flown(steps, phys.replace(**HUMMINGBIRD), 2.0)
+    report["runs"][HEADLINE] = flown(steps, PhysicsConfig(), 2.0)
     run = report["runs"][HEADLINE]
     report["headline"] = {"real_time_ratio": run["real_time_ratio"],
                           "real_time_ratio_per_cpu_s": run["real_time_ratio_per_cpu_s"],

@@ -87,11 +87,22 @@ def test_a_diagonal_in_two_seconds_is_flown_by_the_hummingbird_and_not_by_the_ir
     """14.1 m from rest to rest in 2 s needs more than 14 m/s^2 sideways: the Iris (thrust-to-weight
     1.86) falls behind; the Hummingbird (3.42) with a 70 degree tilt limit arrives in time."""
     moves = [(1, 1, 0), (1, 1, 0), (-1, 1, 0)]
-    agile = PhysicsConfig(platform="hummingbird", tilt_max_deg=70.0, max_speed_mps=15.0)
-    _, _, fast = _fly(agile, moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))
-    _, _, slow = _fly(PhysicsConfig(), moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))
+    _, _, fast = _fly(PhysicsConfig(), moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))  # the default
+    _, _, slow = _fly(PhysicsConfig(platform="iris"), moves, step_s=2.0, layout=_layout(uavs=((1, 1, 2),)))
     assert all(log.arrival_s[0] <= 2.0 for log in fast)
     assert not all(log.arrival_s[0] <= 2.0 for log in slow)
+
+
+def test_each_platform_is_flown_with_its_own_controller_limits_unless_told_otherwise():
+    from services.physics.mujoco_sim import MujocoSim
+
+    assert PhysicsConfig().platform == "hummingbird"  # the one that flies the small preset's 2 s step
+    assert PhysicsConfig().limits() == (70.0, 15.0)
+    assert PhysicsConfig(platform="iris").limits() == (55.0, 12.0)
+    assert PhysicsConfig(platform="iris", tilt_max_deg=40.0, max_speed_mps=8.0).limits() == (40.0, 8.0)
+    sim = MujocoSim(PhysicsConfig(platform="iris"))
+    sim.reset(_layout(), 0)
+    assert np.isclose(sim.ctrl.tan_tilt, np.tan(np.radians(55.0)))
 
 
 def test_controller_reaches_a_waypoint_in_calm_air():
@@ -106,8 +117,8 @@ def test_controller_reaches_a_waypoint_in_calm_air():
 
 def test_wind_increases_tracking_error():
     moves = [(1, 0, 0), (0, 1, 0), (-1, 0, 0), (0, -1, 0)]
-    _, _, calm = _fly(PhysicsConfig(), moves)
-    _, _, windy = _fly(PhysicsConfig(wind_mps=10.0), moves)
+    _, _, calm = _fly(PhysicsConfig(platform="iris"), moves)
+    _, _, windy = _fly(PhysicsConfig(platform="iris", wind_mps=10.0), moves)
     p95 = [np.percentile(np.concatenate([log.tracking_m.ravel() for log in run]), 95) for run in (calm, windy)]
     assert p95[1] > 1.5 * p95[0]
     hover = IRIS.mass_kg * 9.81 * 3.0 * len(moves)  # calm air: weight x time, plus accelerating and braking
@@ -203,12 +214,13 @@ def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
     from services.cli import main
 
     out = tmp_path / "v"
-    assert main(["validate", "physics", "--quick", "--step-s", "3", "--out", str(out)]) == 0
+    assert main(["validate", "physics", "--quick", "--out", str(out)]) == 0  # the defaults: the Hummingbird
     r = json.loads((out / "results.json").read_text())
     f = r["flown"]
-    assert r["steps"] == 8 and r["episodes"] == 1 and r["step_s"] == 3.0
+    assert r["steps"] == 8 and r["episodes"] == 1 and r["step_s"] == 2.0  # the small preset's step
+    assert (r["platform"]["tilt_max_deg"], r["platform"]["max_speed_mps"]) == (70.0, 15.0)
     assert f["moves"] + f["holds"] == 8 * r["uavs"]
-    assert f["moves_completed_pct"] >= 90.0  # calm air, a step of 3 s
+    assert f["moves_completed_pct"] >= 90.0  # calm air
     assert f["collisions_continuous"] <= r["mean"]["grid_collisions"] + 2
     assert {"grid_coverage_pct", "flown_coverage_pct", "grid_collisions"} <= set(r["mean"])
     for name in ("episodes.csv", "moves.csv", "tracking.png", "flight.gif"):
@@ -216,7 +228,7 @@ def test_validate_physics_quick_reports_beside_the_grid(tmp_path):
     from services.physics.report import write
 
     text = write(tmp_path, "# preface").read_text()  # the report's tables over the runs below tmp_path
-    assert text.startswith("# preface") and "| v | 3DR Iris | 3 s | 0 m/s | 0 m |" in text
+    assert text.startswith("# preface") and "| v | AscTec Hummingbird | 2 s | 0 m/s | 0 m |" in text
     assert (tmp_path / "summary.csv").read_text().startswith("run,platform,step_s")
     assert 0 <= f["collision_uav_steps"] <= f["collisions_continuous"]  # onsets, at most all in separate steps
     assert f["losses_of_control"] == len(f["losses_of_control_at"])
@@ -243,6 +255,8 @@ def test_physics_bench_quick_writes_its_ratios(tmp_path):
     (["--scenario", "tiny"], "does not fit"),
     (["--platform", "crazyflie"], "platform"),
     (["--tilt-max-deg", "85"], "tilt_max_deg"),
+    (["--tilt-max-deg", "5"], "tilt_max_deg"),
+    (["--max-speed-mps", "0.5"], "max_speed_mps"),
 ])
 def test_bad_arguments_print_one_line_and_exit_2(args, needle, tmp_path, capsys):
     from services.cli import main

@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from services.common.config import ConfigError, check, setting
-from services.physics.quadrotor import PLATFORMS
+from services.physics.quadrotor import PLATFORMS, Platform
 
 DEFAULT_CHECKPOINT = "deploy/models/small-fedavg.pt"
 
@@ -32,14 +32,16 @@ class PhysicsConfig:
     debris_motion: str = setting("step_end", choices=("step_end", "linear"), doc="debris cubes jump to their next "
                                  "cube at the end of the step, after the UAVs moved (the grid's order), or glide "
                                  "there over the step (a cube a step: 5 m/s on small, ten times the mean drift)")
-    platform: str = setting("iris", choices=tuple(PLATFORMS), doc="the quadrotor flown: the 3DR Iris "
-                            "(PX4 SITL model, thrust-to-weight 1.86) or the AscTec Hummingbird (RotorS model, 3.42)")
+    platform: str = setting("hummingbird", choices=tuple(PLATFORMS), doc="the quadrotor flown: the AscTec "
+                            "Hummingbird (RotorS model, thrust-to-weight 3.42: it flies a 10 m cube in the small "
+                            "preset's 2 s) or the 3DR Iris (PX4 SITL model, 1.86: it needs about 3 s)")
     physics_dt: float = setting(0.005, 1e-4, 0.01, doc="MuJoCo time step in s")
     control_hz: float = setting(100.0, 10.0, 1000.0, doc="rate of the position and attitude loops")
-    tilt_max_deg: float = setting(55.0, 10.0, 80.0, doc="the flight controller's tilt limit (PX4's MPC_TILTMAX_AIR); "
-                                  "what a platform can use holding its height is acos(1 / (0.85 thrust-to-weight))")
-    max_speed_mps: float = setting(12.0, 1.0, 40.0, doc="the flight controller's horizontal speed limit "
-                                   "(PX4's MPC_XY_VEL_MAX)")
+    tilt_max_deg: float = setting(0.0, 0.0, 80.0, doc="the flight controller's tilt limit (PX4's MPC_TILTMAX_AIR), "
+                                  "at least 10; 0: the platform's (Hummingbird 70, Iris 55). What a platform can "
+                                  "use holding its height is acos(1 / (0.85 thrust-to-weight))")
+    max_speed_mps: float = setting(0.0, 0.0, 40.0, doc="the flight controller's horizontal speed limit "
+                                   "(PX4's MPC_XY_VEL_MAX), at least 1; 0: the platform's (Hummingbird 15, Iris 12)")
     pass_speed: float = setting(0.0, 0.0, 1.0, doc="share of a move's mean speed at which the reference passes "
                                 "the target centre (0: stop at every centre)")
     arrive_m: float = setting(1.0, 0.01, 100.0, doc="a move is complete once the UAV is this close to its "
@@ -47,6 +49,9 @@ class PhysicsConfig:
 
     def __post_init__(self) -> None:
         check(self)
+        for name, least in (("tilt_max_deg", 10.0), ("max_speed_mps", 1.0)):
+            if 0 < getattr(self, name) < least:
+                raise ConfigError(f"{name}: {getattr(self, name)} is below {least:g} (0 means the platform's own)")
         ratio = 1.0 / (self.control_hz * self.physics_dt)
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ConfigError(f"control_hz: {self.control_hz} Hz is not a whole number of {self.physics_dt} s "
@@ -60,6 +65,12 @@ class PhysicsConfig:
     @property
     def control_dt(self) -> float:
         return self.substeps * self.physics_dt
+
+    def limits(self, platform: Platform | None = None) -> tuple[float, float]:
+        """The tilt limit (degrees) and horizontal speed limit (m/s) flown: the settings, or the platform's
+        (``platform``, by default the one ``self.platform`` names)."""
+        own = platform or PLATFORMS[self.platform]
+        return self.tilt_max_deg or own.tilt_max_deg, self.max_speed_mps or own.max_speed_mps
 
     def replace(self, **changes: object) -> PhysicsConfig:
         return dataclasses.replace(self, **changes)

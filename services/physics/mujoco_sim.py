@@ -59,7 +59,8 @@ class MujocoSim:
         self.wind = Wind(A, cfg.wind_mps, cfg.wind_dir_deg, cfg.gust_scale, np.random.default_rng(streams[0]))
         self.gps = Gps(A, cfg.gps_sigma_m, cfg.gps_tau_s, cfg.gps_rate_hz, np.random.default_rng(streams[1]),
                        cfg.baro_sigma_m)
-        self.ctrl = Cascade(self.platform, A, Gains(tilt_max_deg=cfg.tilt_max_deg, v_horizontal=cfg.max_speed_mps))
+        tilt, speed = cfg.limits(self.platform)
+        self.ctrl = Cascade(self.platform, A, Gains(tilt_max_deg=tilt, v_horizontal=speed))
         hover = self.platform.mass_kg * 9.81 / 4
         self.data.ctrl[:] = hover
         self.data.act[:] = hover

@@ -32,7 +32,8 @@ G = 9.81
 
 @dataclass(frozen=True)
 class Platform:
-    """A quadrotor's mass properties, rotor geometry and motor limits (the 3DR Iris by default)."""
+    """A quadrotor's mass properties, rotor geometry, motor limits and the flight controller's limits it
+    is flown with (the 3DR Iris by default)."""
 
     name: str = "3DR Iris (PX4 SITL Gazebo model)"
     source: str = "PX4/PX4-SITL_gazebo-classic models/iris/iris.sdf.jinja"
@@ -47,6 +48,10 @@ class Platform:
     motor_tau_s: float = 0.02  # between the model's 0.0125 s up and 0.025 s down
     rotor_drag: float = 1.75e-4  # N / (m/s) / (rad/s)
     box: tuple[float, float, float] = (0.47, 0.47, 0.11)
+    #: the flight controller's limits it is flown with (PX4's MPC_TILTMAX_AIR and MPC_XY_VEL_MAX): the Iris
+    #: holds its height up to acos(1 / (0.85 x 1.86)) = 51 degrees of tilt, the Hummingbird up to 70
+    tilt_max_deg: float = 55.0
+    max_speed_mps: float = 12.0
 
     @property
     def max_thrust(self) -> float:
@@ -74,7 +79,8 @@ class Platform:
                 "inertia_kg_m2": list(self.inertia), "arm_m": round(self.arm_m, 4),
                 "max_thrust_per_rotor_n": round(self.max_thrust, 3),
                 "thrust_to_weight": round(self.thrust_to_weight, 3), "motor_tau_s": self.motor_tau_s,
-                "moment_constant_m": self.moment_constant, "rotor_drag": self.rotor_drag}
+                "moment_constant_m": self.moment_constant, "rotor_drag": self.rotor_drag,
+                "tilt_max_deg": self.tilt_max_deg, "max_speed_mps": self.max_speed_mps}
 
 
 IRIS = Platform()
@@ -92,6 +98,8 @@ HUMMINGBIRD = Platform(
     motor_tau_s=0.02,
     rotor_drag=8.06428e-5,
     box=(0.54, 0.54, 0.12),
+    tilt_max_deg=70.0,
+    max_speed_mps=15.0,
 )
 
 #: the platforms ``dreus validate physics --platform`` flies

@@ -25,7 +25,7 @@ GRID_KEYS = ("coverage_pct", "survivors_found_pct", "collisions")
 
 
 def default_out(v: ValidateConfig, p: PhysicsConfig, cfg: WorldConfig) -> Path:
-    platform = "" if p.platform == "iris" else f"-{p.platform}"
+    platform = "" if p.platform == PhysicsConfig.platform else f"-{p.platform}"
     return Path(v.out or f"runs/physics-{cfg.name}{platform}-t{cfg.step_s:g}-w{p.wind_mps:g}-g{p.gps_sigma_m:g}"
                          f"-s{v.seed}")
 
@@ -81,9 +81,11 @@ def validate_physics(v: ValidateConfig, phys: PhysicsConfig, console=None) -> di
                          "thrust_ns_per_uav": float(flight.thrust_ns[-1].mean())})
     summary = flight.summary(cfg.step_s)
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("episode", "seed")}
+    tilt, speed = phys.limits(sim.platform)
     result = {"command": "dreus validate physics", "scenario": cfg.name, "checkpoint": v.checkpoint,
               "episodes": v.episodes, "steps": steps, "seed": v.seed, "step_s": cfg.step_s, "cell_m": cfg.cell_m,
-              "uavs": cfg.uavs, "physics": phys.__dict__, "platform": sim.platform.describe(),
+              "uavs": cfg.uavs, "physics": phys.__dict__,
+              "platform": {**sim.platform.describe(), "tilt_max_deg": tilt, "max_speed_mps": speed},
               "flown": summary, "mean": mean, "episodes_rows": rows,
               "hover_thrust_ns_per_uav_episode": sim.platform.mass_kg * 9.81 * steps * cfg.step_s,
               "seconds": round(time.perf_counter() - t0, 1)}
