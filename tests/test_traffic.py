@@ -53,6 +53,23 @@ def test_contested_moves_match_the_definition_and_worlds_do_not_interact():
     assert np.array_equal(contested_moves(pos[world == 0], SHAPE), got[world == 0])
 
 
+def test_the_reused_scratch_grid_leaves_no_trace_between_calls_or_threads():
+    """The shield keeps its padded grid between calls: each call must see only its own UAVs."""
+    import threading
+
+    rng = np.random.default_rng(1)
+    batches = [np.stack([rng.integers(0, n, 40) for n in SHAPE], axis=1) for _ in range(5)]
+    for pos in batches:  # same shape every time: the same grid, reused
+        world = np.zeros(len(pos), dtype=np.intp)
+        assert np.array_equal(contested_moves(pos, SHAPE), _brute(pos, world))
+    assert not contested_moves(batches[0][:1], SHAPE).any()  # alone: nothing left over from the others
+    out = {}
+    thread = threading.Thread(target=lambda: out.setdefault("got", contested_moves(batches[2], SHAPE)))
+    thread.start()
+    thread.join()
+    assert np.array_equal(out["got"], contested_moves(batches[2], SHAPE))
+
+
 @pytest.mark.parametrize("name", ["greedy", "lawnmower"])
 def test_with_the_traffic_shield_no_two_moves_clash(name):
     cfg = load_scenario("small", uavs=60)
