@@ -185,12 +185,12 @@ def recipe(scenario: str) -> tuple[dict, dict]:
     return {"look_window": LOOK_WINDOW}, {**kept(scenario).dqn, "traffic": True}
 
 
-def obs_size(scenario: str, uavs: int | None) -> int:
-    """The length of one UAV's observation (the network's input) on this preset."""
+def obs_size(scenario: str, uavs: int | None, world: dict | None = None) -> int:
+    """The length of one UAV's observation (the network's input) on this preset, with ``world``'s fields."""
     from services.env.config import load_scenario
     from services.env.observe import ObsLayout
 
-    return ObsLayout.of(load_scenario(scenario, **({"uavs": uavs} if uavs else {}))).size
+    return ObsLayout.of(load_scenario(scenario, **({"uavs": uavs} if uavs else {}), **(world or {}))).size
 
 
 def bracket(peers: list[dict], ours: float) -> dict:
@@ -322,10 +322,13 @@ def main(argv: list[str] | None = None) -> int:
         if "error" in report["peer"]:
             log.log(f"[yellow]peer not measured: {report['peer']['error'][:200]}")
     world, dqn_fields = recipe(scenario)
+    # the peer again, on the recipe's longer observation, before and after it as for the headline
+    recipe_peers = [peer(obs_size(scenario, uavs, world), a.peer_steps)] if with_peer else []
     log.log(f"recipe: the same with {world} and {dqn_fields}")
     r = report["recipe"] = train(scenario, uavs, episodes, world=world, dqn_fields=dqn_fields)
-    if with_peer:  # the peer again, on the recipe's longer observation
-        report["recipe"]["peer"] = bracket([peer(r["config"]["layer_sizes"][0], a.peer_steps)], r["agent_steps_per_s"])
+    if with_peer:
+        recipe_peers.append(peer(r["config"]["layer_sizes"][0], a.peer_steps))
+        report["recipe"]["peer"] = bracket(recipe_peers, r["agent_steps_per_s"])
     ratio = report["peer"].get("ratio")
     recipe_ratio = report["recipe"].get("peer", {}).get("ratio")
     report["targets"] = {
