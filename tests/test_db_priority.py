@@ -17,6 +17,7 @@ from services.db.priority import (
     nearest_severe,
     priority,
     smooth_emotion,
+    terms,
 )
 
 CFG = PriorityConfig()
@@ -192,3 +193,40 @@ def test_smoothing_integer_scores_and_no_rows():
     fear, sad = onehot("fear").astype(int), onehot("sad").astype(int)  # integer one-hots blend, not truncate
     assert smooth_emotion(fear, sad, CFG)[0, EMOTIONS.index("fear")] == pytest.approx(1 - CFG.emotion_smoothing)
     assert smooth_emotion(None, np.zeros((0, K)), CFG).shape == (0, K)
+
+
+# ---------------------------------------------------------------- the terms the API explains a priority with
+
+def test_terms_are_the_documented_weights_times_each_sign_rounded_to_4_decimals():
+    """README: distress 0.45, time unseen 0.2 (scale 300 s), immobile 0.2, near severe damage 0.15 (5 cells)."""
+    fear = onehot("fear")[0]
+    t = terms(fear, 300.0, True, 5.0, CFG)
+    assert t == {"distress": round(0.45 * float(distress(onehot("fear"))[0]), 4),
+                 "unseen": round(0.2 * (1 - np.exp(-1.0)), 4), "immobile": 0.2,
+                 "near_severe": round(0.15 * np.exp(-1.0), 4)}
+    assert all(v == round(v, 4) for v in t.values())
+
+
+@pytest.mark.parametrize("emotion, since, imm, dist", [
+    (None, 0.0, False, np.inf),  # unknown emotion, just seen, mobile, no damage known
+    ("happy", 45.0, False, 12.0),
+    ("sad", 1e6, True, 0.0),
+    ("angry", float("nan"), False, float("nan")),  # database NULLs: just seen, no damage known
+    ("neutral", -30.0, True, -2.0),  # a clock skew and a bad distance: clipped like priority's
+])
+def test_the_terms_add_up_to_the_priority(emotion, since, imm, dist):
+    e = None if emotion is None else onehot(emotion)[0]
+    t = terms(e, since, imm, dist, CFG)
+    row = np.full((1, K), np.nan) if e is None else e[None]
+    expected = priority(row, np.array([since]), np.array([imm]), np.array([dist]), CFG)[0]
+    assert sum(t.values()) == pytest.approx(expected, abs=2e-4)  # four roundings to 4 decimals
+    assert t["immobile"] == (0.2 if imm else 0.0)
+    assert (t["near_severe"] == 0.0) == (not np.isfinite(dist) or dist > 1e3)
+
+
+def test_terms_follow_the_config_they_are_given():
+    cfg = PriorityConfig(w_emotion=0.1, w_stale=0.3, w_immobile=0.4, w_damage=0.2, stale_scale_s=10.0,
+                         damage_scale_cells=2.0)
+    t = terms(onehot("neutral")[0], 10.0, True, 2.0, cfg)
+    assert t["unseen"] == round(0.3 * (1 - np.exp(-1.0)), 4) and t["immobile"] == 0.4
+    assert t["near_severe"] == round(0.2 * np.exp(-1.0), 4)

@@ -279,6 +279,17 @@ def test_the_sorter_knows_the_air_from_the_ground_and_the_sky_at_every_level_and
             assert got == (0 < z + dz <= 5), (z, dz)
 
 
+def test_the_sorter_of_a_two_level_world_ignores_the_ground_below_its_one_flying_level():
+    """size_z 2: level 0 is the ground and level 1 the only level a UAV flies at; the position's z is
+    scaled by size_z - 1 = 1, so the ground below (dz -1) is not air and the sky above is not either."""
+    sorter = SignificanceSorter(LAYOUT, size_z=2, phi=1.0)
+    none = torch.zeros(1, dtype=torch.bool)
+    for dz, expected in ((-1, False), (1, False), (0, True)):
+        obs = _obs(1, obstacle_at=(1, 0, dz))
+        LAYOUT.unflatten(obs)["position"][:, 2] = 1.0  # level 1 of 0..1
+        assert bool(sorter.significant(obs, none)) == expected, dz
+
+
 def test_each_agents_significance_is_its_own():
     sorter = SignificanceSorter(LAYOUT, size_z=6, phi=1.0)
     obs = torch.cat([_obs(1, obstacle_at=(1, 0, 0)), _obs(1)])

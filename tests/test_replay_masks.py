@@ -65,3 +65,23 @@ def test_without_shield_or_band_no_masks_are_kept():
 
     learner = BatchedDQN(2, ObsLayout(1, 1, 2), 4, DQNConfig(shield=False))
     assert learner.replay.next_blocked is None
+
+
+def test_a_drawn_batch_carries_the_masks_of_its_own_next_states(trained):
+    learner = trained.learner
+    g = torch.Generator().manual_seed(0)
+    obs, action, reward, next_obs, done, from_srmb, masks = learner.replay.sample_with_masks(16, 0.5, g)
+    assert masks is not None and masks.shape == (*next_obs.shape[:2], learner.replay.next_blocked.shape[2])
+    ready = learner.replay.ready(16)
+    assert ready.any() and masks[ready].any()
+    assert torch.equal(masks[ready], learner.blocked(next_obs[ready]))
+
+
+def test_a_draw_depends_on_its_generator_only(trained):
+    """Reproducible training: the replay draws from the generator it is given, never the global one."""
+    replay = trained.learner.replay
+    first = replay.sample(16, 0.5, torch.Generator().manual_seed(7))
+    torch.rand(1000)  # the global generator moves on
+    again = replay.sample(16, 0.5, torch.Generator().manual_seed(7))
+    for a, b in zip(first, again, strict=True):
+        assert torch.equal(a, b)
