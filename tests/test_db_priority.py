@@ -224,9 +224,11 @@ def test_the_terms_add_up_to_the_priority(emotion, since, imm, dist):
     assert (t["near_severe"] == 0.0) == (not np.isfinite(dist) or dist > 1e3)
 
 
-def test_terms_follow_the_config_they_are_given():
-    cfg = PriorityConfig(w_emotion=0.1, w_stale=0.3, w_immobile=0.4, w_damage=0.2, stale_scale_s=10.0,
+def test_terms_follow_the_config_they_are_given_each_rounded_to_4_decimals():
+    cfg = PriorityConfig(w_emotion=0.123456, w_stale=0.3, w_immobile=0.376544, w_damage=0.2, stale_scale_s=10.0,
                          damage_scale_cells=2.0)
-    t = terms(onehot("neutral")[0], 10.0, True, 2.0, cfg)
-    assert t["unseen"] == round(0.3 * (1 - np.exp(-1.0)), 4) and t["immobile"] == 0.4
-    assert t["near_severe"] == round(0.2 * np.exp(-1.0), 4)
+    mixed = 0.3 * onehot("fear")[0] + 0.7 * onehot("happy")[0]
+    t = terms(mixed, 10.0, True, 2.0, cfg)
+    assert t == {"distress": round(0.123456 * float(distress(mixed[None])[0]), 4),
+                 "unseen": round(0.3 * (1 - np.exp(-1.0)), 4), "immobile": 0.3765,
+                 "near_severe": round(0.2 * np.exp(-1.0), 4)}
