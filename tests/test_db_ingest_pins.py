@@ -274,7 +274,8 @@ def test_cells_across_batches_keep_the_earliest_first_and_latest_last_tick_and_c
     with db() as s:
         rows = {c.cell: (c.episode, c.first_tick, c.last_tick, c.visits) for c in s.execute(select(m.Cell)).scalars()}
     assert rows == {5: (0, 4, 20, 3), 6: (0, 8, 10, 2)}
-    assert ing.stats()["cells_out_of_grid"] == 3
+    assert ing.stats()["cells_out_of_grid"] == 3  # cell 16 is the first past a 4 x 4 grid
+    assert (ing.stats().get("batch_errors", 0), count(db, m.DeadLetter)) == (0, 0)  # the rest of such a write is taken
     rm = ing.reward_map()  # the map of the episode so far: batches add up; it began at tick 4, the earliest covered
     assert (rm.tick, rm.covered) == (20, 2)
     assert rewards(rm)[1, 1] == 0 and rewards(rm)[1, 2] == 20 - 10 and rewards(rm)[0, 0] == 10 + (20 - 4)
@@ -307,6 +308,7 @@ def test_a_building_keeps_its_latest_assessment_and_a_tie_goes_to_the_newer_writ
     ing.apply([damage("a", 1, SEVERE, tick=5, x=3, y=4), damage("b", 1, MINOR, tick=3, x=3, y=4),
                damage("c", 2, MODERATE, tick=2, x=7, y=8)])
     assert buildings() == {1: ("severe", 5, 3, 4), 2: ("moderate", 2, 7, 8)}
+    assert ing.stats().get("batch_errors", 0) == 0  # taken as one batch, not one write at a time after a failure
     ing.apply([damage("d", 1, MINOR, tick=4, x=3, y=4)])  # late: older than what is stored
     assert buildings() == {1: ("severe", 5, 3, 4), 2: ("moderate", 2, 7, 8)}
     ing.apply([damage("e", 1, MODERATE, tick=5, x=3, y=4), damage("f", 2, SEVERE, tick=9, x=7, y=8)])
@@ -345,6 +347,7 @@ def test_a_uav_keeps_its_newest_state_a_tie_goes_to_the_later_message_and_every_
     assert uav() == (("m1", 3, 5, 1, 7, 1, 1, "flying", 4, 0.5), second)
     ing.apply([st(9, 2, 0, codec.UavState.STATUS_UNSPECIFIED, 2, 0, 3.25)])  # a status the ingester does not know
     assert uav()[0] == ("m1", 3, 9, 2, 2, 1, 0, "unknown", 4, 3.25)
+    assert ing.stats().get("batch_errors", 0) == 0
 
 
 # ---------------------------------------------------------------------------------------------- counters over batches
@@ -415,3 +418,12 @@ def test_the_clock_follows_the_applied_writes_and_an_empty_batch_leaves_it(db):
     assert (ing.clock.tick, ing.clock.time_s) == (2, 2.5)
     again = Ingestor(db, MissionInfo("m1", 24, 24), limits=LIMITS)
     assert again.clock.known and (again.clock.tick, again.clock.time_s) == (2, 2.5)
+
+
+def test_a_report_of_no_cells_is_applied_and_covers_nothing(db):
+    ing = Ingestor(db, MissionInfo("m1", 4, 4))
+    assert ing.apply([cells(3, 0, [], write_id="none")]) == {("env", "0"): ["none"]}
+    assert ing.apply([cells(4, 0, [], write_id="none2"), cells(5, 0, [2], write_id="two")]) == {
+        ("env", "0"): ["none2", "two"]}
+    assert (ing.stats().get("batch_errors", 0), count(db, m.DeadLetter), ing.stats()["applied_cells"]) == (0, 0, 3)
+    assert (ing.tick, ing.reward_map().covered, count(db, m.Cell)) == (5, 1, 1)
