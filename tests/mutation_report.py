@@ -3,9 +3,10 @@
 mutmut (configured in ``pyproject.toml``, ``[tool.mutmut]``) changes one thing at a time in the
 critical modules (an operator, a constant, a condition, a returned value) and runs the unit tests
 that cover the changed function; a mutant the tests do not notice *survived*. The score is
-killed / (killed + survived + no tests): a timeout counts as killed (the change made the code
-hang, which a test noticed), and mutants never run (``not checked``, e.g. a run cut short) are left
-out and counted apart, so a partial run reports what it measured and says how much it left.
+killed / (killed + survived + no tests): a timeout or a segfault counts as killed (the change made
+the code hang or crash, which the test run noticed), and mutants never run (``not checked``, e.g. a
+run cut short) are left out and counted apart, so a partial run reports what it measured and says
+how much it left.
 
 Survivors triaged as *equivalent* (no input can tell them from the code: ``docs/TESTING.md`` says
 why, group by group) are listed by name in ``tests/mutation_equivalent.txt``; the table shows the
@@ -29,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- mutation:begin -->", "<!-- mutation:end -->"
-DETECTED = ("killed", "timeout")
+DETECTED = ("killed", "timeout", "segfault")
 MISSED = ("survived", "no tests")
 LINE = re.compile(r"^\s*(?P<name>\S+): (?P<status>.+?)\s*$")
 # a mutant is named <module>.x_<function>__mutmut_<n> or <module>.xǁ<Class>ǁ<method>__mutmut_<n>

@@ -63,3 +63,9 @@ def test_equivalent_survivors_are_scored_apart_and_a_stale_entry_is_reported(tmp
     doc.write_text(f"{mutation_report.BEGIN}\n{mutation_report.END}\n")
     mutation_report.write(modules, tmp_path / "m.json", doc)
     assert "| `services.db.priority` | 3 (1 not run) | 2 | 1 | 66.7 % | 1 | 100.0 % |" in doc.read_text()
+
+
+def test_a_mutant_that_crashes_the_test_run_counts_as_killed() -> None:
+    got = mutation_report.parse("    services.db.identify.x_match__mutmut_1: segfault\n"
+                                "    services.db.identify.x_match__mutmut_2: survived\n")["services.db.identify"]
+    assert (got["detected"], got["missed"], got["not_run"], got["score"]) == (1, 1, 0, 0.5)
