@@ -427,3 +427,11 @@ def test_a_report_of_no_cells_is_applied_and_covers_nothing(db):
         ("env", "0"): ["none2", "two"]}
     assert (ing.stats().get("batch_errors", 0), count(db, m.DeadLetter), ing.stats()["applied_cells"]) == (0, 0, 3)
     assert (ing.tick, ing.reward_map().covered, count(db, m.Cell)) == (5, 1, 1)
+
+
+def test_only_severe_damage_raises_the_priority_of_a_survivor_next_to_it(db):
+    ing = Ingestor(db, MissionInfo("m1", 64, 64))
+    ing.apply([damage("sev", 1, SEVERE, x=10, y=10), damage("min", 2, MINOR, x=40, y=40)])
+    ing.apply([sighting(10.5, 10, 1.0, FEAR), sighting(40.5, 40, 1.0, FEAR)])  # alike but for the building
+    near_severe, near_minor = (k.priority for k in sorted(ing.known_survivors().survivors, key=lambda k: k.x))
+    assert near_severe > near_minor
