@@ -358,6 +358,9 @@ def test_duplicates_and_batch_errors_add_up_over_batches(db):
     ing.apply([s1])
     ing.apply([s1, c1, sighting(9, 9, 2.0, write_id="s2")])
     assert ing.stats()["duplicates"] == 3 and ing.stats()["applied_sighting"] == 2
+    s3 = sighting(20, 20, 3.0, write_id="s3")
+    ing.apply([s3, s3])  # twice in one batch: applied once, the batch taken whole
+    assert (ing.stats()["duplicates"], ing.stats()["applied_sighting"], ing.stats().get("batch_errors", 0)) == (4, 3, 0)
     for i in range(2):  # two batches refused for their data
         with db.begin() as s:
             s.add(m.DamageAssessment(write_id=f"clash{i}", mission="m1", building_id=1, severity="minor", uav_id=0,
