@@ -423,6 +423,17 @@ def test_the_clock_follows_the_applied_writes_and_an_empty_batch_leaves_it(db):
     assert again.clock.known and (again.clock.tick, again.clock.time_s) == (2, 2.5)
 
 
+def test_a_new_episode_starting_with_no_cell_on_the_grid_gives_the_map_a_restart_gives(db):
+    """A crash must not change the shared map: the running ingester and one restarted from the file agree,
+    also when the new episode's earliest report covers nothing on the grid (it is not stored)."""
+    ing = Ingestor(db, MissionInfo("m1", 4, 4, initial_cell_reward=10.0))
+    ing.apply([cells(3, 0, [7])])
+    ing.apply([cells(40, 1, [99]), cells(45, 1, [2])])  # episode 1 begins with a cell off the grid
+    restarted = Ingestor(db, MissionInfo("m1", 4, 4, initial_cell_reward=10.0))
+    assert (ing.episode_start, restarted.episode_start) == (45, 45)
+    np.testing.assert_array_equal(rewards(ing.reward_map()), rewards(restarted.reward_map()))
+
+
 def test_a_report_of_no_cells_is_applied_and_covers_nothing(db):
     ing = Ingestor(db, MissionInfo("m1", 4, 4))
     assert ing.apply([cells(3, 0, [], write_id="none")]) == {("env", "0"): ["none"]}

@@ -270,8 +270,9 @@ class Ingestor:
         self.tick = max(self.tick, max(c.tick for c in msgs))
         newest = int(ep.max(initial=self.episode))
         if newest > self.episode:  # a new episode: a fresh map
-            self.episode, self.map_last[:] = newest, -1
-            self.episode_start = int(min(c.tick for c in msgs if c.episode == newest))
+            # its start is its earliest covered cell's tick (set below), the one thing a restart can read
+            # back from the stored cells: a report with no cell on the grid is not stored
+            self.episode, self.map_last[:], self.episode_start = newest, -1, None
         now = ep == self.episode
         np.maximum.at(self.map_last, cell[now], tick[now])
         if now.any():
