@@ -112,9 +112,9 @@ class MujocoSim:
         lo, hi = self._bounds
         ref = None
         linear = cfg.debris_motion == "linear"
+        R = rotation_matrices(qpos[:, 3:])
         for k in range(ticks):
-            pos, quat, vel, omega = qpos[:, :3], qpos[:, 3:], qvel[:, :3], qvel[:, 3:]
-            R = rotation_matrices(quat)
+            pos, vel, omega = qpos[:, :3], qvel[:, :3], qvel[:, 3:]
             p_ref, v_ref, a_ref = ref if ref is not None else self._ref.at(self._ref_t)
             believed = self.gps.measure(self.t, pos)
             acc = self.ctrl.desired_acceleration(believed, vel, p_ref, v_ref, a_ref, dt)
@@ -130,6 +130,7 @@ class MujocoSim:
             elif self._debris_t >= self._debris_s - 1e-9:  # the step's last tick: the grid's debris move
                 d.mocap_pos[:] = self._debris_to
             mj.mj_step(self.model, d, nstep=cfg.substeps)
+            R = rotation_matrices(qpos[:, 3:])  # the attitude now: for the checks below and the next tick
             self.t += dt
             self._ref_t += dt
             thrust_ns += d.actuator_force.reshape(A, 4).sum(1) * dt
@@ -139,12 +140,12 @@ class MujocoSim:
             off = qpos[:, :3] - self._target
             near = (off * off).sum(1) <= cfg.arrive_m**2
             arrival = np.where(near & np.isinf(arrival), (k + 1) * dt, arrival)
-            now = self._contacts()
+            now = self._contacts(R)
             now[:, KINDS.index("boundary")] = ((qpos[:, :3] < lo) | (qpos[:, :3] > hi)).any(1)
             onsets += now & ~self._touching
             self._touching = now
             # a loss of control: turned past 90 degrees, or on the ground (it never lands in flight)
-            upset = (rotation_matrices(qpos[:, 3:])[:, 2, 2] < 0) | now[:, KINDS.index("ground")]
+            upset = (R[:, 2, 2] < 0) | now[:, KINDS.index("ground")]
             upsets += upset & ~self._upset
             self._upset = upset
             if k in keep:
@@ -162,8 +163,9 @@ class MujocoSim:
         return picture.scene_rgb(self.layout, pos, self.data.mocap_pos.copy())
 
     # ------------------------------------------------------------------ contacts
-    def _contacts(self) -> np.ndarray:
-        """(A, kinds) bool: which kinds of thing each quadrotor's box touches now.
+    def _contacts(self, R: np.ndarray) -> np.ndarray:
+        """(A, kinds) bool: which kinds of thing each quadrotor's box touches now (``R``: the (A, 3, 3)
+        attitudes now).
 
         Debris is not a rigid body here but a hazard volume, as in the grid, where a strike is counted
         and the UAV flies on: a whole 10 m cube of debris jumping onto a quadrotor's cube would otherwise
@@ -173,8 +175,7 @@ class MujocoSim:
         touching = np.zeros((self.n, len(KINDS)), dtype=bool)
         debris = self.data.mocap_pos
         if len(debris):
-            q = self.data.qpos.reshape(self.n, 7)
-            pos, R = q[:, :3], rotation_matrices(q[:, 3:])
+            pos = self.data.qpos.reshape(self.n, 7)[:, :3]
             half = np.abs(R) @ (np.asarray(self.platform.box) / 2)  # (A, 3) bounds of the rotated box
             gap = np.abs(pos[:, None, :] - debris[None, :, :]) - self.layout.cell_m / 2 - half[:, None, :]
             touching[:, KINDS.index("debris")] = (gap < 0).all(2).any(1)

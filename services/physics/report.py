@@ -40,8 +40,8 @@ def row(name: str, r: dict) -> dict:
             "desynced_uav_steps": f["desynced_uav_steps"], "real_time_ratio": f["real_time_ratio"], "uavs": r["uavs"],
             "detours": f.get("diagonal_detours", {}),
             "lost": r.get("lost_uavs", 0),
-            "losses_of_control": f.get("losses_of_control", ""),  # "": a run made before they were counted
-            "uavs_losing_control": len({(e, u) for e, _, u in f.get("losses_of_control_at", [])}),
+            "losses_of_control": f["losses_of_control"],
+            "uavs_losing_control": len({(e, u) for e, _, u in f["losses_of_control_at"]}),
             "by_kind": f["collisions_by_kind"], "by_move": f["by_move"], "episodes": e}
 
 
@@ -83,8 +83,7 @@ def tables(rows: list[dict]) -> str:
         lines.append(f"| {r['run']} | " + " | ".join(str(r["by_kind"][k]) for k in kinds)
                      + f" | {r['desynced_uav_steps']} | {d.get('corner', 0)} / {d.get('crossing', 0)} / "
                      f"{d.get('squeeze', 0)} | {r['lost']} of {r['episodes'] * r['uavs']} | "
-                     + ("not counted |" if r["losses_of_control"] == "" else
-                        f"{r['losses_of_control']} ({r['uavs_losing_control']}) |"))
+                     f"{r['losses_of_control']} ({r['uavs_losing_control']}) |")
     moves = [k for k in rows[0]["by_move"] if k != "hold"]
     lines += ["", "Moves completed within the step, by kind of move (n in brackets):", "",
               "| run | " + " | ".join(moves) + " |", "|---|" + "---|" * len(moves)]
