@@ -42,8 +42,8 @@ def equivalents(path: Path = EQUIVALENT) -> set[str]:
     """The mutant names triaged as equivalent: the first word of each line; ``#`` starts a comment."""
     if not path.exists():
         return set()
-    return {line.split("#", 1)[0].split()[0] for line in path.read_text().splitlines()
-            if line.split("#", 1)[0].strip()}
+    words = (line.split("#", 1)[0].split() for line in path.read_text().splitlines())
+    return {w[0] for w in words if w}
 
 
 def annotate(modules: dict[str, dict], equivalent: set[str]) -> list[str]:
@@ -56,8 +56,8 @@ def annotate(modules: dict[str, dict], equivalent: set[str]) -> list[str]:
         m["equivalent"] = len(eq)
         m["score_without_equivalent"] = m["detected"] / real if real else None
         if m["detected"] + m["missed"]:
-            stale += sorted(n for n in equivalent if MODULE.match(n) and MODULE.match(n)["module"] == module
-                            and n not in m["survivors"])
+            stale += sorted(n for n in equivalent - set(m["survivors"])
+                            if (mod := MODULE.match(n)) and mod["module"] == module)
     return stale
 
 
