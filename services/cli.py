@@ -10,7 +10,14 @@ import os
 import sys
 from pathlib import Path
 
-from services.common.config import ConfigError, add_field_option, config_from_args, parse_override, positive_int
+from services.common.config import (
+    ConfigError,
+    add_field_option,
+    config_from_args,
+    non_negative_float,
+    parse_override,
+    positive_int,
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -38,16 +45,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     policy = "dqn" if args.checkpoint else args.policy or "greedy"
     if args.traffic and policy == "random":
         raise ConfigError("traffic: --traffic is for greedy, lawnmower and a checkpoint, not random")
-    results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint, args.traffic)
+    if args.clearance and not args.checkpoint:
+        raise ConfigError("clearance: --clearance is for a checkpoint (it reads the swarm's Q values)")
+    results = evaluate(cfg, policy, args.episodes, args.seed, console, args.checkpoint, args.traffic, args.clearance)
     name = policy
     if args.checkpoint:  # one folder per checkpoint: a second evaluation never overwrites the first
         ckpt = Path(args.checkpoint)
         name = f"{ckpt.parent.name}-{ckpt.stem}" if ckpt.parent.name else ckpt.stem
-    name += "-traffic" if args.traffic else ""
+    name += ("-traffic" if args.traffic else "") + (f"-clearance{args.clearance:g}" if args.clearance else "")
     out = Path(args.out or f"runs/evaluate-{name}-{cfg.name}-s{args.seed}")
     summary = write_results(out, cfg, policy, args.seed, results)
     title = (f"{policy} on {cfg.name}: {args.episodes} episodes, seed {args.seed}, {cfg.uavs} UAVs"
-             + (", traffic shield" if args.traffic else ""))
+             + (", traffic shield" if args.traffic else "")
+             + (f", clearance {args.clearance:g}" if args.clearance else ""))
     if args.checkpoint and not args.no_baselines:  # the trained swarm beside the baselines, same seeds
         summaries = {policy: summary}
         for name in ("random", "greedy", "lawnmower"):  # with --traffic, greedy and lawnmower get it too
@@ -62,7 +72,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from services.env.world import World
         from services.uav.policies import make_policy
 
-        record_episode(World(cfg), make_policy(policy, cfg, args.seed, args.checkpoint, args.traffic), args.seed,
+        record_episode(World(cfg), make_policy(policy, cfg, args.seed, args.checkpoint, args.traffic, args.clearance),
+                       args.seed,
                        out / "episode.gif", every=max(1, cfg.max_steps // 100))
         console.print(f"picture: {out / 'episode.png'}  animation: {out / 'episode.gif'}")
     console.print(f"metrics: {out / 'evaluation.json'}  {out / 'episodes.csv'}")
@@ -245,6 +256,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--no-baselines", action="store_true", help="with --checkpoint: skip the baselines")
     ev.add_argument("--traffic", action="store_true", help="with the traffic shield: no move into a cube within one "
                                                            "cell of another UAV (greedy, lawnmower, a checkpoint)")
+    ev.add_argument("--clearance", type=non_negative_float, default=0.0, metavar="MARGIN",
+                    help="with --checkpoint: keep out of cubes next to debris when a safe move's Q is within MARGIN "
+                         "of the best (services/uav/clearance.py; needs --set layers=2 to see a move's neighbours; "
+                         "0 = off)")
     ev.set_defaults(func=cmd_evaluate)
 
     rd = sub.add_parser("render", help="write an animation (GIF) of one episode")

@@ -115,6 +115,20 @@ def positive_int(text: str) -> int:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    """An argparse ``type`` for margins and weights: a finite number of at least 0, else a usage error."""
+    import argparse
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be a finite number of at least 0")
+    return value
+
+
 def preset_path(name_or_path: str, folder: Path, what: str) -> Path:
     """A preset by name (``folder/NAME.yaml``) or a path to a YAML file; ConfigError naming ``what`` and the known
     presets when the name is unknown. Scenarios and fault profiles are both found this way."""

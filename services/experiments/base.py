@@ -156,10 +156,10 @@ class Context:
         return folder, rows
 
     def evaluate(self, uavs: int, policy: str, checkpoint: Path | None = None, world: dict | None = None,
-                 traffic: bool = False) -> list[dict]:
+                 traffic: bool = False, clearance: float = 0.0) -> list[dict]:
         """``eval_episodes`` step-by-step episodes of a policy (a baseline, or ``dqn`` + checkpoint),
-        with the traffic shield when ``traffic``; reused from the store when nothing they depend on
-        changed (``eval_cache``)."""
+        with the traffic shield when ``traffic`` and the clearance shield's ``clearance`` margin; reused
+        from the store when nothing they depend on changed (``eval_cache``)."""
         if checkpoint is not None and not Path(checkpoint).exists():
             raise ConfigError(f"{checkpoint}: not in the run store (a run restored from the archive keeps its "
                               "global model, not resume.pt): delete the run's folder there to train it again")
@@ -168,11 +168,12 @@ class Context:
 
         def run() -> list[dict]:
             env = World(cfg, seed=EVAL_SEED)
-            agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None, traffic)
+            agent = make_policy(policy, cfg, EVAL_SEED, str(checkpoint) if checkpoint else None, traffic, clearance)
             return [trace_episode(env, agent, EVAL_SEED + i) for i in range(n)]
 
-        name = eval_cache.key(cfg, policy, checkpoint, traffic, EVAL_SEED, n)
+        name = eval_cache.key(cfg, policy, checkpoint, traffic, EVAL_SEED, n, clearance)
         out, reused = eval_cache.cached(self.runs, name, run)
+        shields = (" + traffic shield" if traffic else "") + (f" + clearance {clearance:g}" if clearance else "")
         self.console.log(f"{self.name}: {'reused the evaluation of' if reused else 'evaluated'} {policy}"
-                         f"{' + traffic shield' if traffic else ''} on {uavs} UAVs, {len(out)} episodes")
+                         f"{shields} on {uavs} UAVs, {len(out)} episodes")
         return out

@@ -53,10 +53,13 @@ def file_digest(path: Path) -> str:
     return _file_digest(path.resolve(), st.st_size, st.st_mtime_ns)
 
 
-def key(cfg: WorldConfig, policy: str, checkpoint: Path | None, traffic: bool, seed: int, episodes: int) -> str:
+def key(cfg: WorldConfig, policy: str, checkpoint: Path | None, traffic: bool, seed: int, episodes: int,
+        clearance: float = 0.0) -> str:
     doc = {"world": dataclasses.asdict(cfg), "policy": policy, "traffic": traffic, "seed": seed,
            "episodes": episodes, "checkpoint": file_digest(checkpoint) if checkpoint else None,
            "code": code_digest()}
+    if clearance:  # absent when off, so the evaluations stored before it keep their keys
+        doc["clearance"] = clearance
     return hashlib.sha1(json.dumps(doc, sort_keys=True, default=list).encode()).hexdigest()[:16]
 
 

@@ -26,10 +26,12 @@ TABLE_KEYS = ("coverage_pct", "survivors_found_pct", "collisions", "reward", "bu
 
 
 def evaluate(cfg: WorldConfig, policy_name: str, episodes: int, seed: int,
-             console: Console | None = None, checkpoint: str | None = None, traffic: bool = False) -> list[dict]:
-    """Run ``episodes`` seeded episodes with a live progress bar (``traffic``: with the traffic shield)."""
+             console: Console | None = None, checkpoint: str | None = None, traffic: bool = False,
+             clearance: float = 0.0) -> list[dict]:
+    """Run ``episodes`` seeded episodes with a live progress bar (``traffic``: with the traffic shield;
+    ``clearance``: a checkpoint with the clearance shield of that margin)."""
     world = World(cfg, seed=seed)
-    policy = make_policy(policy_name, cfg, seed, checkpoint, traffic)
+    policy = make_policy(policy_name, cfg, seed, checkpoint, traffic, clearance)
     results = []
     columns = (TextColumn("[bold]{task.description}"), BarColumn(),
                TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[last]}"),

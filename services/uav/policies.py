@@ -226,21 +226,23 @@ class DQNPolicy:
 
     With ``shield`` (the default, as for the learner and the baselines) the argmax is over the
     moves the observation does not show blocked; ``traffic`` also removes the moves the traffic
-    shield forbids (an acting-time filter: the network learned without it).
+    shield forbids (an acting-time filter: the network learned without it); ``clearance`` > 0 keeps
+    out of cubes next to debris when a safe move is within that margin of Q (``services.uav.clearance``).
     """
 
     def __init__(self, cfg: WorldConfig, checkpoint: str, seed: int | None = 0, shield: bool = True,
-                 traffic: bool = False) -> None:
+                 traffic: bool = False, clearance: float = 0.0) -> None:
         import torch
 
         from services.uav import qnet
+        from services.uav.clearance import clearance as clearance_shield
         from services.uav.model_file import load_policy
         from services.uav.unstick import Unstick
 
         self._torch, self._qnet = torch, qnet
         self.params, self.band = load_policy(checkpoint, cfg)  # the band it learned under, if any
         self.layout, self.shield, self.size_z = ObsLayout.of(cfg), shield, cfg.size_z
-        self.cfg, self.traffic = cfg, traffic
+        self.cfg, self.traffic, self.clearance, self._clearance_shield = cfg, traffic, clearance, clearance_shield
         self.unstick = Unstick(self.layout, torch.Generator().manual_seed(seed or 0))
 
     def reset(self, seed: int | None = None) -> None:
@@ -257,6 +259,8 @@ class DQNPolicy:
                 blocked = blocked | self._torch.from_numpy(traffic_moves(obs, self.layout, self.cfg))
             if not self.shield:
                 return (q if blocked is None else q.masked_fill(blocked, -self._torch.inf)).argmax(dim=1).numpy()
+            if self.clearance:
+                blocked = self._clearance_shield(q, blocked, obs_t, self.layout, self.size_z, self.clearance)
             return self.unstick.greedy(q, obs_t, blocked).numpy()
 
 
@@ -264,13 +268,16 @@ POLICIES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": Lawnmow
 
 
 def make_policy(name: str, cfg: WorldConfig, seed: int | None = 0, checkpoint: str | None = None,
-                traffic: bool = False) -> Policy:
+                traffic: bool = False, clearance: float = 0.0) -> Policy:
     """A baseline by name, or the trained swarm of ``checkpoint`` when name is 'dqn'; ``traffic``
-    adds the traffic shield (``services.uav.traffic``) to greedy, lawnmower and the swarm."""
+    adds the traffic shield (``services.uav.traffic``) to greedy, lawnmower and the swarm,
+    ``clearance`` the clearance shield's margin (``services.uav.clearance``) to the swarm."""
     if name == "dqn":
         if not checkpoint:
             raise ValueError("policy: 'dqn' needs a checkpoint")
-        return DQNPolicy(cfg, checkpoint, seed, traffic=traffic)
+        return DQNPolicy(cfg, checkpoint, seed, traffic=traffic, clearance=clearance)
+    if clearance:
+        raise ValueError(f"policy: the clearance shield is for a trained swarm (it reads Q values), not {name}")
     if name not in POLICIES:
         raise ValueError(f"policy: unknown {name!r} (known: {', '.join(POLICIES)}, dqn)")
     if traffic and name == "random":
