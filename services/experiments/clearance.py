@@ -31,8 +31,11 @@ from services.experiments.traffic import covers_and_finds_more
 
 LOOKS = {"look_window": LOOK_WINDOW}
 WIDE = {**LOOKS, "layers": 2}
-#: the clearance shield's margins (Q units), chosen on training seeds 0-4, not on the held-out ones
-MARGINS = (3.0, 10.0)
+#: the clearance shield's margins (Q units: the swarm's Q is about 310), chosen on seeds 0-4, not the held-out
+#: ones: the 5x5x5 swarm's global model (50 UAVs, traffic shield) covered / found / collided 78.8 / 88.1 % / 17.2 at
+#: margin 0, 79.3 / 88.0 / 10.0 at 2, 78.4 / 87.4 / 8.8 at 5, 77.4 / 87.6 / 7.8 at 7, 75.9 / 86.9 / 8.0 at 10 and
+#: 72.4 / 86.8 / 3.4 at 20 (lawnmower + shield 71.0 / 75.2 / 17.4, greedy + shield 74.6 / 90.3 / 16.0)
+MARGINS = (2.0, 5.0)
 PARENT, CHILD = "look map (3x3x3 cube)", "look map + 5x5x5 cube"
 
 
