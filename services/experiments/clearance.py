@@ -5,7 +5,8 @@ Why: with the observation and traffic shields on, the look-map swarm still colli
 often than lawnmower, and every collision left is a debris strike (a drifting cube moving into the
 cube a UAV has just entered). A UAV with the 3x3x3 cube sees only part of the neighbourhood of the
 cube it moves into, so it cannot tell a risky move from a safe one. Two changes, measured one
-after the other against the run before:
+after the other against the run before (the first at the first swarm size only; at the larger
+sizes only the 5x5x5 swarm is trained, against the heuristics):
 
 1. the 5x5x5 cube (``layers`` 2): the swarm sees every neighbour of every cube one move away, and
    other UAVs two cells off (whose camera footprints overlap its own);
@@ -49,7 +50,9 @@ def clearance(ctx: Context) -> Report:
         seeds = ctx.scale.seeds_for(n)
         learned: dict[str, list[dict]] = {}
         curves: dict[str, list[list[dict]]] = {}
-        for arm, world in ((PARENT, LOOKS), (CHILD, WIDE)):
+        # the ablation (the 3x3x3 parent) at the first size only; at the larger sizes only the 5x5x5 arm
+        arms = ((PARENT, LOOKS), (CHILD, WIDE)) if size_i == 0 else ((CHILD, WIDE),)
+        for arm, world in arms:
             runs = [ctx.train(ctx.config(n, seed, world=world, dqn=dqn)) for seed in range(seeds)]
             curves[arm] = [rows for _, rows in runs]
             learned[arm] = [e for folder, _ in runs for e in ctx.evaluate(n, "dqn", folder / "model.pt", world=world,
@@ -68,11 +71,13 @@ def clearance(ctx: Context) -> Report:
                           f"shield, {seeds} training seed(s); greedy reads the look map", policies, pairs)
         for who, eps in learned.items():
             report.claims.extend(ahead_claims(eps, policies, n, n_surv, f"the {who} global model", TRAFFIC))
-        report.claims.append(covers_and_finds_more(
-            f"(ours) with {n} UAVs the 5x5x5 cube covers and finds more than the 3x3x3", learned[CHILD],
-            learned[PARENT]))
+        if PARENT in learned:
+            report.claims.append(covers_and_finds_more(
+                f"(ours) with {n} UAVs the 5x5x5 cube covers and finds more than the 3x3x3", learned[CHILD],
+                learned[PARENT]))
         style = ("-", "--", ":")[size_i % 3]
-        for j, arm in enumerate(curves):
+        for arm in curves:
+            j = (PARENT, CHILD).index(arm)
             for key, ax in zip(("survivors_found_pct", "collisions"), axes, strict=True):
                 per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
                 ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",

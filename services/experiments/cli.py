@@ -55,7 +55,7 @@ EXPERIMENTS = {
     "looks": (looks.looks, Scale("paper", (50, 100, 150), (500,), seeds=3, seeds_by_size=(3, 2, 2), eval_episodes=5),
               Scale(**{**QUICK, "uavs": (2, 3), "seeds_by_size": (2, 1)})),
     "clearance": (clearance.clearance, Scale("paper", (50,), (500,), seeds=1, eval_episodes=5),
-                  Scale(**{**QUICK, "uavs": (2,)})),
+                  Scale(**{**QUICK, "uavs": (2, 3)})),
     "baselines": (swarm.baselines, Scale("paper", (50, 100, 150), (1000,), eval_episodes=5), Scale(**QUICK)),
     "rpr": (sweeps.rpr, Scale(**SMALL, seeds=2, values=(0.5, 1, 2, 5, 10)), Scale(**QUICK, values=(0.5, 2))),
     "improved": (sweeps.improved, Scale(**SMALL, seeds=3), Scale(**{**QUICK, "seeds": 2})),
