@@ -20,6 +20,18 @@ from services.env.mobility import load_mobility_params
 from services.env.world import World
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """One torch intra-op thread per test worker. ``make test`` runs two workers on two cores, and torch's
+    default (a thread per core) puts four spinning threads on them: under load a learning test then slows
+    10-100x (a 3,000-step n-step test timed out at 300 s beside a training run; two training runs side by
+    side fell from 5,500 to 400 agent-steps/s the same way). A test that wants more threads sets them."""
+    torch = sys.modules.get("torch")  # only where the test module imported it: db tests stay torch-free
+    if torch is not None:
+        torch.set_num_threads(1)
+    yield
+
+
 def skip_unless_required(need: str, reason: str) -> None:
     """Skip with ``reason``; but fail where the run was told this machine has ``need``.
 
