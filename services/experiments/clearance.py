@@ -19,8 +19,6 @@ shield); their behaviour does not depend on the cube's size, so the baselines ar
 
 from __future__ import annotations
 
-import numpy as np
-
 from services.env.config import load_scenario
 from services.experiments import figures
 from services.experiments.base import Context
@@ -79,15 +77,9 @@ def clearance(ctx: Context) -> Report:
         for arm in curves:
             j = (PARENT, CHILD).index(arm)
             for key, ax in zip(("survivors_found_pct", "collisions"), axes, strict=True):
-                per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
-                ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
-                        label=f"{arm}, {n} UAVs")
-    for ax, label in zip(axes, ("survivors found per training episode (%)", "collisions per training episode"),
-                         strict=True):
-        ax.set(xlabel="training episode", ylabel=label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    axes[0].set_title("training curves, mean of the seeds")
+                figures.seed_mean_line(ax, curves[arm], key, style, f"C{j}", f"{arm}, {n} UAVs")
+    figures.training_axes(axes, ("survivors found per training episode (%)", "collisions per training episode"),
+                          "training curves, mean of the seeds")
     report.figures.append(figures.save(fig, ctx.out / "clearance.png"))
     report.notes.append(
         f"Both trained arms are the looks report's child (the recipe trained and flown with the traffic shield, "

@@ -29,6 +29,21 @@ def save(fig, path: Path) -> str:
     return path.name
 
 
+def seed_mean_line(ax, runs: list[list[dict]], key: str, style: str, color: str, label: str) -> None:
+    """One line: the mean over training runs (their episode rows, one list per seed) of metric ``key``."""
+    per_seed = np.array([[r[key] for r in rows] for rows in runs], dtype=float)
+    ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=color, label=label)
+
+
+def training_axes(axes, ylabels: tuple[str, ...], title: str) -> None:
+    """Label panels of training curves (x: the training episode), with a grid and a legend; title the first."""
+    for ax, label in zip(axes, ylabels, strict=True):
+        ax.set(xlabel="training episode", ylabel=label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axes[0].set_title(title)
+
+
 def curves(ax, series: dict[str, list[np.ndarray]], window: int, ylabel: str, xlabel: str = "episode") -> None:
     """One line per label: the mean over seeds of a trailing mean, the seeds' range shaded."""
     for j, (label, per_seed) in enumerate(series.items()):

@@ -16,8 +16,6 @@ so the bar is the stronger greedy; greedy without the map is reported beside it.
 
 from __future__ import annotations
 
-import numpy as np
-
 from services.env.config import load_scenario
 from services.experiments import figures
 from services.experiments.archive import has_swarm
@@ -80,15 +78,9 @@ def looks(ctx: Context) -> Report:
             if arm not in arms:
                 continue
             for key, ax in zip(("survivors_found_pct", "coverage_pct"), axes, strict=True):
-                per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
-                ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
-                        label=f"{arm}, {n} UAVs")
-    for ax, label in zip(axes, ("survivors found per training episode (%)", "coverage per training episode (%)"),
-                         strict=True):
-        ax.set(xlabel="training episode", ylabel=label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    axes[0].set_title("training curves, mean of the seeds")
+                figures.seed_mean_line(ax, curves[arm], key, style, f"C{j}", f"{arm}, {n} UAVs")
+    figures.training_axes(axes, ("survivors found per training episode (%)", "coverage per training episode (%)"),
+                          "training curves, mean of the seeds")
     report.figures.append(figures.save(fig, ctx.out / "looks.png"))
     if left_out:
         report.notes.append("No swarm rows (each UAV its own network) for " + ", ".join(sorted(left_out)) + ": those "

@@ -12,8 +12,6 @@ does during training (collisions per episode, coverage).
 
 from __future__ import annotations
 
-import numpy as np
-
 from services.env.config import load_scenario
 from services.experiments import figures
 from services.experiments.base import Context
@@ -71,14 +69,9 @@ def traffic(ctx: Context) -> Report:
         style = ("-", "--", ":")[size_i % 3]
         for j, arm in enumerate(ARMS):
             for key, ax in zip(("collisions", "coverage_pct"), axes, strict=True):
-                per_seed = np.array([[r[key] for r in rows] for rows in curves[arm]], dtype=float)
-                ax.plot(np.arange(1, per_seed.shape[1] + 1), per_seed.mean(axis=0), style, color=f"C{j}",
-                        label=f"trained, shield {arm}, {n} UAVs")
-    for ax, label in zip(axes, ("collisions per training episode", "coverage per training episode (%)"), strict=True):
-        ax.set(xlabel="training episode", ylabel=label)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    axes[0].set_title(f"training curves, mean of {ctx.scale.seeds} seeds")
+                figures.seed_mean_line(ax, curves[arm], key, style, f"C{j}", f"trained, shield {arm}, {n} UAVs")
+    figures.training_axes(axes, ("collisions per training episode", "coverage per training episode (%)"),
+                          f"training curves, mean of {ctx.scale.seeds} seeds")
     report.figures.append(figures.save(fig, ctx.out / "traffic.png"))
     report.notes.append(f"Both arms are the recipe (SRMB-FDRL, FedAvg every 6 episodes, the shield) {lever.label}; "
                         "'learned with' also has DQNConfig.traffic on in training (acting and exploring; the "
